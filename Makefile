@@ -1,0 +1,48 @@
+# Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
+# Each creates .venv when missing, installs torch==2.13.0 (CPU) first, then the package
+# with its dev extras, and the Debian libraries Open3D needs.
+
+VENV    ?= .venv
+PYTHON  ?= python3
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+TORCH   := torch==2.13.0
+# Shared libraries Open3D loads, and the Debian packages that provide them.
+SYSLIBS := libGL.so.1:libgl1 libEGL.so.1:libegl1 libgomp.so.1:libgomp1 libusb-1.0.so.0:libusb-1.0-0
+
+.PHONY: demo test bench sysdeps hand-asset clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	@touch $@
+
+sysdeps:
+	@missing=""; for pair in $(SYSLIBS); do lib=$${pair%%:*}; pkg=$${pair##*:}; \
+	  ldconfig -p | grep -q "$$lib" || missing="$$missing $$pkg"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian packages for Open3D:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else \
+	    echo "Open3D needs these Debian packages; install them as root: apt-get install$$missing" >&2; exit 1; \
+	  fi; \
+	fi
+
+demo: $(STAMP) sysdeps
+	$(VENV)/bin/cgen-tool demo --out out/demo
+
+test: $(STAMP) sysdeps
+	$(PY) -m pytest
+
+bench: $(STAMP) sysdeps
+	$(PY) bench/hand.py
+
+# Rebuild the shipped hand asset from anny (installed by the dev extras).
+hand-asset: $(STAMP)
+	$(PY) scripts/build_hand_asset.py --out model/hand_anny.npz
+
+clean:
+	rm -rf out .pytest_cache

@@ -1,0 +1,486 @@
+"""Grasp quality metrics with the literature's definitions (see DESIGN.md, "Evaluation").
+
+Everything here is a pure function of numpy arrays: vertices ``[V, 3]`` in metres and
+triangle faces ``[F, 3]`` (integer vertex indices). Results are in the units the
+papers report: volumes in cm³, distances in cm, ratios and AUC in [0, 1].
+
+- physical plausibility: :func:`penetration_volume`, :func:`in_contact` /
+  :func:`contact_ratio` / :func:`contact_ratios`, :func:`simulation_displacement`;
+- diversity: :func:`diversity` (HALO's K-means cluster evaluation on 21 keypoints);
+- recovery from ground-truth maps: :func:`epe_cm`, :func:`auc`, :func:`f_score`,
+  :func:`recovery_metrics`;
+- :func:`summarise` pools per-object results into an ``overall`` entry.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+import pybullet
+import trimesh
+from scipy.spatial import cKDTree
+
+M_TO_CM = 100.0
+M3_TO_CM3 = 1e6
+FAILED_SIMULATION_CM = 10.0
+CONTACT_TOLERANCE_M = 0.002
+# Odd number of rays for the parity inside test: a majority vote over 3 rays survives a
+# ray grazing an edge, which grid points aligned with a mesh's faces otherwise provoke.
+_INSIDE_RAYS = 3
+# Points per batch in the penetration grid (bounds memory to a few tens of MB).
+_GRID_CHUNK = 1 << 21
+# V-HACD voxel resolution: modest, so one decomposition of a hand-sized object takes
+# about a second on a laptop core; pybullet's default (1e5) gains nothing at this scale.
+_VHACD_RESOLUTION = 50_000
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _closed_mesh(vertices: np.ndarray, faces: np.ndarray, role: str) -> trimesh.Trimesh:
+    """``[V, 3]`` + ``[F, 3]`` -> a trimesh with coincident vertices merged; ValueError if open."""
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=True)
+    if len(mesh.faces) == 0 or not mesh.is_watertight:
+        raise ValueError(f"{role} mesh is not watertight: inside tests need a closed surface (cap open boundaries)")
+    return mesh
+
+
+def _raycasting_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
+    )
+    return scene
+
+
+def _occupancy(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` metres -> ``[P]`` bool, True where the point is inside the closed mesh."""
+    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+    return scene.compute_occupancy(query, nsamples=_INSIDE_RAYS).numpy().astype(bool)
+
+
+# ----------------------------------------------------------------- penetration, contact
+
+
+def penetration_volume(
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    voxel: float = 0.001,
+) -> float:
+    """Volume shared by the closed hand and the object, in cm³ (HALO's definition).
+
+    The axis-aligned bounding boxes of the two meshes are intersected and sampled with
+    a regular grid of spacing ``voxel`` (metres; 1 mm by default) at cell centres; the
+    volume is (number of grid points inside both meshes) × voxel³, converted to cm³.
+    The error is of the order of (surface area of the overlap) × voxel / 2.
+
+    Args:
+        hand_vertices: ``[Vh, 3]`` metres. hand_faces: ``[Fh, 3]``; closed (wrist capped).
+        object_vertices: ``[Vo, 3]`` metres. object_faces: ``[Fo, 3]``; closed.
+        voxel: grid spacing in metres.
+
+    Raises:
+        ValueError: if either mesh is not watertight (inside is then undefined).
+    """
+    hand = _closed_mesh(hand_vertices, hand_faces, "hand")
+    obj = _closed_mesh(object_vertices, object_faces, "object")
+    lo = np.maximum(hand.bounds[0], obj.bounds[0])
+    hi = np.minimum(hand.bounds[1], obj.bounds[1])
+    if np.any(hi <= lo):
+        return 0.0
+    axes = [np.arange(a + voxel / 2, b, voxel) for a, b in zip(lo, hi)]
+    if any(len(axis) == 0 for axis in axes):
+        return 0.0
+    hand_scene, object_scene = _raycasting_scene(hand), _raycasting_scene(obj)
+    yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), -1).reshape(-1, 2)
+    slab = max(1, _GRID_CHUNK // len(yz))  # x values per batch
+    count = 0
+    for start in range(0, len(axes[0]), slab):
+        xs = axes[0][start:start + slab]
+        points = np.concatenate([np.repeat(xs, len(yz))[:, None], np.tile(yz, (len(xs), 1))], axis=1)
+        points = points[_occupancy(hand_scene, points)]
+        if len(points):
+            count += int(_occupancy(object_scene, points).sum())
+    return count * voxel**3 * M3_TO_CM3
+
+
+def contact_distance(hand_vertices: np.ndarray, object_vertices: np.ndarray, object_faces: np.ndarray) -> float:
+    """Smallest signed distance (metres) from any hand vertex to the object surface.
+
+    Negative when some hand vertex lies inside the object. ``hand_vertices`` ``[V, 3]``,
+    object ``[Vo, 3]`` + ``[Fo, 3]`` closed (ValueError otherwise), all in metres.
+    """
+    scene = _raycasting_scene(_closed_mesh(object_vertices, object_faces, "object"))
+    query = o3d.core.Tensor(np.ascontiguousarray(hand_vertices, dtype=np.float32))
+    return float(scene.compute_signed_distance(query, nsamples=_INSIDE_RAYS).numpy().min())
+
+
+def in_contact(
+    hand_vertices: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    tolerance: float = 0.0,
+) -> bool:
+    """True if at least one hand vertex is inside the object or within ``tolerance`` (metres) of its surface.
+
+    ``hand_vertices`` ``[V, 3]``; object ``[Vo, 3]`` + ``[Fo, 3]``, closed; metres.
+    """
+    return contact_distance(hand_vertices, object_vertices, object_faces) <= tolerance
+
+
+Mesh = tuple[np.ndarray, np.ndarray]  # (vertices [V, 3] metres, faces [F, 3])
+ContactCase = tuple[np.ndarray, Mesh]  # (hand vertices [V, 3] metres, object mesh)
+
+
+def contact_ratio(grasps: Sequence[ContactCase], tolerance: float = 0.0) -> float:
+    """Share of grasps in contact (see :func:`in_contact`), in [0, 1].
+
+    ``grasps`` holds ``(hand_vertices, (object_vertices, object_faces))`` pairs; HALO's
+    strict figure is ``tolerance=0``, GraspTTA uses 5 mm; ``tolerance`` in metres.
+    """
+    if not grasps:
+        raise ValueError("contact_ratio needs at least one grasp")
+    return float(np.mean([in_contact(hand, *mesh, tolerance=tolerance) for hand, mesh in grasps]))
+
+
+def contact_ratios(grasps: Sequence[ContactCase]) -> dict[str, float]:
+    """The two figures the evaluation reports: strict (tolerance 0) and within 2 mm.
+
+    Returns ``{"contact_ratio": strict, "contact_ratio_2mm": 2 mm tolerance}``, in [0, 1].
+    """
+    if not grasps:
+        raise ValueError("contact_ratios needs at least one grasp")
+    distances = np.array([contact_distance(hand, *mesh) for hand, mesh in grasps])
+    return {
+        "contact_ratio": float(np.mean(distances <= 0.0)),
+        "contact_ratio_2mm": float(np.mean(distances <= CONTACT_TOLERANCE_M)),
+    }
+
+
+# ------------------------------------------------------------------ physics simulation
+
+
+@contextlib.contextmanager
+def _silenced_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to /dev/null (V-HACD prints its progress from C)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _centre_of_mass(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Centre of mass of the solid if the mesh is closed, else the surface's area centroid."""
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    if len(mesh.faces) == 0:
+        raise ValueError("the object has no triangles")
+    return np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=np.float64)
+
+
+def _simulate(
+    client: int,
+    workdir: Path,
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    steps: int,
+    gravity: tuple[float, float, float],
+) -> float:
+    time_step = 1.0 / 240.0
+    pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=time_step, physicsClientId=client)
+    pybullet.setGravity(*gravity, physicsClientId=client)
+
+    hand_shape = pybullet.createCollisionShape(
+        pybullet.GEOM_MESH,
+        vertices=hand_vertices.tolist(),
+        indices=hand_faces.reshape(-1).tolist(),
+        flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH,
+        physicsClientId=client,
+    )
+    hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=hand_shape, physicsClientId=client)
+    pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
+
+    # The body's origin is put at the centre of mass, so its base position is the COM.
+    com = _centre_of_mass(object_vertices, object_faces)
+    source, decomposed = workdir / "object.obj", workdir / "object_vhacd.obj"
+    _write_obj(source, object_vertices - com, object_faces)
+    with _silenced_stdout():
+        pybullet.vhacd(
+            str(source), str(decomposed), str(workdir / "vhacd.log"),
+            resolution=_VHACD_RESOLUTION, physicsClientId=client,
+        )
+    object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=str(decomposed), physicsClientId=client)
+    body = pybullet.createMultiBody(
+        baseMass=1.0, baseCollisionShapeIndex=object_shape, basePosition=com.tolist(), physicsClientId=client,
+    )
+    pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
+
+    start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+    for _ in range(steps):
+        pybullet.stepSimulation(physicsClientId=client)
+    end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+    return float(np.linalg.norm(end - start) * M_TO_CM)
+
+
+def simulation_displacement(
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    steps: int = 35,
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.8),
+) -> float:
+    """How far the object's centre of mass moves when dropped into the static hand, in cm.
+
+    ObMan/GraspTTA protocol, in pybullet's DIRECT mode (a private physics client per
+    call, closed afterwards): 150 solver iterations, time step 1/240 s, ``gravity`` in
+    m/s² (default 9.8 along -z; pass the scene's down axis). The hand is static (mass
+    0), a concave triangle mesh, lateral friction 3, restitution 0. The object is
+    dynamic, decomposed into convex parts by V-HACD (temporary files), mass 1 kg,
+    lateral friction 3, restitution 0.5. After ``steps`` steps (35 ≈ 0.146 s, the
+    papers' horizon; 240 = 1 s, stricter) the metric is the distance between the
+    object's initial and final centre of mass. A simulation that raises counts as
+    10 cm, as in the papers.
+
+    Args:
+        hand_vertices: ``[Vh, 3]`` metres. hand_faces: ``[Fh, 3]``.
+        object_vertices: ``[Vo, 3]`` metres. object_faces: ``[Fo, 3]``.
+        steps: number of 1/240 s steps.
+        gravity: gravity vector, m/s².
+    """
+    hand_vertices = np.asarray(hand_vertices, dtype=np.float64)
+    hand_faces = np.asarray(hand_faces, dtype=np.int64)
+    object_vertices = np.asarray(object_vertices, dtype=np.float64)
+    object_faces = np.asarray(object_faces, dtype=np.int64)
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        with tempfile.TemporaryDirectory(prefix="cgen_sim_") as workdir:
+            return _simulate(
+                client, Path(workdir), hand_vertices, hand_faces, object_vertices, object_faces, steps, gravity,
+            )
+    except Exception:
+        return FAILED_SIMULATION_CM
+    finally:
+        pybullet.disconnect(physicsClientId=client)
+
+
+# ------------------------------------------------------------------------------ diversity
+
+# Keypoint indices (hand_asset.KEYPOINT_NAMES): wrist, index1, middle1, pinky1.
+_WRIST, _INDEX1, _MIDDLE1, _PINKY1 = 0, 1, 4, 7
+
+
+def canonical_keypoints(keypoints: np.ndarray) -> np.ndarray:
+    """Put grasps in the hand's canonical frame: ``[N, 21, 3] -> [N, 21, 3]``, same units.
+
+    Root (joint 0, the wrist) at the origin; +x along the middle finger's root bone
+    (joint 0 -> joint 4, middle1); the palm normal, taken as
+    ``(index1 - wrist) × (pinky1 - wrist)`` (joints 1 and 7: the widest base across the
+    palm, rigid with the wrist in MANO's kinematics), made orthogonal to x and mapped to
+    -y, so that a right hand's palm faces -y as in the hand asset; z completes a
+    right-handed frame. A left hand's normal flips, so mirror left hands first.
+    """
+    keypoints = np.asarray(keypoints, dtype=np.float64)
+    centred = keypoints - keypoints[:, _WRIST:_WRIST + 1]
+    x = centred[:, _MIDDLE1]
+    normal = np.cross(centred[:, _INDEX1], centred[:, _PINKY1])
+    normal = normal - np.sum(normal * x, -1, keepdims=True) / np.sum(x * x, -1, keepdims=True) * x
+    x_len, n_len = np.linalg.norm(x, axis=-1), np.linalg.norm(normal, axis=-1)
+    if np.any(x_len < 1e-9) or np.any(n_len < 1e-9):
+        raise ValueError("degenerate hand keypoints: the wrist, index1, middle1 and pinky1 do not span a palm")
+    x = x / x_len[:, None]
+    y = -normal / n_len[:, None]
+    rotation = np.stack([x, y, np.cross(x, y)], axis=1)  # rows: canonical axes in world coordinates
+    return np.einsum("nij,nkj->nki", rotation, centred)
+
+
+def _kmeans_plus_plus(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding: each new centre drawn with probability ∝ squared distance to the nearest centre."""
+    centres = [points[rng.integers(len(points))]]
+    nearest = np.sum((points - centres[0]) ** 2, axis=1)
+    for _ in range(1, k):
+        total = nearest.sum()
+        probabilities = nearest / total if total > 0 else None  # all duplicates: uniform
+        centres.append(points[rng.choice(len(points), p=probabilities)])
+        nearest = np.minimum(nearest, np.sum((points - centres[-1]) ** 2, axis=1))
+    return np.array(centres)
+
+
+def kmeans(
+    points: np.ndarray, k: int, seed: int = 0, restarts: int = 10, max_iterations: int = 300,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lloyd's K-means with k-means++ seeding, best of ``restarts`` by inertia.
+
+    ``points`` ``[N, D]`` -> (labels ``[N]`` in 0..k-1, centroids ``[k, D]``). Deterministic
+    for a given ``seed``; a cluster that empties keeps its previous centre.
+    """
+    rng = np.random.default_rng(seed)
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for _ in range(restarts):
+        centroids = _kmeans_plus_plus(points, k, rng)
+        for _ in range(max_iterations):
+            squared = np.sum((points[:, None, :] - centroids[None]) ** 2, axis=-1)
+            labels = squared.argmin(axis=1)
+            counts = np.bincount(labels, minlength=k)
+            sums = np.zeros_like(centroids)
+            np.add.at(sums, labels, points)
+            updated = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], centroids)
+            if np.allclose(updated, centroids, rtol=0.0, atol=1e-12):
+                break
+            centroids = updated
+        squared = np.sum((points[:, None, :] - centroids[None]) ** 2, axis=-1)
+        labels = squared.argmin(axis=1)
+        inertia = float(squared[np.arange(len(points)), labels].sum())
+        if best is None or inertia < best[0]:
+            best = (inertia, labels, centroids)
+    return best[1], best[2]
+
+
+def diversity(keypoints: np.ndarray, n_clusters: int = 20, seed: int = 0) -> tuple[float, float]:
+    """HALO's cluster evaluation of a set of grasps: (entropy, mean cluster size in cm).
+
+    ``keypoints`` ``[N, 21, 3]`` in metres (hand_asset.KEYPOINT_NAMES order: 16 joints in
+    MANO order, then the thumb, index, middle, ring and pinky tips). Each grasp is put
+    in the canonical frame of :func:`canonical_keypoints`, converted to cm and flattened
+    to 63 values; K-means (seeded, k-means++) groups them into ``n_clusters`` clusters
+    (N if there are fewer grasps). Entropy is the natural-log entropy of the cluster
+    histogram, -Σ p_k ln p_k (0 when all grasps agree, at most ln 20 ≈ 3.0); cluster
+    size is the mean Euclidean distance (63-d, cm) of each grasp to its centroid.
+    """
+    keypoints = np.asarray(keypoints, dtype=np.float64)
+    if keypoints.ndim != 3 or keypoints.shape[1:] != (21, 3) or len(keypoints) == 0:
+        raise ValueError(f"diversity expects keypoints [N, 21, 3], got {keypoints.shape}")
+    features = (canonical_keypoints(keypoints) * M_TO_CM).reshape(len(keypoints), -1)
+    k = min(n_clusters, len(features))
+    labels, centroids = kmeans(features, k, seed=seed)
+    shares = np.bincount(labels, minlength=k) / len(features)
+    shares = shares[shares > 0]
+    entropy = float(-(shares * np.log(shares)).sum())
+    size = float(np.linalg.norm(features - centroids[labels], axis=1).mean())
+    return entropy, size
+
+
+# -------------------------------------------------------------------------------- recovery
+
+
+def epe_cm(pred_vertices: np.ndarray, gt_vertices: np.ndarray) -> float:
+    """End-point error: mean Euclidean distance between corresponding vertices, in cm.
+
+    ``pred_vertices`` and ``gt_vertices`` ``[..., V, 3]`` in metres, same shape.
+    """
+    pred, gt = np.asarray(pred_vertices, dtype=np.float64), np.asarray(gt_vertices, dtype=np.float64)
+    if pred.shape != gt.shape:
+        raise ValueError(f"epe_cm: shapes differ, {pred.shape} vs {gt.shape}")
+    return float(np.linalg.norm(pred - gt, axis=-1).mean() * M_TO_CM)
+
+
+def auc(errors_cm: np.ndarray, max_cm: float = 5.0) -> float:
+    """Area under the PCK curve of per-vertex errors over thresholds 0..``max_cm``, in [0, 1].
+
+    PCK(t) is the share of errors ≤ t; the area is divided by ``max_cm``. Computed
+    exactly, since ∫₀ᵀ 1[e ≤ t] dt = max(T - e, 0): AUC = mean(clip(1 - e / T, 0, 1)).
+    (Evaluation scripts that sample 100 thresholds agree to within about 1 %.)
+    ``errors_cm``: any shape, in cm.
+    """
+    errors = np.asarray(errors_cm, dtype=np.float64).reshape(-1)
+    if errors.size == 0:
+        raise ValueError("auc needs at least one error")
+    return float(np.clip(1.0 - errors / max_cm, 0.0, 1.0).mean())
+
+
+def f_score(pred_points: np.ndarray, gt_points: np.ndarray, threshold_m: float) -> float:
+    """F-score at ``threshold_m`` metres between two point sets ``[P, 3]`` and ``[G, 3]``.
+
+    Precision: share of predicted points whose nearest ground-truth point is closer
+    than the threshold; recall: share of ground-truth points whose nearest predicted
+    point is closer than it; F = 2PR / (P + R), 0 when both are 0. In [0, 1].
+    """
+    pred, gt = np.asarray(pred_points, dtype=np.float64), np.asarray(gt_points, dtype=np.float64)
+    precision = float(np.mean(cKDTree(gt).query(pred)[0] < threshold_m))
+    recall = float(np.mean(cKDTree(pred).query(gt)[0] < threshold_m))
+    if precision + recall == 0.0:
+        return 0.0
+    return 2.0 * precision * recall / (precision + recall)
+
+
+def recovery_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """Hand recovery figures for predicted vs ground-truth hand vertices.
+
+    ``pred``, ``gt``: ``[V, 3]`` or a batch ``[B, V, 3]``, metres, corresponding vertices.
+    Returns ``epe`` (cm, :func:`epe_cm`), ``auc`` (0-5 cm, over all vertices of all
+    grasps), ``f5mm`` and ``f15mm`` (F-score at 5 and 15 mm on the vertex sets, mean
+    over the batch).
+    """
+    pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    if pred.shape != gt.shape or pred.shape[-1] != 3 or pred.ndim not in (2, 3):
+        raise ValueError(f"recovery_metrics expects equal [V, 3] or [B, V, 3] arrays, got {pred.shape}, {gt.shape}")
+    pred, gt = pred.reshape(-1, *pred.shape[-2:]), gt.reshape(-1, *gt.shape[-2:])
+    errors = np.linalg.norm(pred - gt, axis=-1) * M_TO_CM
+    return {
+        "epe": float(errors.mean()),
+        "auc": auc(errors),
+        "f5mm": float(np.mean([f_score(p, g, 0.005) for p, g in zip(pred, gt)])),
+        "f15mm": float(np.mean([f_score(p, g, 0.015) for p, g in zip(pred, gt)])),
+    }
+
+
+# ------------------------------------------------------------------------------- summary
+
+
+def summarise(per_object: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, float]]:
+    """Reduce per-object results and add an ``overall`` entry.
+
+    ``per_object[name][metric]`` is either one number for the object (e.g. entropy,
+    contact ratio) or a sequence of per-grasp numbers (e.g. displacement in cm,
+    penetration in cm³). Per object, a sequence becomes its mean, plus
+    ``<metric>_std``. In ``overall``: a per-grasp metric gets the mean and standard
+    deviation (population, ddof 0) over all grasps of all objects pooled — for
+    ``simulation_displacement`` this is the papers' "mean ± std"; a per-object number
+    gets the mean over the objects that report it. Units are those of the inputs.
+    """
+    if "overall" in per_object:
+        raise ValueError("'overall' is reserved for the summary; rename that object")
+    summary: dict[str, dict[str, float]] = {}
+    pooled: dict[str, list[float]] = {}
+    per_object_numbers: dict[str, list[float]] = {}
+    for name, metrics in per_object.items():
+        reduced: dict[str, float] = {}
+        for key, value in metrics.items():
+            if np.ndim(value) == 0:
+                reduced[key] = float(value)
+                per_object_numbers.setdefault(key, []).append(float(value))
+            else:
+                values = np.asarray(value, dtype=np.float64).reshape(-1)
+                reduced[key] = float(values.mean())
+                reduced[f"{key}_std"] = float(values.std())
+                pooled.setdefault(key, []).extend(values.tolist())
+        summary[name] = reduced
+    overall = {key: float(np.mean(values)) for key, values in per_object_numbers.items()}
+    for key, values in pooled.items():
+        overall[key] = float(np.mean(values))
+        overall[f"{key}_std"] = float(np.std(values))
+    summary["overall"] = overall
+    return summary

@@ -1,0 +1,101 @@
+"""Plain-text presets: hand poses and hand shapes (JSON files under ``presets/``).
+
+A pose preset names each finger joint's (flexion, abduction, twist) in degrees, as an
+artist thinks of them: flexion 0 is a straight finger (the thumb's base: its rest),
+abduction and twist are relative to rest. A pose file may instead give the raw 48
+MANO-layout axis-angle values under ``"pose"`` (radians).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import CgenError
+from .hand_asset import PART_NAMES
+from .hand_model import POSE_DIM, HandModel
+from .joint_limits import JOINT_KIND
+from .paths import presets_dir
+
+
+def preset_names(kind: str) -> list[str]:
+    """Names of the presets of one kind (``poses``, ``hands``, ``solver``, ``export``, ``grasps``)."""
+    return sorted(p.stem for p in (presets_dir() / kind).glob("*.json"))
+
+
+def read_json(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CgenError(f"{path}: {what} file not found")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CgenError(f"{path}: {what} file is not valid JSON ({exc})")
+    if not isinstance(data, dict):
+        raise CgenError(f"{path}: {what} file must hold a JSON object")
+    return data
+
+
+def load_preset(kind: str, name: str) -> dict[str, Any]:
+    path = presets_dir() / kind / f"{name}.json"
+    if not path.exists():
+        known = ", ".join(preset_names(kind)) or "none"
+        raise CgenError(f"unknown {kind[:-1]} preset '{name}' (known: {known})")
+    return read_json(path, f"{kind[:-1]} preset")
+
+
+def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.Tensor:
+    """A ``[1, 48]`` pose from a preset or pose-file dictionary (see module docstring)."""
+    if "pose" in spec:
+        values = np.asarray(spec["pose"], dtype=np.float64).reshape(-1)
+        if values.size != POSE_DIM:
+            raise CgenError(f"{source}: pose must have {POSE_DIM} values (MANO layout), got {values.size}")
+        if not np.isfinite(values).all():
+            raise CgenError(f"{source}: pose contains NaN or infinite values")
+        return torch.as_tensor(values, dtype=hand.dtype)[None]
+
+    joints = spec.get("joints", {})
+    unknown = set(joints) - set(PART_NAMES[1:])
+    if unknown:
+        raise CgenError(f"{source}: unknown joint names {sorted(unknown)} (expected {', '.join(PART_NAMES[1:])})")
+    angles = np.zeros((15, 3))
+    for j, name in enumerate(PART_NAMES[1:]):
+        value = np.asarray(joints.get(name, [0.0, 0.0, 0.0]), dtype=np.float64)
+        if value.shape != (3,) or not np.isfinite(value).all():
+            raise CgenError(f"{source}: joint '{name}' needs three finite angles in degrees")
+        angles[j] = np.radians(value)
+        if JOINT_KIND[j] != "thumb_cmc":
+            angles[j, 0] -= hand.asset.rest_flexion[j + 1]
+    if hand.side == "left":
+        angles[:, 1:] *= -1  # mirrored frames flip abduction and twist
+    glob = np.radians(np.asarray(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), dtype=np.float64))
+    t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
+    return hand.pose_from_angles(t(glob), t(angles))
+
+
+def load_pose(name_or_path: str, hand: HandModel) -> torch.Tensor:
+    """A named pose preset, or a JSON pose file when the argument is a path."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" or path.exists():
+        return pose_from_spec(read_json(path, "pose"), hand, str(path))
+    return pose_from_spec(load_preset("poses", name_or_path), hand, f"pose preset '{name_or_path}'")
+
+
+def load_hand_shape(name: str, hand: HandModel) -> torch.Tensor:
+    """``[1, S]`` shape parameters of a hand-shape preset, for the built-in or a MANO hand."""
+    spec = load_preset("hands", name)
+    names = hand.asset.shape_space.names
+    if hand.asset.name == "mano":
+        betas = np.asarray(spec.get("mano_betas", np.zeros(len(names))), dtype=np.float64)
+        return torch.as_tensor(betas, dtype=hand.dtype)[None]
+    pheno = spec.get("phenotype", {})
+    unknown = set(pheno) - set(names)
+    if unknown:
+        raise CgenError(f"hand preset '{name}': unknown phenotypes {sorted(unknown)} (expected {', '.join(names)})")
+    values = [float(pheno.get(n, d)) for n, d in zip(names, hand.asset.shape_space.default)]
+    if not all(0.0 <= v <= 1.0 for v in values):
+        raise CgenError(f"hand preset '{name}': phenotype values must lie in [0, 1]")
+    return torch.as_tensor(values, dtype=hand.dtype)[None]

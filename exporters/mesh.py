@@ -1,0 +1,110 @@
+"""Posed meshes for artists: OBJ, PLY and GLB, chosen by the file's suffix.
+
+Formats and what they carry (positions in metres, as inside the tool):
+
+- ``.obj``: positions (8 decimals), vertex normals, and vertex colours as the common
+  ``v x y z r g b`` extension (read by Blender 4.x, MeshLab and trimesh; other readers
+  ignore the extra numbers). No material file is written.
+- ``.ply``: binary little-endian; float32 positions, normals, 8-bit RGBA vertex colours.
+- ``.glb``: binary glTF 2.0; float32 positions, normals (glTF viewers would otherwise
+  shade flat), ``COLOR_0`` vertex colours. glTF is y-up and in metres; no axis
+  conversion is applied here.
+
+Every file is written through :func:`cgen_tool.atomic.atomic_write`, so an interrupted
+batch never leaves a truncated mesh behind.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from trimesh.exchange.gltf import export_glb
+from trimesh.exchange.obj import export_obj
+from trimesh.exchange.ply import export_ply
+
+from cgen_tool.atomic import atomic_write
+from cgen_tool.errors import CgenError
+
+MeshArrays = tuple[np.ndarray, np.ndarray, np.ndarray | None]   # (vertices [V, 3], faces [F, 3], colors or None)
+
+
+def _obj_bytes(mesh: trimesh.Trimesh) -> bytes:
+    return export_obj(mesh, include_normals=True, include_color=True, include_texture=False, header="cgen-tool").encode("utf-8")
+
+
+def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:
+    return export_ply(mesh, encoding="binary", vertex_normal=True)
+
+
+def _glb_bytes(mesh: trimesh.Trimesh) -> bytes:
+    return export_glb(trimesh.Scene(mesh), include_normals=True)
+
+
+_WRITERS: dict[str, Callable[[trimesh.Trimesh], bytes]] = {".obj": _obj_bytes, ".ply": _ply_bytes, ".glb": _glb_bytes}
+SUPPORTED_SUFFIXES = tuple(_WRITERS)
+
+
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Write one triangle mesh; the format follows the suffix (see the module notes).
+
+    ``vertices [V, 3]`` metres, ``faces [F, 3]`` vertex indices, ``colors [V, 3|4]``
+    as floats in 0..1 or uint8, or None. Unknown suffixes raise :class:`CgenError`
+    before anything is written.
+    """
+    path = Path(path)
+    writer = _WRITERS.get(path.suffix.lower())
+    if writer is None:
+        supported = ", ".join(SUPPORTED_SUFFIXES)
+        raise CgenError(f"{path}: unsupported mesh format {path.suffix or '(no suffix)'!r}; use one of {supported}")
+    data = writer(_trimesh(vertices, faces, colors))
+    with atomic_write(path) as handle:
+        handle.write(data)
+
+
+def write_scene_glb(path: str | os.PathLike, named_meshes: Mapping[str, MeshArrays]) -> None:
+    """Write several meshes (e.g. ``{"object": ..., "right_hand": ...}``) as named nodes of one GLB.
+
+    One file keeps hand and object registered to each other when an artist imports them.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".glb":
+        raise CgenError(f"{path}: a scene is written as .glb, not {path.suffix or '(no suffix)'!r}")
+    if not named_meshes:
+        raise ValueError("write_scene_glb needs at least one mesh")
+    scene = trimesh.Scene()
+    for name, (vertices, faces, colors) in named_meshes.items():
+        scene.add_geometry(_trimesh(vertices, faces, colors), node_name=name, geom_name=name)
+    data = export_glb(scene, include_normals=True)
+    with atomic_write(path) as handle:
+        handle.write(data)
+
+
+def _trimesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> trimesh.Trimesh:
+    """A trimesh that keeps the given vertex order (no merging), so indices stay meaningful."""
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must be [V, 3], got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must be [F, 3], got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"faces index vertices outside 0..{len(vertices) - 1}")
+    return trimesh.Trimesh(vertices, faces, vertex_colors=_rgba8(colors, len(vertices)), process=False)
+
+
+def _rgba8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
+    """``[V, 3|4]`` floats in 0..1 or uint8 -> ``[V, 4]`` uint8, or None."""
+    if colors is None:
+        return None
+    colors = np.asarray(colors)
+    if colors.ndim != 2 or colors.shape[0] != n or colors.shape[1] not in (3, 4):
+        raise ValueError(f"colors must be [{n}, 3] or [{n}, 4], got {colors.shape}")
+    if colors.dtype != np.uint8:
+        colors = np.round(np.clip(colors.astype(np.float64), 0.0, 1.0) * 255).astype(np.uint8)
+    if colors.shape[1] == 3:
+        colors = np.concatenate([colors, np.full((n, 1), 255, np.uint8)], axis=1)
+    return colors

@@ -1,0 +1,230 @@
+"""Grasp metrics checked on cases whose answers are known in closed form."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from cgen_tool import metrics
+from cgen_tool.hand_asset import load_builtin_asset
+
+
+def box(extents: tuple[float, float, float], centre: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+    mesh = trimesh.creation.box(extents=extents)
+    mesh.apply_translation(centre)
+    return mesh
+
+
+def cube(side: float, centre: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+    return box((side, side, side), centre)
+
+
+@pytest.fixture(scope="module")
+def rest_keypoints() -> np.ndarray:
+    """The built-in hand's 21 rest keypoints ``[21, 3]`` in metres."""
+    asset = load_builtin_asset()
+    return np.concatenate([asset.joints, asset.vertices[asset.tip_vertices]])
+
+
+# ------------------------------------------------------------------------ penetration
+
+
+def test_overlapping_boxes_give_the_analytic_overlap():
+    a = cube(0.04)
+    b = cube(0.04, centre=(0.013, 0.007, -0.011))
+    expected_cm3 = (4 - 1.3) * (4 - 0.7) * (4 - 1.1)
+    volume = metrics.penetration_volume(a.vertices, a.faces, b.vertices, b.faces)
+    assert volume == pytest.approx(expected_cm3, rel=0.05)
+
+
+def test_box_inside_a_box_gives_the_inner_volume():
+    outer = cube(0.06)
+    inner = box((0.02, 0.03, 0.01), centre=(0.0032, -0.0041, 0.0107))
+    volume = metrics.penetration_volume(outer.vertices, outer.faces, inner.vertices, inner.faces)
+    assert volume == pytest.approx(2 * 3 * 1, rel=0.05)
+
+
+def test_disjoint_boxes_give_zero():
+    a = cube(0.04)
+    b = cube(0.04, centre=(0.05, 0.01, 0.0))
+    assert metrics.penetration_volume(a.vertices, a.faces, b.vertices, b.faces) == 0.0
+
+
+def test_open_meshes_are_refused():
+    closed = cube(0.04)
+    open_faces = closed.faces[1:]
+    with pytest.raises(ValueError, match="watertight"):
+        metrics.penetration_volume(closed.vertices, open_faces, closed.vertices, closed.faces)
+    with pytest.raises(ValueError, match="watertight"):
+        metrics.penetration_volume(closed.vertices, closed.faces, closed.vertices, open_faces)
+
+
+# ---------------------------------------------------------------------------- contact
+
+
+def test_touching_box_is_in_contact_and_distant_box_is_not():
+    obj = cube(0.04)
+    touching = cube(0.02, centre=(0.03, 0.0, 0.0))   # face at x = 0.02, on the object's face
+    overlapping = cube(0.02, centre=(0.029, 0.0, 0.0))  # 1 mm inside
+    distant = cube(0.02, centre=(0.04, 0.0, 0.0))    # 1 cm gap
+    assert metrics.in_contact(touching.vertices, obj.vertices, obj.faces, tolerance=0.002)
+    assert metrics.in_contact(overlapping.vertices, obj.vertices, obj.faces, tolerance=0.0)
+    assert not metrics.in_contact(distant.vertices, obj.vertices, obj.faces, tolerance=0.002)
+    assert not metrics.in_contact(distant.vertices, obj.vertices, obj.faces, tolerance=0.0)
+    assert metrics.contact_distance(distant.vertices, obj.vertices, obj.faces) == pytest.approx(0.01, abs=1e-6)
+
+
+def test_contact_ratio_counts_grasps():
+    obj = cube(0.04)
+    mesh = (obj.vertices, obj.faces)
+    grasps = [
+        (cube(0.02, centre=(0.029, 0.0, 0.0)).vertices, mesh),  # penetrating by 1 mm
+        (cube(0.02, centre=(0.0315, 0.0, 0.0)).vertices, mesh),  # 1.5 mm gap
+        (cube(0.02, centre=(0.04, 0.0, 0.0)).vertices, mesh),   # 1 cm gap
+        (cube(0.02, centre=(0.0, 0.05, 0.0)).vertices, mesh),   # 2 cm gap
+    ]
+    assert metrics.contact_ratio(grasps, tolerance=0.0) == 0.25
+    assert metrics.contact_ratio(grasps, tolerance=0.002) == 0.5
+    assert metrics.contact_ratios(grasps) == {"contact_ratio": 0.25, "contact_ratio_2mm": 0.5}
+
+
+# ------------------------------------------------------------------------- simulation
+
+
+def test_box_resting_on_a_floor_stays():
+    floor = box((1.0, 1.0, 0.1), centre=(0.0, 0.0, -0.05))  # the static "hand", top face at z = 0
+    obj = cube(0.05, centre=(0.0, 0.0, 0.025))
+    # Bullet keeps shapes about their collision margins apart (1 mm each) and V-HACD's hull
+    # is ~0.4 mm larger, so a box placed exactly on the floor settles ~2.4 mm higher.
+    for steps in (35, 240):
+        moved = metrics.simulation_displacement(floor.vertices, floor.faces, obj.vertices, obj.faces, steps=steps)
+        assert moved < 0.3
+
+
+@pytest.mark.parametrize(("steps", "g"), [(35, 9.8), (240, 9.8), (35, 4.9)])
+def test_unsupported_box_falls_freely(steps: int, g: float):
+    far_hand = cube(0.001, centre=(0.0, 0.0, 10.0))  # above the box, never reached
+    obj = cube(0.05)
+    seconds = steps / 240.0
+    expected_cm = 0.5 * g * seconds**2 * 100.0
+    moved = metrics.simulation_displacement(
+        far_hand.vertices, far_hand.faces, obj.vertices, obj.faces, steps=steps, gravity=(0.0, 0.0, -g),
+    )
+    assert moved == pytest.approx(expected_cm, rel=0.10)
+
+
+def test_failed_simulation_counts_as_ten_cm():
+    hand = cube(0.01)
+    no_object = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    assert metrics.simulation_displacement(hand.vertices, hand.faces, *no_object) == metrics.FAILED_SIMULATION_CM
+
+
+# -------------------------------------------------------------------------- diversity
+
+
+def test_canonical_frame_of_the_rest_hand_is_the_hand_frame(rest_keypoints: np.ndarray):
+    """The asset's rest hand already has its wrist at the origin, +x to middle1, palm -y."""
+    canonical = metrics.canonical_keypoints(rest_keypoints[None])[0]
+    assert np.allclose(canonical, rest_keypoints, atol=1e-6)
+
+
+def test_identical_grasps_have_zero_entropy_and_size(rest_keypoints: np.ndarray):
+    grasps = np.repeat(rest_keypoints[None], 20, axis=0)
+    entropy, size = metrics.diversity(grasps)
+    assert entropy == pytest.approx(0.0, abs=1e-12)
+    assert size == pytest.approx(0.0, abs=1e-9)
+
+
+def _separated_groups(rest_keypoints: np.ndarray, groups: int, spread_cm: float) -> np.ndarray:
+    """``groups`` well-separated grasps, each as a pair ±``spread_cm`` apart on the pinky tip."""
+    rng = np.random.default_rng(7)
+    movable = [j for j in range(21) if j not in (0, 1, 4, 7)]  # joints outside the frame definition
+    pairs = []
+    for _ in range(groups):
+        grasp = rest_keypoints.copy()
+        grasp[movable] += rng.normal(scale=0.05, size=(len(movable), 3))
+        for sign in (1.0, -1.0):
+            member = grasp.copy()
+            member[20, 2] += sign * spread_cm / 100.0
+            pairs.append(member)
+    return np.array(pairs)
+
+
+def test_well_separated_groups_fill_every_cluster(rest_keypoints: np.ndarray):
+    grasps = _separated_groups(rest_keypoints, groups=20, spread_cm=0.5)
+    entropy, size = metrics.diversity(grasps)
+    assert entropy == pytest.approx(math.log(20), abs=1e-9)
+    assert size == pytest.approx(0.5, abs=1e-6)
+
+
+def test_fewer_grasps_than_clusters_use_one_cluster_each(rest_keypoints: np.ndarray):
+    grasps = _separated_groups(rest_keypoints, groups=3, spread_cm=1.0)[::2]  # 3 distinct grasps
+    entropy, size = metrics.diversity(grasps)
+    assert entropy == pytest.approx(math.log(3), abs=1e-9)
+    assert size == pytest.approx(0.0, abs=1e-9)
+
+
+def test_diversity_ignores_global_placement(rest_keypoints: np.ndarray):
+    rng = np.random.default_rng(3)
+    grasps = _separated_groups(rest_keypoints, groups=8, spread_cm=2.0)
+    grasps += rng.normal(scale=0.01, size=grasps.shape)  # make the clustering non-trivial
+    rotations = Rotation.random(len(grasps), random_state=4).as_matrix()
+    shifts = rng.normal(scale=0.5, size=(len(grasps), 1, 3))
+    moved = np.einsum("nij,nkj->nki", rotations, grasps) + shifts
+    assert metrics.diversity(moved) == pytest.approx(metrics.diversity(grasps), abs=1e-9)
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+def test_epe_of_a_one_cm_shift_is_one():
+    vertices = cube(0.04).vertices
+    assert metrics.epe_cm(vertices + [0.01, 0.0, 0.0], vertices) == pytest.approx(1.0)
+
+
+def test_f_score_identical_and_shifted_sets():
+    points = np.random.default_rng(0).uniform(0.0, 0.01, size=(500, 3))  # within a 1 cm cube
+    assert metrics.f_score(points, points, 0.005) == 1.0
+    shifted = points + [0.02, 0.0, 0.0]
+    assert metrics.f_score(shifted, points, 0.005) == 0.0
+    assert metrics.f_score(points + [0.01, 0.0, 0.0], points, 0.015) == 1.0
+
+
+def test_auc_bounds_and_a_middle_value():
+    assert metrics.auc(np.zeros(100)) == 1.0
+    assert metrics.auc(np.array([5.0, 7.0, 100.0])) == 0.0
+    assert metrics.auc(np.full(10, 2.5)) == pytest.approx(0.5)
+    assert metrics.auc(np.array([0.0, 5.0])) == pytest.approx(0.5)
+
+
+def test_recovery_metrics_of_a_shifted_hand():
+    asset = load_builtin_asset()
+    gt = np.stack([asset.vertices, asset.vertices + [0.0, 0.0, 0.3]])  # a batch of two hands
+    pred = gt + [0.01, 0.0, 0.0]
+    result = metrics.recovery_metrics(pred, gt)
+    assert result["epe"] == pytest.approx(1.0)
+    assert result["auc"] == pytest.approx(0.8)
+    assert result["f15mm"] == 1.0
+    assert 0.0 <= result["f5mm"] < 1.0
+    assert metrics.recovery_metrics(gt, gt) == {"epe": 0.0, "auc": 1.0, "f5mm": 1.0, "f15mm": 1.0}
+
+
+# -------------------------------------------------------------------------- summarise
+
+
+def test_summarise_pools_grasps_and_averages_objects():
+    summary = metrics.summarise({
+        "mug": {"simulation_displacement": [1.0, 3.0], "entropy": 2.0},
+        "duck": {"simulation_displacement": [2.0, 2.0, 2.0, 2.0], "entropy": 3.0},
+    })
+    assert summary["mug"] == {"simulation_displacement": 2.0, "simulation_displacement_std": 1.0, "entropy": 2.0}
+    overall = summary["overall"]
+    assert overall["entropy"] == 2.5
+    assert overall["simulation_displacement"] == 2.0
+    assert overall["simulation_displacement_std"] == pytest.approx(math.sqrt(2 / 6))
+    with pytest.raises(ValueError):
+        metrics.summarise({"overall": {"entropy": 1.0}})
