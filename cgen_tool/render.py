@@ -53,6 +53,14 @@ class RenderMesh:
     colors: np.ndarray | None = None
     base_color: RGB = DEFAULT_COLOR
 
+    def __post_init__(self) -> None:
+        # Embree reads indices unchecked; a bad index must fail here, not crash the process.
+        v, f = np.shape(self.vertices), np.shape(self.faces)
+        if len(v) != 2 or v[1] != 3 or len(f) != 2 or f[1] != 3:
+            raise ValueError(f"expected vertices [V, 3] and faces [F, 3], got {v} and {f}")
+        if f[0] and (np.min(self.faces) < 0 or np.max(self.faces) >= v[0]):
+            raise ValueError(f"faces index vertices outside 0..{v[0] - 1}")
+
     def vertex_colors(self) -> np.ndarray:
         """``[V, 3]`` float32 sRGB colours, clipped to 0..1."""
         n = len(self.vertices)
@@ -149,8 +157,8 @@ class Scene:
         albedo = np.einsum("nk,nkc->nc", weights, self.albedo[triangles])
         # Two-sided lighting: turn normals of back faces towards the viewer, so open or
         # inconsistently wound meshes still shade (the hand and most assets are closed).
-        facing = np.sign(np.einsum("nc,nc->n", face_normals, view_dirs))
-        normal *= np.where(facing > 0, -1.0, 1.0)[:, None]
+        back = np.einsum("nc,nc->n", face_normals, view_dirs) > 0
+        normal[back] *= -1.0
         to_viewer = -view_dirs
         forward, right, up = camera.basis()
         key = (_KEY_IN_CAMERA[0] * -forward + _KEY_IN_CAMERA[1] * up + _KEY_IN_CAMERA[2] * right).astype(np.float32)

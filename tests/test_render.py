@@ -170,3 +170,8 @@ def test_write_png_rejects_float_images(tmp_path):
     with pytest.raises(ValueError):
         R.write_png(tmp_path / "bad.png", np.zeros((4, 4, 3), np.float32))
     assert not list(tmp_path.iterdir())
+
+
+def test_render_mesh_refuses_out_of_range_faces():
+    with pytest.raises(ValueError):
+        R.RenderMesh(np.zeros((3, 3)), np.array([[0, 1, 3]]))
