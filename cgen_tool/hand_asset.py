@@ -30,7 +30,7 @@ NUM_JOINTS = 16
 JOINT_PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14)
 TIP_NAMES = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "pinky_tip")
 KEYPOINT_NAMES = PART_NAMES + TIP_NAMES
-# Reflection that turns a right hand into a left one in the canonical frame (thumb side is z).
+# Reflection that turns a right hand into a left one in the canonical frame (z runs thumb to pinky).
 MIRROR = np.diag([1.0, 1.0, -1.0])
 
 
@@ -70,29 +70,30 @@ class PhenotypeShapes:
 
     def coefficients(self, shape: torch.Tensor) -> torch.Tensor:
         """``[B, S] -> [B, K]`` blend-shape coefficients (values clamp to the anchors)."""
-        dtype = torch.float64
+        dtype, device = torch.float64, shape.device
         shape = shape.to(dtype)
-        term = torch.as_tensor(self.term_constant, dtype=dtype).expand(shape.shape[0], -1)
+        term = torch.as_tensor(self.term_constant, dtype=dtype, device=device).expand(shape.shape[0], -1)
         for p in range(len(self.names)):
-            anchors = torch.as_tensor(self.anchors[p][~np.isnan(self.anchors[p])], dtype=dtype)
+            anchors = torch.as_tensor(self.anchors[p][~np.isnan(self.anchors[p])], dtype=dtype, device=device)
             value = shape[:, p].clamp(anchors[0], anchors[-1])
             # hat-function weights of value on each anchor
             upper = torch.searchsorted(anchors, value.contiguous()).clamp(1, len(anchors) - 1)
             lo, hi = anchors[upper - 1], anchors[upper]
             alpha = (value - lo) / (hi - lo)
-            weights = torch.zeros(shape.shape[0], len(anchors), dtype=dtype)
+            weights = torch.zeros(shape.shape[0], len(anchors), dtype=dtype, device=device)
             weights = weights.scatter(1, (upper - 1)[:, None], (1 - alpha)[:, None])
             weights = weights.scatter_add(1, upper[:, None], alpha[:, None])
-            variation = torch.as_tensor(self.term_variation[:, p], dtype=torch.long)
+            variation = torch.as_tensor(self.term_variation[:, p], dtype=torch.long, device=device)
             used = variation >= 0
             factor = torch.where(used, weights[:, variation.clamp(min=0)], torch.ones((), dtype=dtype))
             term = term * factor
-        return term @ torch.as_tensor(self.projection, dtype=dtype)
+        return term @ torch.as_tensor(self.projection, dtype=dtype, device=device)
 
     def offsets(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        delta = self.coefficients(shape) - torch.as_tensor(self.default_coeff)
-        dv = torch.einsum("bk,kvc->bvc", delta, torch.as_tensor(self.vertex_blendshapes, dtype=torch.float64))
-        dj = torch.einsum("bk,kjc->bjc", delta, torch.as_tensor(self.joint_blendshapes, dtype=torch.float64))
+        f64 = dict(dtype=torch.float64, device=shape.device)
+        delta = self.coefficients(shape) - torch.as_tensor(self.default_coeff, **f64)
+        dv = torch.einsum("bk,kvc->bvc", delta, torch.as_tensor(self.vertex_blendshapes, **f64))
+        dj = torch.einsum("bk,kjc->bjc", delta, torch.as_tensor(self.joint_blendshapes, **f64))
         return dv.to(shape.dtype), dj.to(shape.dtype)
 
     def mirrored(self) -> "PhenotypeShapes":
@@ -113,9 +114,9 @@ class LinearShapes:
     joint_regressor: np.ndarray  # [16, V]
 
     def offsets(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dirs = torch.as_tensor(self.shapedirs, dtype=shape.dtype)
-        dv = torch.einsum("bs,svc->bvc", shape, dirs)
-        dj = torch.einsum("jv,bvc->bjc", torch.as_tensor(self.joint_regressor, dtype=shape.dtype), dv)
+        like = dict(dtype=shape.dtype, device=shape.device)
+        dv = torch.einsum("bs,svc->bvc", shape, torch.as_tensor(self.shapedirs, **like))
+        dj = torch.einsum("jv,bvc->bjc", torch.as_tensor(self.joint_regressor, **like), dv)
         return dv, dj
 
     def mirrored(self) -> "LinearShapes":

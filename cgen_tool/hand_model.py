@@ -95,6 +95,8 @@ class HandModel:
         """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` or None, ``trans [B, 3]`` or None."""
         if pose.ndim != 2 or pose.shape[1] != POSE_DIM:
             raise ValueError(f"pose must be [B, {POSE_DIM}], got {tuple(pose.shape)}")
+        pose = pose.to(self.dtype)
+        trans = None if trans is None else trans.to(self.dtype)
         b = pose.shape[0]
         verts, joints = self.rest(shape, b)
         verts, joints = verts.expand(b, -1, -1), joints.expand(b, -1, -1)

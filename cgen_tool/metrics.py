@@ -37,9 +37,13 @@ CONTACT_TOLERANCE_M = 0.002
 _INSIDE_RAYS = 3
 # Points per batch in the penetration grid (bounds memory to a few tens of MB).
 _GRID_CHUNK = 1 << 21
-# V-HACD voxel resolution: modest, so one decomposition of a hand-sized object takes
-# about a second on a laptop core; pybullet's default (1e5) gains nothing at this scale.
-_VHACD_RESOLUTION = 50_000
+# V-HACD as built into pybullet voxelises with at least 64 cells across the shortest side
+# of the bounding box, whatever its `resolution` (which can only raise the count): a 3 cm
+# thick torus took 10 s. The object is therefore decomposed with its bounding box
+# stretched to a cube of this side (metres), at most 64³ voxels and about a second, and
+# the hulls are scaled back by pybullet (an axis scaling keeps a convex hull convex).
+_VHACD_BOX_M = 0.1
+_VHACD_RESOLUTION = 10_000  # the smallest V-HACD accepts: never adds voxels
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -225,14 +229,20 @@ def _simulate(
 
     # The body's origin is put at the centre of mass, so its base position is the COM.
     com = _centre_of_mass(object_vertices, object_faces)
+    centred = object_vertices - com
+    scale = np.ptp(centred, axis=0) / _VHACD_BOX_M
+    if np.any(scale <= 0.0):
+        raise ValueError("the object is flat: it has no volume to simulate")
     source, decomposed = workdir / "object.obj", workdir / "object_vhacd.obj"
-    _write_obj(source, object_vertices - com, object_faces)
+    _write_obj(source, centred / scale, object_faces)
     with _silenced_stdout():
         pybullet.vhacd(
             str(source), str(decomposed), str(workdir / "vhacd.log"),
             resolution=_VHACD_RESOLUTION, physicsClientId=client,
         )
-    object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=str(decomposed), physicsClientId=client)
+    object_shape = pybullet.createCollisionShape(
+        pybullet.GEOM_MESH, fileName=str(decomposed), meshScale=scale.tolist(), physicsClientId=client,
+    )
     body = pybullet.createMultiBody(
         baseMass=1.0, baseCollisionShapeIndex=object_shape, basePosition=com.tolist(), physicsClientId=client,
     )

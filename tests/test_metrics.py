@@ -105,6 +105,14 @@ def test_box_resting_on_a_floor_stays():
         assert moved < 0.3
 
 
+def test_friction_holds_a_box_on_a_slope():
+    """At 30° a frictionless box would slide g·sin30°·t²/2 ≈ 5 cm in 35 steps; friction 3 holds it."""
+    tilt = trimesh.transformations.rotation_matrix(math.radians(30.0), [1.0, 0.0, 0.0])
+    slope = box((1.0, 1.0, 0.1), centre=(0.0, 0.0, -0.05)).apply_transform(tilt)
+    obj = cube(0.05, centre=(0.0, 0.0, 0.025)).apply_transform(tilt)
+    assert metrics.simulation_displacement(slope.vertices, slope.faces, obj.vertices, obj.faces) < 0.5
+
+
 @pytest.mark.parametrize(("steps", "g"), [(35, 9.8), (240, 9.8), (35, 4.9)])
 def test_unsupported_box_falls_freely(steps: int, g: float):
     far_hand = cube(0.001, centre=(0.0, 0.0, 10.0))  # above the box, never reached
@@ -170,8 +178,8 @@ def test_fewer_grasps_than_clusters_use_one_cluster_each(rest_keypoints: np.ndar
 
 def test_diversity_ignores_global_placement(rest_keypoints: np.ndarray):
     rng = np.random.default_rng(3)
-    grasps = _separated_groups(rest_keypoints, groups=8, spread_cm=2.0)
-    grasps += rng.normal(scale=0.01, size=grasps.shape)  # make the clustering non-trivial
+    grasps = _separated_groups(rest_keypoints, groups=30, spread_cm=2.0)  # 60 grasps, 20 clusters
+    grasps += rng.normal(scale=0.01, size=grasps.shape)
     rotations = Rotation.random(len(grasps), random_state=4).as_matrix()
     shifts = rng.normal(scale=0.5, size=(len(grasps), 1, 3))
     moved = np.einsum("nij,nkj->nki", rotations, grasps) + shifts

@@ -1,0 +1,85 @@
+"""The piecewise hand SDF against the exact signed distance to the skinned mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+
+from cgen_tool.hand_model import HandModel, HandPose
+from cgen_tool.hand_sdf import PiecewiseHandSDF
+from cgen_tool.presets import load_pose
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel.builtin("right")
+
+
+@pytest.fixture(scope="module")
+def sdf(hand):
+    return PiecewiseHandSDF(hand)
+
+
+def exact_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def one(posed: HandPose, i: int) -> HandPose:
+    return HandPose(*(t[i : i + 1] for t in (posed.vertices, posed.joint_rotations, posed.joint_positions, posed.keypoints)))
+
+
+def test_sdf_matches_the_skinned_mesh(hand, sdf):
+    g = torch.Generator().manual_seed(0)
+    poses = torch.cat([load_pose(n, hand) for n in ("flat", "relaxed", "pinch")]
+                      + [hand.project_to_limits(torch.randn(2, 48, generator=g) * 0.4)])
+    poses[:, :3] = torch.randn(len(poses), 3, generator=g)
+    posed = hand.skin(poses, trans=torch.randn(len(poses), 3, generator=g) * 0.1)
+    errors, signs = [], []
+    for i in range(len(poses)):
+        verts = posed.vertices[i].numpy()
+        rng = np.random.default_rng(i)
+        points = rng.uniform(verts.min(0) - 0.02, verts.max(0) + 0.02, size=(60000, 3))
+        true = exact_signed_distance(verts, hand.faces.numpy(), points)
+        near = np.abs(true) <= 0.02
+        pred = sdf(torch.as_tensor(points[near], dtype=torch.float32)[None], one(posed, i))[0].numpy()
+        errors.append(np.abs(pred - true[near]))
+        signs.append(np.sign(pred) == np.sign(true[near]))
+    errors, signs = np.concatenate(errors), np.concatenate(signs)
+    assert np.median(errors) <= 0.001
+    assert np.percentile(errors, 95) <= 0.003
+    assert signs.mean() >= 0.985
+
+
+def test_sdf_is_differentiable_in_points_and_pose(hand, sdf):
+    pose = load_pose("relaxed", hand).double().requires_grad_(True)
+    points = (torch.randn(1, 64, 3, generator=torch.Generator().manual_seed(1)) * 0.03
+              + torch.tensor([0.09, -0.02, 0.0])).double().requires_grad_(True)
+    hand64 = HandModel(hand.asset, dtype=torch.float64)
+    sdf64 = PiecewiseHandSDF(hand64)
+
+    def value(p, q):
+        return sdf64(p, hand64.skin(q)).sum()
+
+    value(points, pose).backward()
+    assert points.grad.abs().sum() > 0 and pose.grad.abs().sum() > 0
+    eps = 1e-6
+    for k in range(3):  # finite differences along a few coordinates
+        dp = torch.zeros_like(points)
+        dp[0, k, k] = eps
+        numeric = (value(points + dp, pose) - value(points - dp, pose)) / (2 * eps)
+        assert abs(numeric.item() - points.grad[0, k, k].item()) < 1e-3
+        dq = torch.zeros_like(pose)
+        dq[0, 3 + 4 * k] = eps
+        numeric = (value(points, pose + dq) - value(points, pose - dq)) / (2 * eps)
+        assert abs(numeric.item() - pose.grad[0, 3 + 4 * k].item()) < 1e-2
+
+
+def test_far_points_are_positive_and_grow(hand, sdf):
+    posed = hand.skin(hand.zero_pose())
+    far = torch.tensor([[[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    d = sdf(far, posed)[0]
+    assert (d > 0.3).all() and d[1] > d[0] + 0.4
