@@ -87,7 +87,9 @@ def penetration_volume(
     The axis-aligned bounding boxes of the two meshes are intersected and sampled with
     a regular grid of spacing ``voxel`` (metres; 1 mm by default) at cell centres; the
     volume is (number of grid points inside both meshes) × voxel³, converted to cm³.
-    The error is of the order of (surface area of the overlap) × voxel / 2.
+    The error is of the order of (surface area of the overlap) × voxel / 2. Inside tests
+    count ray crossings, so where a posed hand passes through itself (a finger through
+    the palm) the doubly covered region reads as outside.
 
     Args:
         hand_vertices: ``[Vh, 3]`` metres. hand_faces: ``[Fh, 3]``; closed (wrist capped).
