@@ -1,0 +1,153 @@
+"""Grasp parameters as a small, versioned JSON file in MANO's layout.
+
+Parameters are what research code and other tools exchange (and all a grasp needs to be
+rebuilt): per grasp the side, the hand model, ``pose`` (48 values: global axis-angle then
+15 joints x 3), ``shape``, ``trans`` (3 values, metres) and the scores. Contact maps are
+not stored: they are recomputed from the parameters. The file::
+
+    {"format": "cgen-tool.grasps", "version": 1, "layout": "mano",
+     "grasps": [{"side": "right", "hand": "builtin", "pose": [...48], "shape": [...],
+                 "trans": [x, y, z], "scores": {"name": value}}],
+     "extra": {...}}                      # optional, the caller's own metadata
+
+Numbers are written with Python's shortest round-trip repr, so reading gives back the same
+floats. Strict JSON has no NaN: a score that is not finite is written as null and read
+back as NaN; a non-finite pose, shape or translation is refused either way.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cgen_tool.atomic import atomic_write
+from cgen_tool.errors import CgenError
+from cgen_tool.grasp import Grasp
+from cgen_tool.hand_model import POSE_DIM
+from cgen_tool.presets import read_json
+
+FORMAT = "cgen-tool.grasps"
+VERSION = 1
+LAYOUT = "mano"
+SIDES = ("right", "left")
+
+
+def _finite_list(values: Any, name: str, where: str, size: int | None = None) -> list[float]:
+    """A flat list of finite floats, or a one-line error naming the field and the grasp."""
+    try:
+        array = np.asarray(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise CgenError(f"{where}: {name} must be a list of numbers") from None
+    if size is not None and array.size != size:
+        raise CgenError(f"{where}: {name} must have {size} values, got {array.size}")
+    if not np.isfinite(array).all():
+        raise CgenError(f"{where}: {name} contains NaN or infinite values")
+    return array.tolist()
+
+
+def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
+    where = f"grasp {index}"
+    if grasp.side not in SIDES:
+        raise CgenError(f"{where}: side must be 'right' or 'left', got {grasp.side!r}")
+    return {
+        "side": grasp.side,
+        "hand": grasp.hand,
+        "pose": _finite_list(grasp.pose, "pose", where, POSE_DIM),
+        "shape": _finite_list(grasp.shape, "shape", where),
+        "trans": _finite_list(grasp.trans, "trans", where, 3),
+        "scores": {str(k): (float(v) if math.isfinite(float(v)) else None) for k, v in grasp.scores.items()},
+    }
+
+
+def write_params(path: str | os.PathLike, grasps: Sequence[Grasp], extra: dict[str, Any] | None = None) -> Path:
+    """Write ``grasps`` (and the caller's ``extra`` metadata) to ``path`` atomically."""
+    document: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "layout": LAYOUT,
+        "grasps": [_grasp_record(i, g) for i, g in enumerate(grasps)],
+    }
+    if extra:
+        document["extra"] = extra
+    try:
+        text = json.dumps(document, indent=1, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise CgenError(f"{path}: extra metadata is not plain JSON ({exc})") from exc
+    with atomic_write(path, "w") as handle:
+        handle.write(text + "\n")
+    return Path(path)
+
+
+def _check_header(data: dict[str, Any], source: str) -> list[Any]:
+    if data.get("format") != FORMAT:
+        raise CgenError(f"{source}: not a cgen-tool grasp file (format {data.get('format')!r}, expected {FORMAT!r})")
+    version = data.get("version")
+    if version != VERSION:
+        raise CgenError(f"{source}: grasp file version {version!r} is not supported (this cgen-tool reads version {VERSION})")
+    if data.get("layout") != LAYOUT:
+        raise CgenError(f"{source}: pose layout {data.get('layout')!r} is not supported (expected {LAYOUT!r})")
+    records = data.get("grasps")
+    if not isinstance(records, list):
+        raise CgenError(f"{source}: 'grasps' must be a list")
+    return records
+
+
+def _scores(values: Any, where: str) -> dict[str, float]:
+    if not isinstance(values, dict):
+        raise CgenError(f"{where}: scores must be an object of name: number")
+    scores = {}
+    for name, value in values.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise CgenError(f"{where}: score {name!r} must be a number or null")
+        scores[name] = math.nan if value is None else float(value)
+    return scores
+
+
+def _grasp_from_record(record: Any, where: str) -> Grasp:
+    if not isinstance(record, dict):
+        raise CgenError(f"{where}: must be a JSON object")
+    missing = [k for k in ("side", "pose", "shape", "trans") if k not in record]
+    if missing:
+        raise CgenError(f"{where}: missing {', '.join(missing)}")
+    if record["side"] not in SIDES:
+        raise CgenError(f"{where}: side must be 'right' or 'left', got {record['side']!r}")
+    hand = record.get("hand", "builtin")
+    if not isinstance(hand, str):
+        raise CgenError(f"{where}: hand must be a name such as 'builtin' or 'mano'")
+    return Grasp(
+        side=record["side"],
+        pose=np.array(_finite_list(record["pose"], "pose", where, POSE_DIM)),
+        shape=np.array(_finite_list(record["shape"], "shape", where)),
+        trans=np.array(_finite_list(record["trans"], "trans", where, 3)),
+        hand=hand,
+        scores=_scores(record.get("scores", {}), where),
+    )
+
+
+def _read_document(path: str | os.PathLike) -> dict[str, Any]:
+    """The parsed file; OS errors that ``read_json`` lets through (a folder, no permission)
+    become one-line errors too."""
+    try:
+        return read_json(Path(path), "grasp parameters")
+    except OSError as exc:
+        raise CgenError(f"{path}: cannot read grasp parameters ({exc.strerror or exc})") from exc
+
+
+def read_params(path: str | os.PathLike) -> list[Grasp]:
+    """The grasps of a file written by :func:`write_params`; any problem is one CgenError line."""
+    records = _check_header(_read_document(path), str(path))
+    return [_grasp_from_record(r, f"{path}: grasp {i}") for i, r in enumerate(records)]
+
+
+def read_extra(path: str | os.PathLike) -> dict[str, Any]:
+    """The caller's ``extra`` metadata of a grasp file (empty when none was written)."""
+    data = _read_document(path)
+    _check_header(data, str(path))
+    extra = data.get("extra", {})
+    return extra if isinstance(extra, dict) else {}
