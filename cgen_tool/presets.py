@@ -39,12 +39,16 @@ def read_json(path: Path, what: str) -> dict[str, Any]:
     return data
 
 
+_SINGULAR = {"poses": "pose", "hands": "hand", "solver": "solver", "export": "export", "grasps": "grasp"}
+
+
 def load_preset(kind: str, name: str) -> dict[str, Any]:
     path = presets_dir() / kind / f"{name}.json"
+    what = f"{_SINGULAR.get(kind, kind)} preset"
     if not path.exists():
         known = ", ".join(preset_names(kind)) or "none"
-        raise CgenError(f"unknown {kind[:-1]} preset '{name}' (known: {known})")
-    return read_json(path, f"{kind[:-1]} preset")
+        raise CgenError(f"unknown {what} '{name}' (known: {known})")
+    return read_json(path, what)
 
 
 def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.Tensor:

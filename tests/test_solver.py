@@ -1,0 +1,117 @@
+"""Contact maps from a posed hand, and the contact solver that inverts them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from cgen_tool.contact_maps import contact_from_distance, maps_for_grasp
+from cgen_tool.errors import CgenError
+from cgen_tool.grasp import ContactMaps
+from cgen_tool.hand_asset import MIRROR
+from cgen_tool.hand_model import HandModel
+from cgen_tool.metrics import epe_cm
+from cgen_tool.presets import load_pose
+from cgen_tool.rotations import axis_angle_to_matrix
+from cgen_tool.solver import ContactSolver, _to_input, load_solver_preset
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel.builtin("right")
+
+
+@pytest.fixture(scope="module")
+def solver(hand):
+    return ContactSolver(hand)
+
+
+def palm_box_scene(hand: HandModel, solver: ContactSolver, seed: int):
+    """A relaxed hand resting its palm on a box, placed at random: (ground-truth vertices, maps)."""
+    g = torch.Generator().manual_seed(seed)
+    pose = load_pose("relaxed", hand).clone()
+    pose[:, :3] = torch.randn(1, 3, generator=g)
+    trans = torch.randn(1, 3, generator=g) * 0.1
+    canonical = hand.skin(load_pose("relaxed", hand)).vertices[0].numpy()
+    palm = canonical[hand.part_labels.numpy() == 0]
+    box = trimesh.creation.box([0.12, 0.03, 0.09])
+    box.apply_translation([palm[:, 0].mean() + 0.02, palm[:, 1].min() - 0.015, palm[:, 2].mean()])
+    points, face = trimesh.sample.sample_surface(box, 2048, seed=seed)
+    normals = box.face_normals[face]
+    rot = axis_angle_to_matrix(pose[:, :3])[0].numpy()
+    gt = hand.skin(pose, trans=trans)
+    points_w = (points @ rot.T + trans[0].numpy()).astype(np.float32)
+    normals_w = (normals @ rot.T).astype(np.float32)
+    return gt, maps_for_grasp(points_w, normals_w, gt, solver.sdf)
+
+
+def test_contact_definition():
+    d = torch.tensor([-0.01, 0.0, 0.01, 0.02, 0.05])
+    c = contact_from_distance(d)
+    assert c[0] == 1.0 and c[1] == 1.0
+    assert 0.5 < c[2] < 0.6 and 0.2 < c[3] < 0.3 and c[4] < 0.02  # about 0.54 at 1 cm, 0.24 at 2 cm
+    assert (c[1:-1] > c[2:]).all()
+
+
+def test_maps_are_invariant_to_moving_hand_and_object_together(hand, solver):
+    gt, maps = palm_box_scene(hand, solver, seed=0)
+    assert maps.contact.max() > 0.95 and (maps.contact > 0.5).sum() > 50
+    np.testing.assert_allclose(np.linalg.norm(maps.direction, axis=1), 1.0, atol=1e-5)
+    rot = axis_angle_to_matrix(torch.tensor([[0.3, -1.0, 0.5]]))[0]
+    shift = torch.tensor([0.2, -0.1, 0.05])
+    # rotate the whole scene: the wrist's world rotation and position change, the maps must not
+    moved = type(gt)(gt.vertices @ rot.T + shift, rot @ gt.joint_rotations, gt.joint_positions @ rot.T + shift,
+                     gt.keypoints @ rot.T + shift)
+    points = (torch.as_tensor(maps.points) @ rot.T + shift).numpy()
+    moved_maps = maps_for_grasp(points, maps.normals @ rot.numpy().T, moved, solver.sdf)
+    np.testing.assert_allclose(moved_maps.contact, maps.contact, atol=2e-3)
+    assert (moved_maps.part == maps.part)[maps.contact > 0.3].mean() > 0.99
+    np.testing.assert_allclose(moved_maps.direction[maps.contact > 0.3], maps.direction[maps.contact > 0.3], atol=2e-3)
+
+
+def test_first_start_reads_the_placement_off_the_maps(hand, solver):
+    for seed in range(3):
+        gt, maps = palm_box_scene(hand, solver, seed)
+        rot, trans = solver.global_starts(_to_input([maps], hand.dtype), 2)
+        pose = hand.pose_from_angles(rot[0, :1], solver.initial_angles[None])
+        start = hand.skin(pose, trans=trans[0, :1]).vertices[0].numpy()
+        assert epe_cm(start, gt.vertices[0].numpy()) < 1.5
+
+
+def test_solver_recovers_a_grasp_within_limits(hand, solver):
+    gt, maps = palm_box_scene(hand, solver, seed=3)
+    grasp = solver.solve([maps], preset="fast", seed=0)[0]
+    pose = torch.as_tensor(grasp.pose, dtype=hand.dtype)[None]
+    assert hand.limits.contains(hand.angles(pose), tol=1e-3).all()
+    posed = hand.skin(pose, trans=torch.as_tensor(grasp.trans, dtype=hand.dtype)[None])
+    assert epe_cm(posed.vertices[0].numpy(), gt.vertices[0].numpy()) < 1.5
+    assert grasp.scores["self"] < 0.01
+    assert set(grasp.scores) >= {"contact", "direction", "penetration", "regular", "self", "loss"}
+
+
+def test_left_grasps_are_mirrored_right_ones(hand, solver):
+    _, maps = palm_box_scene(hand, solver, seed=4)
+    right = solver.solve([maps], "right", "fast", seed=0)[0]
+    mirrored = ContactMaps(maps.points @ MIRROR, maps.normals @ MIRROR, maps.contact, maps.part, maps.direction @ MIRROR)
+    left = solver.solve([mirrored], "left", "fast", seed=0)[0]
+    assert left.side == "left"
+    np.testing.assert_allclose(left.pose, right.pose * np.tile([-1.0, -1.0, 1.0], 16), atol=1e-4)
+    np.testing.assert_allclose(left.trans, right.trans @ MIRROR, atol=1e-5)
+
+
+def test_bad_maps_are_rejected(hand, solver):
+    _, maps = palm_box_scene(hand, solver, seed=5)
+    short = ContactMaps(maps.points[:-1], maps.normals, maps.contact, maps.part, maps.direction)
+    with pytest.raises(CgenError, match="entries"):
+        solver.solve([short])
+    nan = ContactMaps(maps.points.copy(), maps.normals, maps.contact, maps.part, maps.direction)
+    nan.points[3] = np.nan
+    with pytest.raises(CgenError, match="NaN"):
+        solver.solve([nan])
+    empty = ContactMaps(maps.points, maps.normals, np.zeros_like(maps.contact), maps.part, maps.direction)
+    with pytest.raises(CgenError, match="empty"):
+        solver.solve([empty])
+    with pytest.raises(CgenError, match="unknown solver preset"):
+        load_solver_preset("ultra")
