@@ -332,7 +332,7 @@ def test_unwritable_folder(tmp_path, scene, hands, suffix):
 
 
 def test_bad_grasp_or_preset_values_leave_no_file(tmp_path, scene, hands):
-    obj, grasps = scene
+    _, grasps = scene
     broken = Grasp("right", np.full(48, np.nan), grasps[0].shape, grasps[0].trans)
     _export_fails(tmp_path / "scene.usdc", scene, hands, "grasp 0: pose contains NaN", grasps=[broken])
     _export_fails(tmp_path / "scene.usda", scene, hands, "upAxis must be 'Y' or 'Z'",
