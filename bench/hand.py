@@ -90,10 +90,10 @@ def main() -> None:
     pose = hand.project_to_limits(torch.randn(args.hands, 48, generator=g) * 0.3).requires_grad_(True)
     points = torch.randn(args.hands, args.points, 3, generator=g) * 0.04 + torch.tensor([0.09, -0.02, 0.0])
 
-    def grid_call():
+    def grid_call(cutoff=None):
         pose.grad = None
         posed = hand.skin(pose)
-        loss = sdf.part_distances(points, posed).relu().sum()
+        loss = sdf.part_distances(points, posed, cutoff=cutoff).relu().sum()
         loss.backward()
 
     few = args.brute_hands
@@ -105,11 +105,14 @@ def main() -> None:
         loss.backward()
 
     grid = time_ms(grid_call, args.repeat)
+    pruned = time_ms(lambda: grid_call(0.02), args.repeat)
     brute = time_ms(brute_call, 1) * args.hands / few
     print(f"threads {torch.get_num_threads()}, {args.hands} hands x {args.points} points, forward + SDF + backward")
-    print(f"piecewise grid SDF : {grid:8.1f} ms/call (16 parts each)")
+    print(f"piecewise grid SDF : {grid:8.1f} ms/call (every point in all 16 parts)")
+    print(f"  pruned at 2 cm   : {pruned:8.1f} ms/call (parts beyond 2 cm by bounding sphere, as the solver does)")
     print(f"brute force (exact): {brute:8.1f} ms/call (measured on {few} hand(s), scaled to {args.hands})")
-    print(f"speed-up vs brute force: {brute / grid:.1f}x; grid / {TARGET_MS:.0f} ms target = {grid / TARGET_MS:.2f}")
+    print(f"speed-up vs brute force: {brute / grid:.0f}x (pruned {brute / pruned:.0f}x); "
+          f"pruned / {TARGET_MS:.0f} ms target = {pruned / TARGET_MS:.2f}")
 
 
 if __name__ == "__main__":

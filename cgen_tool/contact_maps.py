@@ -36,7 +36,7 @@ def part_directions(points: torch.Tensor, posed: HandPose, parts: torch.Tensor) 
 
 def compute_maps(points: torch.Tensor, posed: HandPose, sdf: PiecewiseHandSDF) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``[B, N, 3]`` object points and B posed hands -> (contact [B, N], part [B, N], direction [B, N, 3])."""
-    per_part = sdf.part_distances(points, posed)             # [B, N, 16]
+    per_part = sdf.part_distances(points, posed, cutoff=0.05)  # [B, N, 16]; contact < 0.02 beyond 5 cm
     distance, part = per_part.min(-1)
     return contact_from_distance(distance), part, part_directions(points, posed, part)
 

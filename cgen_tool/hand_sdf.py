@@ -67,7 +67,7 @@ class PiecewiseHandSDF:
         neighbours = _part_neighbours()
 
         whole = _scene(verts, faces)
-        lows, highs, grids = [], [], []
+        lows, highs, grids, centres, radii = [], [], [], [], []
         for part in range(NUM_JOINTS):
             part_faces = faces[face_part == part]
             pv = verts[np.unique(part_faces)]
@@ -81,6 +81,9 @@ class PiecewiseHandSDF:
             owned = (nearest == part) | (np.isin(nearest, neighbours[part]) & (part_dist < seam))
             values = np.where((signed < 0) & owned, signed, part_dist)
             grids.append(values.reshape(r, r, r))
+            centre = (pv.min(0) + pv.max(0)) / 2
+            centres.append(centre)
+            radii.append(np.linalg.norm(pv - centre, axis=1).max())
             lows.append(low)
             highs.append(high)
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=hand.dtype, device=hand.device)  # noqa: E731
@@ -99,19 +102,42 @@ class PiecewiseHandSDF:
         self.unit_low = offset + low * scale                      # each part's slab in the atlas
         self.unit_high = offset + high * scale
         self.metres_per_unit = 1.0 / scale
+        # Bounding sphere of each part at rest: |x - centre| - radius never exceeds its distance.
+        self.sphere_centres, self.sphere_radii = t(np.stack(centres)), t(np.array(radii))
 
-    def part_distances(self, points: torch.Tensor, posed: HandPose) -> torch.Tensor:
-        """``[B, N, 3]`` points and a posed batch of B hands -> ``[B, N, 16]`` per-part SDF (metres)."""
+    def part_distances(self, points: torch.Tensor, posed: HandPose, cutoff: float | None = None) -> torch.Tensor:
+        """``[B, N, 3]`` points and a posed batch of B hands -> ``[B, N, 16]`` per-part SDF (metres).
+
+        With ``cutoff``, parts whose bounding sphere is further than ``cutoff`` from a point
+        are not looked up: their entry is the sphere's distance, a lower bound that is
+        positive and pulls towards the part. Penetration and close contact stay exact, and
+        most of the work is skipped.
+        """
         b, n, _ = points.shape
         # rest = R^T (x - P) + J per part; fold in the atlas scale: unit = x @ M + c.
         m = posed.joint_rotations * self.scale[None, :, None, :]                           # [B, 16, 3, 3]
         c = self.offset + (self.rest_joints[None] * self.scale
                            - (posed.joint_positions[..., None, :] @ m)[..., 0, :])          # [B, 16, 3]
-        unit = (points @ m.permute(0, 2, 1, 3).reshape(b, 3, NUM_JOINTS * 3)).reshape(b, n, NUM_JOINTS, 3) + c[:, None]
-        inside = torch.maximum(torch.minimum(unit, self.unit_high), self.unit_low)
-        beyond = ((unit - inside) * self.metres_per_unit).square().sum(-1).add(1e-12).sqrt()
-        values = F.grid_sample(self.atlas, inside[None], mode="bilinear", padding_mode="border", align_corners=True)
-        return values.reshape(b, n, NUM_JOINTS) + beyond
+        if cutoff is None:
+            unit = (points @ m.permute(0, 2, 1, 3).reshape(b, 3, NUM_JOINTS * 3)).reshape(b, n, NUM_JOINTS, 3)
+            return self._lookup(unit + c[:, None], slice(None)).reshape(b, n, NUM_JOINTS)
+
+        centres = posed.joint_positions + ((self.sphere_centres - self.rest_joints)[None, :, None, :]
+                                           @ posed.joint_rotations.transpose(-1, -2))[..., 0, :]  # [B, 16, 3]
+        bound = torch.cdist(points, centres) - self.sphere_radii                         # [B, N, 16]
+        near = bound < cutoff
+        hb, hn, hp = near.nonzero(as_tuple=True)
+        unit = (points[hb, hn, :, None] * m[hb, hp]).sum(-2) + c[hb, hp]                   # [A, 3]
+        return bound.masked_scatter(near, self._lookup(unit, hp))
+
+    def _lookup(self, unit: torch.Tensor, part) -> torch.Tensor:
+        """Atlas coordinates ``[..., 3]`` of the given parts -> SDF values ``[...]``."""
+        low, high = self.unit_low[part], self.unit_high[part]
+        inside = torch.maximum(torch.minimum(unit, high), low)
+        beyond = ((unit - inside) * self.metres_per_unit[part]).square().sum(-1).add(1e-12).sqrt()
+        grid = inside.reshape(1, 1, 1, -1, 3)
+        values = F.grid_sample(self.atlas, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return values.reshape(beyond.shape) + beyond
 
     def __call__(self, points: torch.Tensor, posed: HandPose) -> torch.Tensor:
         """``[B, N]`` signed distance to the whole hand (the minimum over parts)."""

@@ -34,6 +34,8 @@ def read_json(path: Path, what: str) -> dict[str, Any]:
         raise CgenError(f"{path}: {what} file not found")
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CgenError(f"{path}: {what} file is not valid JSON ({exc})")
+    except OSError as exc:
+        raise CgenError(f"{path}: cannot read the {what} file ({exc.strerror or exc})")
     if not isinstance(data, dict):
         raise CgenError(f"{path}: {what} file must hold a JSON object")
     return data

@@ -32,6 +32,10 @@ from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
 
 
+# Parts further than this from a point enter the losses through their bounding sphere only.
+SDF_CUTOFF = 0.02
+
+
 @dataclass(frozen=True)
 class SolverPreset:
     """Quality level of the solver (``presets/solver/*.json``)."""
@@ -243,7 +247,7 @@ class ContactSolver:
             pose = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose, self.shape.expand(len(pose), -1), trans)
             pts = torch.cat([contact_pts, pen_pts], 1)
-            sdf = self.sdf.part_distances(pts, posed)                           # [BK, M+P, 16]
+            sdf = self.sdf.part_distances(pts, posed, cutoff=SDF_CUTOFF)        # [BK, M+P, 16]
             own = torch.gather(sdf[:, :m], 2, contact_part[..., None])[..., 0]
             d = part_directions(contact_pts, posed, contact_part)
             terms = {
@@ -297,7 +301,7 @@ class ContactSolver:
     def _self_penetration(self, posed, per_part: int) -> torch.Tensor:
         """``[B]`` depth of hand vertices inside parts they are not attached to."""
         idx, mask = self._self_sample(per_part)
-        sdf = self.sdf.part_distances(posed.vertices[:, idx], posed)             # [B, S, 16]
+        sdf = self.sdf.part_distances(posed.vertices[:, idx], posed, cutoff=SDF_CUTOFF)  # [B, S, 16]
         return (torch.relu(-sdf) * mask).sum((1, 2))
 
     def _self_sample(self, per_part: int) -> tuple[torch.Tensor, torch.Tensor]:

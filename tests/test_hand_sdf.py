@@ -83,3 +83,15 @@ def test_far_points_are_positive_and_grow(hand, sdf):
     far = torch.tensor([[[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]])
     d = sdf(far, posed)[0]
     assert (d > 0.3).all() and d[1] > d[0] + 0.4
+
+
+def test_pruned_lookup_is_exact_near_the_hand_and_a_lower_bound_elsewhere(hand, sdf):
+    g = torch.Generator().manual_seed(2)
+    posed = hand.skin(hand.project_to_limits(torch.randn(3, 48, generator=g) * 0.4))
+    points = torch.randn(3, 500, 3, generator=g) * 0.05 + torch.tensor([0.09, -0.02, 0.0])
+    exact = sdf.part_distances(points, posed)
+    pruned = sdf.part_distances(points, posed, cutoff=0.02)
+    near = exact < 0.015
+    assert near.float().mean() > 0.02
+    assert (pruned - exact)[near].abs().max() < 1e-5
+    assert (pruned <= exact + 1e-5).all() and (pruned[~near] > 0).all()
