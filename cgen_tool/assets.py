@@ -85,10 +85,9 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
         vertices, faces, declared = _read_usd(path, max_faces)
     else:
         vertices, faces, declared = *_read_trimesh(path, max_faces), None
-    _check_arrays(path, vertices, faces, max_faces)
+    extent = _checked_extent(path, vertices, faces, max_faces)
 
     notes: list[str] = []
-    extent = float(np.ptp(vertices[np.unique(faces)], axis=0).max())
     if units is not None:
         unit_name, scale, detected = units, UNITS[units], False
         notes.append(f"units: {units} (given)")
@@ -97,8 +96,8 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
         unit_name = next((name for name, s in UNITS.items() if np.isclose(s, declared)), f"{declared:g} m")
         notes.append(f"units: {unit_name} (the stage's metersPerUnit)")
     else:
-        unit_name, detected, unit_note = detect_units(extent)
-        scale = UNITS[unit_name]
+        unit_name, unit_note = detect_units(extent)
+        scale, detected = UNITS[unit_name], True
         notes.append(unit_note)
 
     mesh = _cleaned(path, vertices * scale, faces)
@@ -117,8 +116,8 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
     return LoadedObject(mesh=obj, units=unit_name, detected=detected, note="; ".join(notes), is_watertight=watertight)
 
 
-def detect_units(extent: float) -> tuple[str, bool, str]:
-    """``(unit, detected, note)`` for an asset whose largest extent is ``extent`` file units.
+def detect_units(extent: float) -> tuple[str, str]:
+    """``(unit, note)`` for an asset whose largest extent is ``extent`` file units.
 
     The rule: the first of m, cm, mm that puts the extent between 1 cm and 1 m. An
     extent that fits none is read in m when tiny and in mm when huge, and the note
@@ -128,10 +127,10 @@ def detect_units(extent: float) -> tuple[str, bool, str]:
     for unit in DETECTABLE_UNITS:
         if low <= extent * UNITS[unit] <= high:
             size = extent * UNITS[unit] * 100
-            return unit, True, f"units: assumed {unit} (largest extent {extent:g} file units = {size:.3g} cm); pass units to override"
+            return unit, f"units: assumed {unit} (largest extent {extent:g} file units = {size:.3g} cm); pass units to override"
     unit = "m" if extent * UNITS["m"] < low else "mm"
     size = extent * UNITS[unit] * 100
-    return unit, True, (
+    return unit, (
         f"units: assumed {unit}, but the object is {size:.3g} cm across, implausible for a hand-held object; pass units to override"
     )
 
@@ -175,7 +174,7 @@ def _read_trimesh(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
     else:
         parts = [loaded] if isinstance(loaded, trimesh.Trimesh) else []
     _check_face_count(path, sum(len(p.faces) for p in parts), max_faces)
-    return _concatenate([(np.asarray(p.vertices, np.float64), np.asarray(p.faces, np.int64)) for p in parts])
+    return _concatenate(path, [(np.asarray(p.vertices, np.float64), np.asarray(p.faces, np.int64)) for p in parts])
 
 
 def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float | None]:
@@ -208,7 +207,9 @@ def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float
         points = np.asarray(geom.GetPointsAttr().Get(time) or [], np.float64).reshape(-1, 3)
         counts = np.asarray(geom.GetFaceVertexCountsAttr().Get(time) or [], np.int64)
         indices = np.asarray(geom.GetFaceVertexIndicesAttr().Get(time) or [], np.int64)
-        if counts.sum() != len(indices) or (counts < 3).any():
+        if (counts < 3).any():
+            raise CgenError(f"{path}: mesh {prim.GetPath()} has faces with fewer than 3 vertices")
+        if counts.sum() != len(indices):
             raise CgenError(f"{path}: mesh {prim.GetPath()} has inconsistent faceVertexCounts and faceVertexIndices")
         n_triangles += int((counts - 2).sum())
         _check_face_count(path, n_triangles, max_faces)
@@ -222,7 +223,9 @@ def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float
     declared = None
     if stage.HasAuthoredMetadata(UsdGeom.Tokens.metersPerUnit):
         declared = float(UsdGeom.GetStageMetersPerUnit(stage))
-    return *_concatenate(parts), declared
+        if not (np.isfinite(declared) and declared > 0):
+            raise CgenError(f"{path}: invalid metersPerUnit {declared:g} in the stage metadata")
+    return *_concatenate(path, parts), declared
 
 
 def _fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -235,7 +238,15 @@ def _fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return np.stack([indices[first], indices[first + k + 1], indices[first + k + 2]], axis=1)
 
 
-def _concatenate(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def _concatenate(path: Path, parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One vertex and face array from several meshes; each part's indices are checked
+    against its own vertices, since after the offsets a bad index would silently point
+    into the next part."""
+    for vertices, faces in parts:
+        if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+            raise CgenError(
+                f"{path}: face indices out of range (indices {faces.min()}..{faces.max()} for {len(vertices)} vertices)"
+            )
     if not parts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
@@ -251,18 +262,18 @@ def _check_face_count(path: Path, n_faces: int, max_faces: int) -> None:
         raise CgenError(f"{path}: too many faces ({n_faces:,} > limit {max_faces:,}); decimate the asset first")
 
 
-def _check_arrays(path: Path, vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> None:
+def _checked_extent(path: Path, vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> float:
+    """The largest bounding-box side of the used vertices, after refusing meshes the pipeline cannot use."""
     if len(faces) == 0 or len(vertices) == 0:
         raise CgenError(f"{path}: no triangle geometry in the file (empty mesh)")
     _check_face_count(path, len(faces), max_faces)
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise CgenError(f"{path}: face indices out of range (indices {faces.min()}..{faces.max()} for {len(vertices)} vertices)")
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
         raise CgenError(f"{path}: NaN or infinite coordinates in {int(bad.sum())} of {len(vertices)} vertices")
     sides = np.ptp(vertices[np.unique(faces)], axis=0)
     if sides.max() <= 0 or sides.min() <= FLAT_RATIO * sides.max():
         raise CgenError(f"{path}: degenerate mesh: its bounding box has no volume (sides {', '.join(f'{s:g}' for s in sides)})")
+    return float(sides.max())
 
 
 def _cleaned(path: Path, vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:

@@ -152,8 +152,9 @@ def _isosurface(sdf: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.
 
     The grid gets two empty cells of margin so the surface never touches its border
     (which would leave it open). Values within a thousandth of a cell of zero are
-    pushed off it: an exact zero at a grid point makes Flying Edges emit coincident
-    vertices, which merge into a non-manifold mesh.
+    pushed off it: a surface passing a hair from a grid point makes Flying Edges emit
+    vertices closer together than trimesh's merge tolerance, and merging them pinches
+    the mesh into a non-manifold one.
     """
     import open3d as o3d   # here, not at the top: listing the library must not need Open3D's native libraries
 

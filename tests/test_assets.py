@@ -95,6 +95,13 @@ def test_usdz_package_loads(tmp_path):
     np.testing.assert_allclose(np.ptp(loaded.mesh.vertices, axis=0), [0.08, 0.08, 0.08], atol=1e-9)
 
 
+def test_usd_with_invalid_units_is_refused(tmp_path):
+    path = tmp_path / "cube.usda"
+    _write_usd_cube(path, meters_per_unit=-1.0)
+    with pytest.raises(CgenError, match="cube.usda: invalid metersPerUnit"):
+        load_object(path)
+
+
 def test_usd_without_declared_units_is_detected(tmp_path):
     path = tmp_path / "cube.usda"
     _write_usd_cube(path, meters_per_unit=None, half=60.0, shift=0.0)
@@ -124,8 +131,8 @@ def test_a_120_unit_mesh_is_detected_as_millimetres_and_units_override(tmp_path)
     (120.0, "mm", True), (1000.0, "mm", True), (0.001, "m", False), (5000.0, "mm", False),
 ])
 def test_unit_rule(extent, unit, plausible):
-    chosen, detected, note = detect_units(extent)
-    assert chosen == unit and detected
+    chosen, note = detect_units(extent)
+    assert chosen == unit
     assert ("implausible" not in note) == plausible
 
 
@@ -215,17 +222,27 @@ def test_too_many_faces_says_how_many_and_the_limit(tmp_path):
         load_object(path, max_faces=5)
 
 
-def test_usd_face_counts_must_match_indices(tmp_path):
+@pytest.mark.parametrize("counts, indices, expected", [
+    ([3, 3], [0, 1, 2, 3], "inconsistent faceVertexCounts"),
+    ([3, 2], [0, 1, 2, 0, 3], "fewer than 3"),
+    ([3, 3], [0, 1, 2, 0, 2, 5], "out of range"),
+])
+def test_bad_usd_topology_is_refused(tmp_path, counts, indices, expected):
     from pxr import Usd, UsdGeom
 
-    path = tmp_path / "inconsistent.usda"
+    path = tmp_path / "topology.usda"
     stage = Usd.Stage.CreateNew(str(path))
-    mesh = UsdGeom.Mesh.Define(stage, "/Tri")
-    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)])
-    mesh.CreateFaceVertexCountsAttr([3, 3])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    bad = UsdGeom.Mesh.Define(stage, "/Bad")
+    bad.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)])
+    bad.CreateFaceVertexCountsAttr(counts)
+    bad.CreateFaceVertexIndicesAttr(indices)
+    # A valid tetrahedron after it: a bad index in the first mesh must not borrow its vertices.
+    good = UsdGeom.Mesh.Define(stage, "/Good")
+    good.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)])
+    good.CreateFaceVertexCountsAttr([3, 3, 3, 3])
+    good.CreateFaceVertexIndicesAttr([0, 2, 1, 0, 1, 3, 0, 3, 2, 1, 2, 3])
     stage.GetRootLayer().Save()
-    with pytest.raises(CgenError, match="inconsistent.usda"):
+    with pytest.raises(CgenError, match=f"topology.usda.*{expected}"):
         load_object(path)
 
 

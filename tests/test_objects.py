@@ -164,3 +164,16 @@ def test_export_writes_objs_and_a_contact_sheet(tmp_path):
     assert (tmp_path / "objects_val.png").stat().st_size > 0
     reloaded = trimesh.load(tmp_path / "pybullet_mug.obj", force="mesh")
     assert reloaded.extents.max() == pytest.approx(0.122, rel=1e-4)
+
+
+def test_isosurface_stays_closed_when_the_surface_passes_near_grid_points():
+    """A box whose faces lie a hair off grid planes: Flying Edges then puts the vertices
+    of neighbouring edges within merge tolerance of each other, and merging them would
+    pinch the surface."""
+    from cgen_tool.objects import ISO_STEP, _isosurface, _sdf_box
+
+    half = 20 * ISO_STEP + 1e-10
+    lo, hi = np.full(3, -half), np.full(3, half)
+    mesh = _isosurface(lambda p: _sdf_box(p, (0.0, 0.0, 0.0), (half, half, half)), lo, hi)
+    assert mesh.is_watertight
+    assert mesh.volume == pytest.approx((2 * half) ** 3, rel=0.02)
