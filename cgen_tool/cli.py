@@ -53,6 +53,30 @@ def demo(out_dir: Path) -> None:
     click.echo(f"wrote {len(written)} files under {out_dir} (overview: {out_dir / 'hands.png'})")
 
 
+@cli.command(name="eval")
+@click.argument("results_dir", type=click.Path(path_type=Path))
+@click.option("--simulate/--no-simulate", default=True, show_default=True,
+              help="Run the pybullet stability test (0.15 s and 1 s); slower.")
+@click.option("--json", "json_path", type=click.Path(path_type=Path),
+              help="Where to write the metrics as JSON [default: RESULTS_DIR/eval.json].")
+def eval_command(results_dir: Path, simulate: bool, json_path: Path | None) -> None:
+    """Measure the grasps in a results folder: penetration volume, contact ratio,
+    simulation displacement and diversity, per object and overall."""
+    import json
+
+    from tqdm import tqdm
+
+    from .atomic import atomic_write
+    from .evaluation import evaluate_folder, format_table
+
+    summary = evaluate_folder(results_dir, simulate, progress=lambda xs: tqdm(xs, desc="eval", unit="object"))
+    click.echo(format_table(summary))
+    json_path = json_path or results_dir / "eval.json"
+    with atomic_write(json_path, "w") as handle:
+        json.dump(summary, handle, indent=1)
+    click.echo(f"wrote {json_path}")
+
+
 def main() -> None:
     """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback."""
     try:

@@ -1,0 +1,50 @@
+"""`cgen-tool eval` on a small results folder with known answers."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import torch
+import trimesh
+
+from cgen_tool.cli import main
+from cgen_tool.grasp import Grasp
+from cgen_tool.hand_model import HandModel
+from cgen_tool.presets import load_pose
+from exporters.mesh import write_mesh
+from exporters.params import write_params
+
+
+def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
+    hand = HandModel.builtin("right")
+    pose = load_pose("relaxed", hand)
+    verts = hand.skin(pose).vertices[0].numpy()
+    palm = verts[hand.part_labels.numpy() == 0]
+    # A box pressed 2 mm into the palm from below, and the same box with the hand 20 cm away.
+    box = trimesh.creation.box([0.06, 0.04, 0.06])
+    box.apply_translation([palm[:, 0].mean(), palm[:, 1].min() - 0.02 + 0.002, palm[:, 2].mean()])
+    touching = Grasp("right", pose[0].numpy().astype(np.float64), hand.default_shape()[0].numpy(), np.zeros(3))
+    away = Grasp("right", touching.pose, touching.shape, np.array([0.0, 0.2, 0.0]))
+    for name, grasp in (("touching", touching), ("away", away)):
+        folder = tmp_path / name
+        folder.mkdir()
+        write_mesh(folder / "object.obj", box.vertices, box.faces)
+        write_params(folder / "grasps.json", [grasp, grasp])
+
+    monkeypatch.setattr(sys, "argv", ["cgen-tool", "eval", str(tmp_path)])
+    try:
+        main()
+    except SystemExit as exc:
+        assert exc.code in (0, None)
+    out = capsys.readouterr().out
+    assert "touching" in out and "overall" in out
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["touching"]["contact"] == 1.0 and summary["away"]["contact"] == 0.0
+    assert 0.0 < summary["touching"]["penetration_volume"] < 3.0
+    assert summary["away"]["penetration_volume"] == 0.0
+    # nothing holds the far box: it falls freely, about g t²/2 = 10.4 cm in 35 steps
+    assert 8.0 < summary["away"]["simulation_displacement"] < 12.0
+    assert summary["overall"]["contact"] == 0.5
+    assert torch.isfinite(torch.tensor(summary["overall"]["entropy_pooled"]))
