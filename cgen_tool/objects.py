@@ -6,8 +6,9 @@ kinds, at sizes a hand holds:
 - procedural families (boxes, cylinders, spheres, cones, capsules, tori, bottles and
   other lathed profiles, mugs with handles, handled tools, superquadrics, thin plates),
   each randomised in proportions and size from a seed by :func:`make_object`;
-- the 1000 random blobs in ``pybullet_data/random_urdfs``, each scaled so its largest
-  side is between 4 and 25 cm (drawn from its index).
+- the random blobs in ``pybullet_data/random_urdfs`` (999 of its 1000: one file is
+  all NaN), each scaled so its largest side is between 4 and 25 cm (drawn from its
+  index).
 
 Validation holds objects the model never trains on: pybullet_data's mug, duck, bunny,
 teddy, spheres, torus and toys, plus a procedural set drawn from seeds at and above
@@ -51,6 +52,8 @@ TRAIN_SEEDS_PER_FAMILY = 100
 VAL_SEED_START = 100_000
 VAL_SEEDS_PER_FAMILY = 8
 RANDOM_URDF_EXTENT_M = (0.04, 0.25)
+# random_urdfs whose file cannot be used: 168.obj has only NaN vertices (pybullet_data 3.2).
+BROKEN_RANDOM_URDFS = frozenset({168})
 SECTIONS = 48            # segments around revolved shapes
 ISO_STEP = 0.0015         # grid spacing (m) for union-built shapes: a third of the thinnest wall
 ISO_FACES = 16_000       # faces those shapes are decimated to
@@ -406,11 +409,13 @@ def _val_specs() -> list[ObjectSpec]:
 
 
 def _random_urdf_specs() -> list[ObjectSpec]:
-    """The blobs of ``random_urdfs/NNN/NNN.obj``, each with a largest side drawn from its index."""
+    """The usable blobs of ``random_urdfs/NNN/NNN.obj``, each with a largest side drawn from its index."""
     root = Path(pybullet_data.getDataPath()) / "random_urdfs"
     specs = []
     for path in sorted(root.glob("[0-9][0-9][0-9]/[0-9][0-9][0-9].obj")):
         index = int(path.stem)
+        if index in BROKEN_RANDOM_URDFS:
+            continue
         extent = float(np.random.default_rng([index, zlib.crc32(b"random_urdf")]).uniform(*RANDOM_URDF_EXTENT_M))
         specs.append(ObjectSpec(f"random_urdf/{path.stem}", "random_urdf", seed=index, path=str(path), extent=extent))
     return specs

@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from cgen_tool.errors import CgenError
 from cgen_tool.objects import (
+    BROKEN_RANDOM_URDFS,
     FAMILIES,
     RANDOM_URDF_EXTENT_M,
     VAL_FILES,
@@ -104,9 +105,9 @@ def test_train_and_val_are_disjoint_and_train_is_large():
     assert all(Path(s.path).is_file() for s in train + val if s.path)
 
 
-def test_train_holds_every_family_and_the_thousand_random_objects():
+def test_train_holds_every_family_and_the_usable_random_objects():
     counts = family_counts(library("train"))
-    assert counts["random_urdf"] == 1000
+    assert counts["random_urdf"] == 1000 - len(BROKEN_RANDOM_URDFS)
     assert set(FAMILIES) <= set(counts)
     assert set(FAMILIES) <= set(family_counts(library("val")))
 
@@ -124,6 +125,16 @@ def test_random_objects_are_scaled_into_the_hand_range():
     for spec in specs[:3]:
         tm = _check_graspable(build_object(spec))
         assert tm.extents.max() == pytest.approx(spec.extent)
+
+
+def test_every_random_object_in_train_builds():
+    """The whole training list must be usable: synthesis runs for hours and must not die halfway through it."""
+    closed = 0
+    for spec in (s for s in library("train") if s.family == "random_urdf"):
+        mesh = build_object(spec)
+        assert np.isfinite(mesh.vertices).all() and len(mesh.faces) > 0, spec.name
+        closed += _trimesh(mesh).is_watertight
+    assert closed >= 950
 
 
 def test_held_out_pybullet_objects_build_closed():
