@@ -9,6 +9,7 @@ import click
 
 from . import __version__, operators
 from .errors import CgenError
+from .objects import objects_command
 from .presets import preset_names
 
 
@@ -75,6 +76,46 @@ def eval_command(results_dir: Path, simulate: bool, json_path: Path | None) -> N
     with atomic_write(json_path, "w") as handle:
         json.dump(summary, handle, indent=1)
     click.echo(f"wrote {json_path}")
+
+
+@cli.command()
+@click.argument("input_dir", type=click.Path(path_type=Path))
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Results folder.")
+@click.option("--source", "source_dir", type=click.Path(path_type=Path), required=True,
+              help="Folder of grasp parameter files (<name>.json or <name>/grasps.json) to export.")
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
+@click.option("--units", type=click.Choice(["m", "cm", "mm", "in"]), help="Units of the assets (default: detect).")
+@click.option("--export-preset", default="blender", show_default=True,
+              help=f"USD target ({', '.join(preset_names('export'))}).")
+@click.option("--stage-format", type=click.Choice(["usda", "usdc"]), default="usda", show_default=True)
+@click.option("--mesh-format", type=click.Choice(["obj", "ply", "glb"]), default="obj", show_default=True)
+@click.option("--previews/--no-previews", default=True, show_default=True, help="Render preview sheets.")
+@click.option("--turntable", is_flag=True, help="Also render a turntable GIF per object.")
+def batch(input_dir: Path, out_dir: Path, source_dir: Path, workers: int, units: str | None, export_preset: str,
+          stage_format: str, mesh_format: str, previews: bool, turntable: bool) -> None:
+    """Export every object in INPUT_DIR: a USD stage, meshes, parameters and previews per
+    object, and a manifest. Resumes where a previous run stopped.
+
+    Exit status: 0 all done, 3 some objects failed (see the manifest), 130 interrupted."""
+    from tqdm import tqdm
+
+    from .batch import ParamsSource, run_batch
+    from .results import ExportOptions
+
+    options = ExportOptions(export_preset=export_preset, stage_format=stage_format, mesh_format=mesh_format,
+                            previews=previews, turntable=turntable)
+    summary = run_batch(input_dir, out_dir, ParamsSource(source_dir), options, workers, units,
+                        progress=lambda **kw: tqdm(desc="batch", unit="object", **kw))
+    click.echo(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
+               f"manifest: {summary.manifest}")
+    if summary.interrupted:
+        click.echo("interrupted: run the same command again to finish", err=True)
+        sys.exit(130)
+    if summary.failed:
+        sys.exit(3)
+
+
+cli.add_command(objects_command)
 
 
 def main() -> None:

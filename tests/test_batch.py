@@ -1,0 +1,131 @@
+"""Batch export: results per object, manifest, failures, resume after a kill, clean errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from pxr import Usd, UsdSkel
+
+from cgen_tool.batch import ParamsSource, run_batch
+from cgen_tool.errors import CgenError
+from cgen_tool.grasp import Grasp
+from cgen_tool.hand_model import HandModel
+from cgen_tool.presets import load_pose
+from cgen_tool.results import ExportOptions
+from exporters.params import write_params
+
+
+def make_inputs(root: Path, n: int, corrupt: bool = True) -> tuple[Path, Path]:
+    """``n`` small objects in mixed formats, grasp files for each, and optionally a corrupt file."""
+    hand = HandModel.builtin("right")
+    pose = load_pose("relaxed", hand)[0].numpy().astype(np.float64)
+    palm = hand.skin(load_pose("relaxed", hand)).vertices[0].numpy()[hand.part_labels.numpy() == 0]
+    inputs, params = root / "in", root / "params"
+    inputs.mkdir()
+    params.mkdir()
+    formats = ["obj", "ply", "stl", "glb"]
+    for k in range(n):
+        box = trimesh.creation.box([0.05 + 0.005 * k, 0.03, 0.05])
+        box.apply_translation([palm[:, 0].mean(), palm[:, 1].min() - 0.015, palm[:, 2].mean()])
+        name = f"obj{k:02d}"
+        box.export(inputs / f"{name}.{formats[k % len(formats)]}")
+        grasps = [Grasp("right", pose, hand.default_shape()[0].numpy(), np.zeros(3), scores={"loss": 0.1 * k}),
+                  Grasp("left", pose * np.tile([-1.0, -1.0, 1.0], 16), hand.default_shape()[0].numpy(), np.array([0, 0, 0.2]))]
+        write_params(params / f"{name}.json", grasps)
+    if corrupt:
+        (inputs / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n\x00\x01")
+    return inputs, params
+
+
+def test_batch_writes_results_and_records_failures(tmp_path):
+    inputs, params = make_inputs(tmp_path, 3)
+    out = tmp_path / "out"
+    summary = run_batch(inputs, out, ParamsSource(params), ExportOptions(preview_size=(160, 120)), workers=2)
+    assert (summary.done, summary.failed, summary.skipped) == (3, 1, 0)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["objects"]["broken"]["status"] == "failed" and "broken.ply" in manifest["objects"]["broken"]["error"]
+    record = manifest["objects"]["obj01"]
+    assert record["status"] == "done" and record["grasps"] == 2 and record["scores"]["loss"] == pytest.approx(0.1)
+    folder = out / "obj01"
+    assert {"object.obj", "grasps.json", "stage.usda", "hand_000.obj", "hand_001.obj", "preview.png"} <= set(record["outputs"])
+    stage = Usd.Stage.Open(str(folder / "stage.usda"))
+    skeletons = [UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
+    assert len(skeletons) == 2 and all(len(s.GetJointsAttr().Get()) == 16 for s in skeletons)
+    hand = trimesh.load(folder / "hand_000.obj", force="mesh", process=False)
+    assert len(hand.vertices) == 1610
+    assert not any(p.name.endswith(".partial") for p in out.iterdir())
+
+    # a second run skips the finished objects and retries the failed one
+    mtime = (folder / "stage.usda").stat().st_mtime_ns
+    again = run_batch(inputs, out, ParamsSource(params), ExportOptions(previews=False), workers=1)
+    assert (again.done, again.failed, again.skipped) == (0, 1, 3)
+    assert (folder / "stage.usda").stat().st_mtime_ns == mtime
+
+
+def test_name_clash_and_bad_options_fail_before_writing(tmp_path):
+    inputs, params = make_inputs(tmp_path, 1, corrupt=False)
+    out = tmp_path / "out"
+    with pytest.raises(CgenError, match="unknown export preset"):
+        run_batch(inputs, out, ParamsSource(params), ExportOptions(export_preset="nuke"))
+    trimesh.creation.box().export(inputs / "obj00.ply")
+    with pytest.raises(CgenError, match="name clash"):
+        run_batch(inputs, out, ParamsSource(params))
+    assert not out.exists()
+
+
+def run_cli(*args: str, **kwargs) -> subprocess.Popen:
+    exe = Path(sys.executable).with_name("cgen-tool")
+    return subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, **kwargs)
+
+
+def test_killed_batch_resumes_without_redoing(tmp_path):
+    inputs, params = make_inputs(tmp_path, 10)
+    out = tmp_path / "out"
+    args = ("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "2", "--no-previews")
+    proc = run_cli(*args)
+    manifest = out / "manifest.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        done = json.loads(manifest.read_text())["objects"] if manifest.exists() else {}
+        if sum(r["status"] == "done" for r in done.values()) >= 3:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the hard way: no chance to clean up
+    proc.wait()
+    first = {k for k, r in json.loads(manifest.read_text())["objects"].items() if r["status"] == "done"}
+    assert 3 <= len(first) < 10
+    stamps = {name: (out / name / "stage.usda").stat().st_mtime_ns for name in first}
+
+    proc = run_cli(*args)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 3, err  # the corrupt file fails, so the exit status says so
+    final = json.loads(manifest.read_text())["objects"]
+    assert sum(r["status"] == "done" for r in final.values()) == 10
+    assert final["broken"]["status"] == "failed"
+    for name, stamp in stamps.items():
+        assert (out / name / "stage.usda").stat().st_mtime_ns == stamp
+    assert all(not p.name.endswith(".partial") for p in out.iterdir())
+
+
+def test_ctrl_c_stops_cleanly(tmp_path):
+    inputs, params = make_inputs(tmp_path, 6, corrupt=False)
+    out = tmp_path / "out"
+    proc = run_cli("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1", "--no-previews")
+    manifest = out / "manifest.json"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (manifest.exists() and json.loads(manifest.read_text())["objects"]):
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err
+    assert all(not p.name.endswith(".partial") for p in out.iterdir())
