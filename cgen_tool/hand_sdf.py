@@ -118,17 +118,16 @@ class PiecewiseHandSDF:
         m = posed.joint_rotations * self.scale[None, :, None, :]                           # [B, 16, 3, 3]
         c = self.offset + (self.rest_joints[None] * self.scale
                            - (posed.joint_positions[..., None, :] @ m)[..., 0, :])          # [B, 16, 3]
+        unit = (points @ m.permute(0, 2, 1, 3).reshape(b, 3, NUM_JOINTS * 3)).reshape(b, n, NUM_JOINTS, 3) + c[:, None]
         if cutoff is None:
-            unit = (points @ m.permute(0, 2, 1, 3).reshape(b, 3, NUM_JOINTS * 3)).reshape(b, n, NUM_JOINTS, 3)
-            return self._lookup(unit + c[:, None], slice(None)).reshape(b, n, NUM_JOINTS)
+            return self._lookup(unit, slice(None))
 
         centres = posed.joint_positions + ((self.sphere_centres - self.rest_joints)[None, :, None, :]
                                            @ posed.joint_rotations.transpose(-1, -2))[..., 0, :]  # [B, 16, 3]
         bound = torch.cdist(points, centres) - self.sphere_radii                         # [B, N, 16]
         near = bound < cutoff
-        hb, hn, hp = near.nonzero(as_tuple=True)
-        unit = (points[hb, hn, :, None] * m[hb, hp]).sum(-2) + c[hb, hp]                   # [A, 3]
-        return bound.masked_scatter(near, self._lookup(unit, hp))
+        part = torch.arange(NUM_JOINTS, device=points.device).expand_as(near)[near]
+        return bound.masked_scatter(near, self._lookup(unit[near], part))
 
     def _lookup(self, unit: torch.Tensor, part) -> torch.Tensor:
         """Atlas coordinates ``[..., 3]`` of the given parts -> SDF values ``[...]``."""
