@@ -78,33 +78,95 @@ def eval_command(results_dir: Path, simulate: bool, json_path: Path | None) -> N
     click.echo(f"wrote {json_path}")
 
 
+def generation_options(command):
+    """The options `generate` and `batch` share."""
+    options = [
+        click.option("-n", "--samples", type=click.IntRange(1, 1000), default=20, show_default=True,
+                     help="Grasps per object."),
+        click.option("--side", type=click.Choice(["right", "left", "both"]), default="right", show_default=True,
+                     help="Which hand; 'both' alternates right and left samples."),
+        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--lock", type=click.Choice(["contact", "contact+part"]),
+                     help="Keep the first sample's contact (and part) code and vary the rest."),
+        click.option("--preset", type=click.Choice(preset_names("solver")), default="balanced", show_default=True,
+                     help="Solver quality."),
+        click.option("--model", "model_path", type=click.Path(path_type=Path),
+                     help="A trained model file [default: the shipped model]."),
+        click.option("--units", type=click.Choice(["m", "cm", "mm", "in"]), help="Units of the assets (default: detect)."),
+        click.option("--export-preset", default="blender", show_default=True,
+                     help=f"USD target ({', '.join(preset_names('export'))})."),
+        click.option("--stage-format", type=click.Choice(["usda", "usdc"]), default="usda", show_default=True),
+        click.option("--mesh-format", type=click.Choice(["obj", "ply", "glb"]), default="obj", show_default=True),
+        click.option("--previews/--no-previews", default=True, show_default=True, help="Render preview sheets."),
+        click.option("--turntable", is_flag=True, help="Also render a turntable GIF per object."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def _export_options(export_preset, stage_format, mesh_format, previews, turntable):
+    from .results import ExportOptions
+
+    return ExportOptions(export_preset=export_preset, stage_format=stage_format, mesh_format=mesh_format,
+                         previews=previews, turntable=turntable)
+
+
+@cli.command()
+@click.argument("object_path", metavar="OBJECT", type=click.Path(path_type=Path))
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/generate"), show_default=True)
+@generation_options
+def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: int, lock: str | None, preset: str,
+             model_path: Path | None, units: str | None, export_preset: str, stage_format: str, mesh_format: str,
+             previews: bool, turntable: bool) -> None:
+    """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
+    stage, meshes, parameters and previews under OUT/<object name>/."""
+    from .assets import load_object
+    from .batch import Worker
+    from .generation import GenerateRequest, generate_grasps, load_generator
+    from .results import check_options, write_object_results
+    from .solver import ContactSolver
+
+    options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
+    check_options(options)
+    loaded = load_object(object_path, units=units)
+    if loaded.note:
+        click.echo(f"{object_path}: {loaded.note}", err=True)
+    model = load_generator(model_path)
+    worker = Worker()
+    request = GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset)
+    grasps = generate_grasps(loaded.mesh, model, ContactSolver(worker.hand_for("right")), request)
+    folder = write_object_results(out_dir, object_path.stem, loaded.mesh, grasps, worker.hand_for, options)
+    click.echo(f"wrote {len(grasps)} grasps to {folder}")
+
+
 @cli.command()
 @click.argument("input_dir", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Results folder.")
-@click.option("--source", "source_dir", type=click.Path(path_type=Path), required=True,
-              help="Folder of grasp parameter files (<name>.json or <name>/grasps.json) to export.")
+@click.option("--source", "source_dir", type=click.Path(path_type=Path),
+              help="Export grasp parameter files (<name>.json or <name>/grasps.json) instead of generating.")
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
-@click.option("--units", type=click.Choice(["m", "cm", "mm", "in"]), help="Units of the assets (default: detect).")
-@click.option("--export-preset", default="blender", show_default=True,
-              help=f"USD target ({', '.join(preset_names('export'))}).")
-@click.option("--stage-format", type=click.Choice(["usda", "usdc"]), default="usda", show_default=True)
-@click.option("--mesh-format", type=click.Choice(["obj", "ply", "glb"]), default="obj", show_default=True)
-@click.option("--previews/--no-previews", default=True, show_default=True, help="Render preview sheets.")
-@click.option("--turntable", is_flag=True, help="Also render a turntable GIF per object.")
-def batch(input_dir: Path, out_dir: Path, source_dir: Path, workers: int, units: str | None, export_preset: str,
+@generation_options
+def batch(input_dir: Path, out_dir: Path, source_dir: Path | None, workers: int, samples: int, side: str, seed: int,
+          lock: str | None, preset: str, model_path: Path | None, units: str | None, export_preset: str,
           stage_format: str, mesh_format: str, previews: bool, turntable: bool) -> None:
-    """Export every object in INPUT_DIR: a USD stage, meshes, parameters and previews per
-    object, and a manifest. Resumes where a previous run stopped.
+    """Generate (or export) grasps for every object in INPUT_DIR: a USD stage, meshes,
+    parameters and previews per object, and a manifest. Resumes where a previous run stopped.
 
     Exit status: 0 all done, 3 some objects failed (see the manifest), 130 interrupted."""
     from tqdm import tqdm
 
-    from .batch import ParamsSource, run_batch
-    from .results import ExportOptions
+    from .batch import GenerateSource, ParamsSource, run_batch
+    from .generation import GenerateRequest, load_generator
 
-    options = ExportOptions(export_preset=export_preset, stage_format=stage_format, mesh_format=mesh_format,
-                            previews=previews, turntable=turntable)
-    summary = run_batch(input_dir, out_dir, ParamsSource(source_dir), options, workers, units,
+    if source_dir is not None:
+        source = ParamsSource(source_dir)
+    else:
+        load_generator(model_path)  # fail now, not once per object, when there is no model
+        source = GenerateSource(GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset),
+                                model_path)
+    options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
+    summary = run_batch(input_dir, out_dir, source, options, workers, units,
                         progress=lambda **kw: tqdm(desc="batch", unit="object", **kw))
     click.echo(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
                f"manifest: {summary.manifest}")

@@ -1,0 +1,102 @@
+"""The tool's main job: an object in, many diverse grasps out.
+
+    object mesh -> 2048 surface points with normals (object-centred)
+                -> CVAE samples of (C, P, D)            [cgen_tool.cvae]
+                -> contact solver per sample           [cgen_tool.solver]
+                -> Grasp objects in the object's own frame
+
+Left hands are solved on the mirrored object and mirrored back (in the solver); a
+bimanual request splits the samples between a right and a left hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import CgenError
+from .grasp import ContactMaps, Grasp, ObjectMesh
+from .hand_model import HandModel
+from .paths import model_dir
+from .solver import ContactSolver, SolverPreset
+
+DEFAULT_MODEL = "contactgen_cpu.pt"
+POINTS = 2048
+SIDES = ("right", "left", "both")
+LOCKS = (None, "contact", "contact+part")
+
+
+@dataclass(frozen=True)
+class GenerateRequest:
+    samples: int = 20
+    side: str = "right"
+    seed: int = 0
+    lock: str | None = None
+    preset: str = "balanced"
+
+
+def default_model_path() -> Path:
+    return model_dir() / DEFAULT_MODEL
+
+
+def load_generator(path: Path | None = None):
+    """The trained CVAE (default: the shipped model)."""
+    from .training import load_model
+
+    path = Path(path) if path else default_model_path()
+    if not path.exists():
+        raise CgenError(f"{path}: no trained model here (train one with `cgen-tool train`)")
+    return load_model(path)
+
+
+def object_points(obj: ObjectMesh, seed: int, n: int = POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeded surface samples ``[n, 3]`` and normals, and the centre they were taken about."""
+    from .assets import sample_surface
+
+    points, normals = sample_surface(obj, n, seed)
+    centre = 0.5 * (obj.vertices.min(0) + obj.vertices.max(0))
+    return points, normals, centre
+
+
+def sample_maps(model, points: np.ndarray, normals: np.ndarray, n: int, seed: int,
+                lock: str | None = None) -> list[ContactMaps]:
+    """``n`` CVAE samples of the maps on object-centred points."""
+    if lock not in LOCKS:
+        raise CgenError(f"lock must be one of contact, contact+part (got '{lock}')")
+    obj = torch.as_tensor(np.concatenate([points, normals], 1), dtype=torch.float32)
+    generator = torch.Generator().manual_seed(seed)
+    contact, part, direction, _ = model.sample(obj, n, generator=generator, lock=lock)
+    return [ContactMaps(points=points, normals=normals, contact=contact[k].numpy(), part=part[k].numpy(),
+                        direction=direction[k].numpy()) for k in range(n)]
+
+
+def generate_grasps(obj: ObjectMesh, model, solver: ContactSolver, request: GenerateRequest,
+                    preset: SolverPreset | str | None = None) -> list[Grasp]:
+    """Sample maps, solve a hand for each, and return grasps in the object's frame."""
+    if request.side not in SIDES:
+        raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
+    if request.samples < 1:
+        raise CgenError(f"the number of samples must be at least 1 (got {request.samples})")
+    points, normals, centre = object_points(obj, request.seed)
+    local = points - centre
+    maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), request.samples,
+                       request.seed, request.lock)
+    sides = [request.side] * request.samples if request.side != "both" else \
+        ["right" if k % 2 == 0 else "left" for k in range(request.samples)]
+    grasps: list[Grasp] = []
+    for side in ("right", "left"):
+        chosen = [m for m, s in zip(maps, sides) if s == side]
+        if chosen:
+            grasps += solver.solve(chosen, side, preset or request.preset, request.seed)
+    for g in grasps:  # back to the object's own frame
+        g.trans = g.trans + centre
+        g.maps.points = g.maps.points + centre
+    return grasps
+
+
+def hand_models() -> dict[str, HandModel]:
+    right = HandModel.builtin("right")
+    return {"right": right, "left": right.mirrored()}
