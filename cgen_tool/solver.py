@@ -265,34 +265,27 @@ class ContactSolver:
                  "regular": preset.w_regular, "self": preset.w_self}
             return sum(w[name] * value for name, value in terms.items())
 
-        # Stage 1: global rotation and translation from every start.
-        # Translations in metres move ten times slower than rotations in radians.
-        opt = torch.optim.Adam([{"params": [rot]}, {"params": [trans], "lr": 0.1 * preset.global_lr}],
-                               lr=preset.global_lr)
-        for _ in range(preset.global_steps):
-            opt.zero_grad()
-            loss = total(loss_terms(False))
-            loss.sum().backward()
-            opt.step()
+        def descend(rotations: list[torch.Tensor], steps: int, lr: float, fingers: bool) -> None:
+            # Translations in metres move ten times slower than rotations in radians.
+            opt = torch.optim.Adam([{"params": rotations}, {"params": [trans], "lr": 0.1 * lr}], lr=lr)
+            for _ in range(steps):
+                opt.zero_grad()
+                total(loss_terms(fingers)).sum().backward()
+                opt.step()
+                if fingers:
+                    with torch.no_grad():
+                        angles.copy_(self.hand.limits.clamp(angles))
+
+        # Stage 1: global rotation and translation from every start; keep each sample's best.
+        descend([rot], preset.global_steps, preset.global_lr, fingers=False)
         with torch.no_grad():
             best = total(loss_terms(False)).reshape(b, k).argmin(1) + torch.arange(b) * k
-        rot = rot.detach()[best].clone().requires_grad_(True)
-        trans = trans.detach()[best].clone().requires_grad_(True)
-        angles = angles.detach()[best].clone().requires_grad_(True)
+        rot, trans, angles = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans, angles))
         contact_pts, contact_w, contact_part, contact_dir = (t[best] for t in (contact_pts, contact_w, contact_part, contact_dir))
         pen_pts = pen_pts[: len(best)]
 
         # Stage 2: everything, with the finger angles projected into the limits.
-        opt = torch.optim.Adam([{"params": [rot, angles]}, {"params": [trans], "lr": 0.1 * preset.pose_lr}],
-                               lr=preset.pose_lr)
-        limits = self.hand.limits
-        for _ in range(preset.pose_steps):
-            opt.zero_grad()
-            loss = total(loss_terms(True))
-            loss.sum().backward()
-            opt.step()
-            with torch.no_grad():
-                angles.copy_(limits.clamp(angles))
+        descend([rot, angles], preset.pose_steps, preset.pose_lr, fingers=True)
         with torch.no_grad():
             terms = loss_terms(True)
             terms["loss"] = total(terms)
