@@ -33,9 +33,18 @@ one example's KL against its whole map, as in the usual ELBO. (With a per-point 
 instead, a weight of 0.05 on the KL would make the codes collapse.) ``rec_reduction =
 "mean"`` in the config switches to the per-point mean.
 
-Sizes: :meth:`CVAEConfig.paper` reproduces the supplementary's widths (about 2.4 M
-parameters); the default :class:`CVAEConfig` is a CPU-sized version (fewer, narrower
-layers and smaller groups; well under a million parameters) that trains on 2 cores.
+Sizes: :meth:`CVAEConfig.paper` reproduces the supplementary's widths (1.4 M
+parameters, about 4.5 s per training step of 16 x 2048 points on 2 CPU cores); the
+default :class:`CVAEConfig` is a CPU-sized version (0.29 M parameters, a 1.2 MB float32
+state dict, about 0.5 s per step): SA groups of 16 / 32 neighbours instead of 32 / 64,
+SA widths (32, 64) / (64, 128) / (128, 256), single-layer FP units (128, 128, 64),
+encoders (64, 128) + head (64), decoders (128, 64). Latent size (16), part embedding
+(64), per-point feature width (64) and all loss weights are the paper's.
+
+Neighbourhood radii are in metres (2 cm and 5 cm): our objects are metric, centred
+and hand-sized, not normalised. The supplementary's "0.2" and "0.4" carry no unit;
+they are PointNet++'s defaults for shapes scaled to the unit sphere; read as metres,
+a 0.2 m ball would hold all of a mug.
 """
 
 from __future__ import annotations
@@ -57,8 +66,9 @@ LOCKS = (None, "contact", "contact+part")
 class CVAEConfig:
     """Widths and loss weights of :class:`ContactGenCVAE` (all plain values, saved with checkpoints).
 
-    Radii are in metres: objects are centred, metric, hand-sized (the paper's 0.2 / 0.4
-    are for its own units; 2 and 5 cm cover a fingertip's and a finger's footprint).
+    Radii are in metres: objects are centred, metric, hand-sized (2 and 5 cm cover a
+    fingertip's and a finger's footprint; see the module docstring). Presets:
+    ``CVAEConfig()`` (CPU, default), :meth:`paper`, :meth:`tiny` (tests).
     """
 
     # backbone: (npoint, radius m, nsample, widths) per local SA layer, then global SA and FP widths
@@ -84,7 +94,9 @@ class CVAEConfig:
     @classmethod
     def paper(cls) -> "CVAEConfig":
         """The supplementary's architecture: SA(512, [64, 128]) -> SA(128, [128, 256]) ->
-        SA([256, 512]) -> FP(256) -> FP(128) -> FP(64); encoders (64, 128, 256) + (64, 256)."""
+        SA([256, 512]) -> FP(512, 256) -> FP(256, 128) -> FP(128, 64); encoders
+        (64, 128, 256) + (64, 256). Group sizes (32, 64) and decoder widths are not in the
+        paper: PointNet++'s defaults and a (256, 128, 64) PointNet."""
         return cls(sa=((512, 0.02, 32, (64, 128)), (128, 0.05, 64, (128, 256))),
                    global_widths=(256, 512), fp=((512, 256), (256, 128), (128, 64)),
                    encoder_widths=(64, 128, 256), encoder_head=(64, 256), decoder_widths=(256, 128, 64))

@@ -30,6 +30,13 @@ The neighbourhood searches are written for speed without custom kernels:
   CPU it and the 3-NN search of feature propagation use scipy's KD-tree (several times
   faster than a dense distance matrix and top-k); on a GPU the dense form.
 
+Two exact rewrites of the first MLP layer save most of the grouping cost: a set
+abstraction applies the feature part of its first layer to the N input points before
+grouping (``W [offset, f_j] = W_o offset + (W f)_j``), and a feature propagation applies
+its first layer to the S sparse points before interpolating (interpolation is linear
+with weights summing to one). Gathers use ``F.embedding``, whose backward is several
+times faster on the CPU than that of advanced indexing.
+
 FPS, ball query and 3-NN only compare distances, so their results do not change when
 the object is rotated or translated; only the grouped coordinates and features do.
 """

@@ -35,11 +35,13 @@ Training loop (:func:`train`)
     resumed gives the same weights as one that never stopped.
 
 Speed on 2 CPU cores (default :class:`~cgen_tool.cvae.CVAEConfig`, batch 16 x 2048
-points): about 0.5 s per optimiser step on an otherwise idle machine, so an epoch of
-20,000 examples takes about 11 minutes. ``n_points=1024`` (``--points 1024``) trains on
-a random half of each example's points and runs at about 0.4 s per step. Other
-processes on the same cores slow this down a lot (OpenMP threads wait for each other);
-``torch.set_num_threads(1)`` is the steadier choice on a shared machine.
+points, forward + backward + Adam step): 0.52-0.62 s on a quiet machine, so an epoch of
+20,000 examples (1,250 steps) takes 11-13 minutes plus about half a minute of
+validation. ``n_points=1024`` (``--points 1024``) trains on a random half of each
+example's points at about 0.43 s per step (not twice as fast: the 512 centroid groups
+of the first SA layer cost the same). One thread: about 0.8 s per step. Other processes
+on the same cores can slow two OpenMP threads down several-fold (each waits for the
+other); ``threads=1`` (``--threads 1``) is the steadier choice on a shared machine.
 """
 
 from __future__ import annotations
@@ -462,7 +464,10 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
 
     ckpt = None
     if resume and last_path.exists():
-        ckpt = load_checkpoint(last_path)
+        try:
+            ckpt = load_checkpoint(last_path)
+        except CgenError as exc:
+            raise CgenError(f"{exc}; use --no-resume (resume=False) to start over") from exc
         saved = CVAEConfig.from_dict(dict(ckpt["config"]))
         if config is not None and config != saved:
             raise CgenError(f"{last_path}: was trained with a different model config; "

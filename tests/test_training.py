@@ -175,6 +175,14 @@ def test_resume_refuses_a_different_config_and_no_resume_starts_over(tmp_path, c
     assert resumed["epoch"] == 2
 
 
+def test_corrupt_last_checkpoint_is_a_one_line_error_with_a_way_out(tmp_path, cache):
+    (tmp_path / "last.pt").write_bytes(b"half a checkpoint")
+    with pytest.raises(CgenError, match="no-resume") as info:
+        run(cache, tmp_path, 1)
+    assert "\n" not in str(info.value)
+    assert run(cache, tmp_path, 1, resume=False)["epoch"] == 1
+
+
 def test_training_reduces_the_loss(tmp_path, cache):
     result = run(cache, tmp_path, 15, lr=3e-3)
     rec = [h["train"]["rec"] for h in result["history"]]
