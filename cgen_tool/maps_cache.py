@@ -1,0 +1,64 @@
+"""From synthesised grasps (parameters) to the maps cache the CVAE trains on.
+
+Grasps are stored as parameters; their maps (C, P, D on the object's 2048 points) are
+recomputed here with the hand SDF, in batches, and written as one ``.npz``
+(:class:`cgen_tool.training.MapsCache`). Objects, not grasps, are split into train and
+validation, so the validation loss is measured on objects the model never saw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from .contact_maps import compute_maps
+from .errors import CgenError
+from .hand_model import POSE_DIM, HandModel
+from .hand_sdf import PiecewiseHandSDF
+from .training import MapsCache
+
+
+def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(name, points [N,3], normals [N,3], params [K, 48 + S + 3])`` for each object file."""
+    files = sorted(p for p in Path(folder).glob("*.npz") if not p.name.startswith("."))
+    if not files:
+        raise CgenError(f"{folder}: no synthesised objects (*.npz) found")
+    for path in files:
+        with np.load(path, allow_pickle=False) as data:
+            if len(data["params"]):
+                yield str(data["name"]), data["points"], data["normals"], data["params"]
+
+
+def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, seed: int = 0,
+                     batch: int = 16) -> MapsCache:
+    hand = HandModel.builtin("right")
+    sdf = PiecewiseHandSDF(hand)
+    s = hand.shape_dim
+    arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}
+    names = []
+    for obj_id, (name, points, normals, params) in enumerate(read_object_grasps(folder)):
+        names.append(name)
+        pts = torch.as_tensor(points, dtype=hand.dtype)
+        for start in range(0, len(params), batch):
+            p = torch.as_tensor(params[start:start + batch], dtype=hand.dtype)
+            with torch.no_grad():
+                posed = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
+                contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf)
+            k = len(p)
+            arrays["points"].append(np.broadcast_to(points, (k, *points.shape)))
+            arrays["normals"].append(np.broadcast_to(normals, (k, *normals.shape)))
+            arrays["contact"].append(contact.numpy())
+            arrays["part"].append(part.numpy())
+            arrays["direction"].append(direction.numpy())
+            arrays["object_id"].append(np.full(k, obj_id))
+    data = {k: np.concatenate(v) for k, v in arrays.items()}
+    rng = np.random.default_rng(seed)
+    n_objects = len(names)
+    val_objects = set(rng.permutation(n_objects)[: max(1, round(val_fraction * n_objects))].tolist())
+    split = np.array(["val" if o in val_objects else "train" for o in data["object_id"]])
+    cache = MapsCache(**data, split=split, source=str(out_path))
+    cache.save(out_path)
+    return cache

@@ -1,0 +1,35 @@
+"""Synthesised grasp parameters -> the CVAE's maps cache, split by object."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from cgen_tool.hand_model import HandModel
+from cgen_tool.maps_cache import build_maps_cache
+from cgen_tool.presets import load_pose
+from cgen_tool.training import MapsCache
+
+
+def test_cache_holds_the_grasps_maps(tmp_path):
+    hand = HandModel.builtin("right")
+    pose = load_pose("relaxed", hand)[0].numpy()
+    palm = hand.skin(load_pose("relaxed", hand)).vertices[0].numpy()[hand.part_labels.numpy() == 0]
+    for k in range(4):
+        box = trimesh.creation.box([0.05, 0.03, 0.05])
+        box.apply_translation([palm[:, 0].mean(), palm[:, 1].min() - 0.015, palm[:, 2].mean()])
+        points, face = trimesh.sample.sample_surface(box, 512, seed=k)
+        near = np.concatenate([pose, hand.default_shape()[0].numpy(), [0.0, 0.0, 0.0]])
+        far = np.concatenate([pose, hand.default_shape()[0].numpy(), [0.0, 0.3, 0.0]])
+        np.savez(tmp_path / f"obj{k}.npz", points=points.astype(np.float32),
+                 normals=box.face_normals[face].astype(np.float32), params=np.stack([near, far]),
+                 templates=np.array(["a", "b"]), name=f"obj{k}")
+    cache = build_maps_cache(tmp_path, tmp_path / "cache.npz", val_fraction=0.25)
+    assert len(cache) == 8 and cache.n_points == 512
+    assert set(cache.object_id[cache.split == "val"].tolist()).isdisjoint(cache.object_id[cache.split == "train"].tolist())
+    assert (cache.split == "val").sum() == 2
+    near, far = cache.contact[0::2], cache.contact[1::2]
+    assert near.max() > 0.9 and (near > 0.5).mean() > 0.05   # the palm rests on the box
+    assert far.max() < 0.05                                   # 30 cm away: no contact
+    reloaded = MapsCache.load(tmp_path / "cache.npz")
+    np.testing.assert_allclose(reloaded.contact, cache.contact, atol=1e-3)
