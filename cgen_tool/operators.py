@@ -14,6 +14,7 @@ import torch
 from . import render
 from .atomic import ensure_writable_dir
 from .errors import CgenError
+from .generation import default_model_path
 from .hand_model import HandModel, HandPose
 from .presets import load_hand_shape, load_pose
 
@@ -85,8 +86,9 @@ DEMO_POSES = ("flat", "relaxed", "fist", "pinch")
 
 
 def run_demo(out_dir: Path, progress=None) -> list[Path]:
-    """The furthest the pipeline goes on built-in inputs: both hands in each demo pose,
-    as meshes and previews, plus one contact sheet of them all."""
+    """The pipeline on built-in inputs: both hands in each demo pose as meshes and
+    previews with one contact sheet of them all, then, with the shipped model, grasps
+    generated on the bundled mug (USD stage, meshes, parameters, previews)."""
     out_dir = ensure_writable_dir(out_dir)
     written, sheet, labels = [], [], []
     jobs = [(side, pose) for side in ("right", "left") for pose in DEMO_POSES]
@@ -100,4 +102,24 @@ def run_demo(out_dir: Path, progress=None) -> list[Path]:
         labels.append(f"{side} {pose}")
     path = out_dir / "hands.png"
     render.write_png(path, render.contact_sheet(sheet, columns=len(DEMO_POSES), labels=labels))
-    return written + [path]
+    written.append(path)
+    if default_model_path().exists():
+        written.append(demo_generate(out_dir, hands))
+    return written
+
+
+DEMO_OBJECT = "pybullet/mug"   # a validation object: the shipped model never saw it
+
+
+def demo_generate(out_dir: Path, hands: dict[str, HandModel], samples: int = 8) -> Path:
+    """Generate grasps on the bundled demo object with the shipped model; the results folder."""
+    from .generation import GenerateRequest, generate_grasps, load_generator
+    from .objects import build_object, library
+    from .results import write_object_results
+    from .solver import ContactSolver
+
+    spec = next(s for s in library("val") if s.name == DEMO_OBJECT)
+    obj = build_object(spec)
+    request = GenerateRequest(samples=samples, side="both", seed=0, preset="balanced")
+    grasps = generate_grasps(obj, load_generator(), ContactSolver(hands["right"]), request)
+    return write_object_results(out_dir, "mug", obj, grasps, hands.__getitem__)

@@ -131,12 +131,7 @@ def _grasp_from_record(record: Any, where: str) -> Grasp:
 
 
 def _read_document(path: str | os.PathLike) -> dict[str, Any]:
-    """The parsed file; OS errors that ``read_json`` lets through (a folder, no permission)
-    become one-line errors too."""
-    try:
-        return read_json(Path(path), "grasp parameters")
-    except OSError as exc:
-        raise CgenError(f"{path}: cannot read grasp parameters ({exc.strerror or exc})") from exc
+    return read_json(Path(path), "grasp parameters")
 
 
 def read_params(path: str | os.PathLike) -> list[Grasp]:
