@@ -167,14 +167,18 @@ def _worker_init(config: dict[str, Any], templates: list[str], threads: int = 1)
     import torch
 
     torch.set_num_threads(threads)
-    from .synthesis import SynthesisConfig, Synthesiser, load_templates
+    key = json.dumps([config, templates], sort_keys=True)
+    if _WORKER.get("key") == key:
+        return                      # same settings in this process: keep the synthesiser
     from .hand_model import HandModel
+    from .synthesis import SynthesisConfig, Synthesiser, load_templates
 
     hand = HandModel.builtin("right")
     config = dict(config)
     config["wrap_diagonal_deg"] = tuple(config["wrap_diagonal_deg"])
     config["gravity"] = tuple(config["gravity"])
     _WORKER["synth"] = Synthesiser(hand, load_templates(templates, hand), SynthesisConfig(**config))
+    _WORKER["key"] = key
 
 
 def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) -> dict[str, Any]:
@@ -314,7 +318,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
             continue
         todo.append(spec)
     write_manifest(out_dir, manifest)
-    say = log or (lambda message: None)
+    say = log or (lambda message: None)  # noqa: E731
     say(f"{len(objects) - len(todo)} of {len(objects)} objects already done or failed; {len(todo)} to run")
 
     bar = None
@@ -338,6 +342,10 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         if record["status"] == "failed":
             say(f"{record['name']}: failed: {record['error']}")
 
+    run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0}
+    manifest.setdefault("runs", []).append(run)
+    wall = time.perf_counter()
+    grasps_before = manifest["totals"]["grasps"]
     try:
         if not todo:
             pass
@@ -356,6 +364,10 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     finally:
         if bar is not None:
             bar.close()
+        run.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S"), wall_seconds=round(time.perf_counter() - wall, 1),
+                   grasps=manifest["totals"]["grasps"] - grasps_before,
+                   objects=sum(1 for spec in todo if manifest["objects"][spec["name"]].get("status") in ("done", "failed")))
+        write_manifest(out_dir, manifest)
     return manifest
 
 

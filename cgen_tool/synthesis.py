@@ -167,8 +167,8 @@ class SynthesisConfig:
     antipodal_cos: float = 0.5      # gripped faces oppose within 60°
     sweep_steps: int = 24
     sweep_overshoot: float = 1.6    # the closing path runs to open + 1.6 (closed - open), clamped
-    refine_steps: int = 100
-    push_steps: int = 30
+    refine_steps: int = 70
+    push_steps: int = 20
     lr_angles: float = 0.02
     lr_rotation: float = 0.01
     lr_translation: float = 0.002
@@ -351,7 +351,7 @@ class Synthesiser:
     """Reusable across objects: holds the hand, its part geometry and the templates."""
 
     def __init__(self, hand: HandModel | None = None, templates: Sequence[GraspTemplate] | None = None,
-                 config: SynthesisConfig | None = None):
+                 config: SynthesisConfig | None = None, hand_sdf: PiecewiseHandSDF | None = None):
         self.hand = hand or HandModel.builtin("right")
         if self.hand.side != "right":
             raise ValueError("the synthesiser makes right hands (left ones are their mirror images)")
@@ -359,7 +359,7 @@ class Synthesiser:
         self.config = config or SynthesisConfig()
         self.shape = self.hand.default_shape()
         self.faces = self.hand.faces.numpy()
-        self.hand_sdf = PiecewiseHandSDF(self.hand, self.shape)
+        self.hand_sdf = hand_sdf or PiecewiseHandSDF(self.hand, self.shape)   # a few seconds to build
         asset = self.hand.asset
         labels = asset.part_labels
         self.labels = torch.as_tensor(labels)

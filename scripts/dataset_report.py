@@ -1,0 +1,266 @@
+"""Contact sheet and summary of a synthesised grasp dataset (``cgen-tool synth --out DIR``).
+
+    python scripts/dataset_report.py DIR [--validation VAL_DIR] \
+        [--sheet docs/synthesis_contact_sheet.png] [--summary docs/synthesis_summary.md]
+
+The sheet shows 16 accepted grasps drawn at random (seeded), two views each, placed
+relative to the hand so that the contacts are in sight: from the thumb side above the
+back of the hand, and from the little-finger side below the palm. The summary gives
+counts, acceptance per template, the rejection reasons and the distributions of the
+stored quality scores. With ``--validation``, a second dataset (synthesised on held-out
+objects) is measured with the literature's definitions (:mod:`cgen_tool.metrics`:
+penetration volume, contact ratio, simulation displacement with gravity along -y,
+diversity), as DESIGN.md's Evaluation section describes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from cgen_tool import dataset, metrics, render  # noqa: E402
+from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
+
+SKIN = (0.86, 0.66, 0.55)
+OBJECT = (0.55, 0.65, 0.85)
+GRAVITY = (0.0, -9.8, 0.0)
+# Camera directions in the hand's canonical frame (x to the middle finger, palm facing -y,
+# thumb on -z): the thumb side from above the back, the little-finger side from below.
+VIEW_DIRECTIONS = (np.array([0.25, 0.55, -1.0]), np.array([0.35, -0.75, 0.9]))
+
+
+def posed(hand: HandModel, params: np.ndarray):
+    p = torch.as_tensor(np.atleast_2d(params), dtype=hand.dtype)
+    s = hand.shape_dim
+    with torch.no_grad():
+        return hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
+
+
+def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
+    hp = posed(hand, params)
+    verts = hp.vertices[0].numpy()
+    rotation = hp.joint_rotations[0, 0].numpy()
+    scene = render.Scene([render.RenderMesh(verts, hand.faces.numpy(), base_color=SKIN),
+                          render.RenderMesh(mesh.vertices, mesh.faces, base_color=OBJECT)])
+    # frame the hand and the part of the object near it
+    near = mesh.vertices[np.linalg.norm(mesh.vertices - verts.mean(0), axis=1) < 0.12]
+    pts = np.concatenate([verts, near]) if len(near) else verts
+    centre = 0.5 * (pts.min(0) + pts.max(0))
+    radius = float(np.linalg.norm(pts - centre, axis=1).max())
+    images = []
+    for d in VIEW_DIRECTIONS:
+        direction = rotation @ (d / np.linalg.norm(d))
+        fov = 35.0
+        distance = radius * 1.1 / math.sin(math.radians(fov) / 2)
+        up = np.array([0.0, 1.0, 0.0]) if abs(direction[1]) < 0.95 else rotation @ np.array([1.0, 0.0, 0.0])
+        camera = render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov)
+        images.append(scene.render(camera, *size))
+    return images
+
+
+def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[str]:
+    """Render ``n`` random accepted grasps of the dataset; returns their captions."""
+    hand = HandModel.builtin("right")
+    pool = []
+    for obj in dataset.iter_objects(folder):
+        pool += [(obj["name"], obj["spec"], k, obj["templates"][k]) for k in range(len(obj["params"]))]
+    if not pool:
+        raise SystemExit(f"{folder}: no accepted grasps to show")
+    rng = np.random.default_rng(seed)
+    chosen = [pool[i] for i in sorted(rng.choice(len(pool), size=min(n, len(pool)), replace=False))]
+    meshes: dict[str, object] = {}
+    images, labels = [], []
+    for name, spec, k, template in chosen:
+        if name not in meshes:
+            meshes[name] = dataset.build_mesh(spec)
+        obj = dataset.read_object(folder / dataset.file_name(name))
+        views = grasp_views(hand, meshes[name], obj["params"][k])
+        images += views
+        labels += [f"{name} #{k}", template]
+    render.write_png(out, render.contact_sheet(images, columns=8, labels=labels))
+    return [f"{name} #{k} ({template})" for name, _, k, template in chosen]
+
+
+def _distribution(values) -> str:
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
+    if not len(v):
+        return "| - | - | - | - | - |"
+    return (f"| {v.mean():.2f} | {np.median(v):.2f} | {np.quantile(v, 0.9):.2f} | {v.max():.2f} | {len(v)} |")
+
+
+def summarise(folder: Path) -> tuple[list[str], dict]:
+    manifest = dataset.read_manifest(folder)
+    if manifest is None:
+        raise SystemExit(f"{folder}: no manifest.json")
+    objects = manifest["objects"]
+    tried, accepted, rejected = Counter(), Counter(), Counter()
+    families = Counter()
+    grasps_per_object = []
+    scores = defaultdict(list)
+    failed = []
+    worker_seconds = 0.0
+    for name, record in objects.items():
+        worker_seconds += record.get("seconds", 0.0)
+        if record.get("status") == "failed":
+            failed.append((name, record.get("error", "")))
+            continue
+        if record.get("status") != "done":
+            continue
+        stats = record.get("stats", {})
+        tried.update(stats.get("tried", {}))
+        accepted.update(stats.get("accepted", {}))
+        rejected.update(stats.get("rejected", {}))
+        grasps_per_object.append(record.get("grasps", 0))
+        families[name.split("/")[0] if "/" in name else "file"] += record.get("grasps", 0)
+    for obj in dataset.iter_objects(folder):
+        for k, score_name in enumerate(obj["score_names"]):
+            scores[score_name] += obj["scores"][:, k].tolist()
+    totals = manifest["totals"]
+    settings = manifest["settings"]
+    wall = sum(r.get("wall_seconds", 0.0) for r in manifest.get("runs", []))
+    lines = [
+        f"Dataset `{folder}`: {totals['done']} objects done, {totals['failed']} failed, "
+        f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']}).",
+        "",
+        f"Grasps per object: mean {np.mean(grasps_per_object or [0]):.1f}, "
+        f"objects with none: {sum(g == 0 for g in grasps_per_object)}.",
+    ]
+    if wall > 0:
+        workers = max((r.get("workers", 1) for r in manifest.get("runs", [])), default=1)
+        lines.append(f"Throughput: {totals['grasps'] / wall * 60:.1f} accepted grasps per minute of wall time "
+                     f"({workers} workers, {wall / 60:.1f} min in all; {worker_seconds / 60:.1f} worker-minutes).")
+    lines += ["", "### Templates", "",
+              "| template | hypotheses | accepted | acceptance | share of grasps |", "|---|---:|---:|---:|---:|"]
+    total_accepted = max(1, sum(accepted.values()))
+    for t in sorted(set(tried) | set(accepted)):
+        rate = accepted[t] / tried[t] if tried[t] else 0.0
+        lines.append(f"| {t} | {tried[t]} | {accepted[t]} | {rate:.1%} | {accepted[t] / total_accepted:.1%} |")
+    all_tried = sum(tried.values())
+    lines.append(f"| **all** | {all_tried} | {sum(accepted.values())} | "
+                 f"{sum(accepted.values()) / max(1, all_tried):.1%} | 100% |")
+    lines += ["", "### Rejections (hypotheses)", "", "| reason | count | share |", "|---|---:|---:|"]
+    for reason, count in rejected.most_common():
+        lines.append(f"| {reason} | {count} | {count / max(1, all_tried):.1%} |")
+    lines += ["", "### Grasps by object family", "", "| family | grasps |", "|---|---:|"]
+    lines += [f"| {f} | {c} |" for f, c in sorted(families.items())]
+    lines += ["", "### Score distributions (accepted grasps)", "",
+              "| score | mean | median | p90 | max | n |", "|---|---:|---:|---:|---:|---:|"]
+    for score_name in ("max_depth_mm", "penetration_volume_cm3", "contact_parts", "touch_coverage",
+                       "palm_distance_mm", "self_depth_mm", "sim_displacement_cm", "sim_pull_cm",
+                       "sim_displacement_1s_cm"):
+        if score_name in scores:
+            lines.append(f"| {score_name} {_distribution(scores[score_name])}")
+    if failed:
+        lines += ["", "### Failed objects", ""] + [f"- `{n}`: {e}" for n, e in failed]
+    return lines, {"tried": tried, "accepted": accepted}
+
+
+def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
+    """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object)."""
+    hand = HandModel.builtin("right")
+    faces = hand.faces.numpy()
+    rows, pooled = [], defaultdict(list)
+    keypoints_all = []
+    started = time.perf_counter()
+    for obj in dataset.iter_objects(folder):
+        params = obj["params"][:per_object]
+        if not len(params):
+            rows.append((obj["name"], 0, *([float("nan")] * 7)))
+            continue
+        mesh = dataset.build_mesh(obj["spec"])
+        hp = posed(hand, params)
+        per = defaultdict(list)
+        for verts in hp.vertices.numpy().astype(np.float64):
+            per["penetration_volume"].append(metrics.penetration_volume(verts, faces, mesh.vertices, mesh.faces))
+            gap = metrics.contact_distance(verts, mesh.vertices, mesh.faces)
+            per["contact"].append(float(gap <= 0.0))
+            per["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
+            per["displacement"].append(metrics.simulation_displacement(verts, faces, mesh.vertices, mesh.faces, 35, GRAVITY))
+            per["displacement_1s"].append(metrics.simulation_displacement(verts, faces, mesh.vertices, mesh.faces, 240, GRAVITY))
+        kp = hp.keypoints.numpy().astype(np.float64)
+        keypoints_all.append(kp)
+        entropy, size = metrics.diversity(kp)
+        for k, v in per.items():
+            pooled[k] += v
+        rows.append((obj["name"], len(params), np.mean(per["penetration_volume"]), np.mean(per["contact"]),
+                     np.mean(per["contact_2mm"]), np.mean(per["displacement"]), np.mean(per["displacement_1s"]),
+                     entropy, size))
+    if not keypoints_all:
+        raise SystemExit(f"{folder}: no grasps to evaluate")
+    entropy, size = metrics.diversity(np.concatenate(keypoints_all))
+    overall = {
+        "grasps": len(pooled["contact"]),
+        "penetration_volume": float(np.mean(pooled["penetration_volume"])),
+        "contact_ratio": float(np.mean(pooled["contact"])),
+        "contact_ratio_2mm": float(np.mean(pooled["contact_2mm"])),
+        "displacement": float(np.mean(pooled["displacement"])),
+        "displacement_std": float(np.std(pooled["displacement"])),
+        "displacement_1s": float(np.mean(pooled["displacement_1s"])),
+        "displacement_1s_std": float(np.std(pooled["displacement_1s"])),
+        "entropy": entropy, "cluster_size": size,
+        "entropy_per_object": float(np.nanmean([r[7] for r in rows])),
+    }
+    lines = [
+        f"Measured on `{folder}` ({overall['grasps']} grasps on {len(rows)} held-out objects, up to {per_object} "
+        f"each; gravity -y; {(time.perf_counter() - started) / 60:.1f} min):",
+        "",
+        "| metric | value | target |", "|---|---:|---:|",
+        f"| penetration volume (cm³, mean) | {overall['penetration_volume']:.2f} | ≤ 2 |",
+        f"| contact ratio (strict / 2 mm) | {overall['contact_ratio']:.2f} / {overall['contact_ratio_2mm']:.2f} | 1.0 |",
+        f"| simulation displacement 0.15 s (cm, mean ± std) | {overall['displacement']:.2f} ± {overall['displacement_std']:.2f} | ≤ 2 |",
+        f"| simulation displacement 1 s (cm, mean ± std) | {overall['displacement_1s']:.2f} ± {overall['displacement_1s_std']:.2f} | - |",
+        f"| diversity entropy, all grasps pooled (max ln 20 = 3.00) | {overall['entropy']:.2f} | ≥ 2.8 |",
+        f"| cluster size (cm) | {overall['cluster_size']:.2f} | - |",
+        f"| diversity entropy per object (mean) | {overall['entropy_per_object']:.2f} | - |",
+        "",
+        "| object | grasps | pen. vol. cm³ | contact | contact 2 mm | disp. cm | disp. 1 s cm | entropy | cluster cm |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(f"| {r[0]} | {r[1]} | " + " | ".join(f"{v:.2f}" for v in r[2:]) + " |")
+    return lines, overall
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folder", type=Path, help="dataset folder (cgen-tool synth --out)")
+    parser.add_argument("--validation", type=Path, help="a dataset on held-out objects to measure")
+    parser.add_argument("--sheet", type=Path, default=ROOT / "docs" / "synthesis_contact_sheet.png")
+    parser.add_argument("--summary", type=Path, default=ROOT / "docs" / "synthesis_summary.md")
+    parser.add_argument("--seed", type=int, default=0, help="which grasps the sheet shows")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    captions = contact_sheet(args.folder, args.sheet, seed=args.seed)
+    lines, _ = summarise(args.folder)
+    doc = ["# Synthesised grasps: summary", "",
+           "Made by `scripts/dataset_report.py` from a `cgen-tool synth` dataset. Grasp-taxonomy templates",
+           "(`presets/grasps/`) are closed onto each object by optimisation against its SDF and kept only if",
+           "penetration ≤ 3 mm, ≥ 3 parts touch including the thumb, the object stays put in pybullet",
+           "under gravity and when pulled out of the hand (≤ 2 cm), and no near-duplicate was kept before.",
+           "", "## Training objects", ""] + lines
+    if args.validation:
+        vlines, _ = evaluate(args.validation)
+        doc += ["", "## Quality on validation objects", ""] + vlines
+    doc += ["", f"## Contact sheet", "",
+            f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
+            f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
+            "below the palm.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+    from cgen_tool.atomic import atomic_write
+
+    with atomic_write(args.summary, "w") as handle:
+        handle.write("\n".join(doc) + "\n")
+    print(f"wrote {args.sheet} and {args.summary}")
+
+
+if __name__ == "__main__":
+    main()

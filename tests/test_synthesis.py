@@ -1,0 +1,204 @@
+"""Grasp synthesis: the object SDF, closing a template onto an object, the filters,
+determinism, and the resumable dataset writer with its failure handling."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+import trimesh
+
+from cgen_tool import dataset, metrics
+from cgen_tool.grasp import ObjectMesh
+from cgen_tool.hand_model import HandModel
+from cgen_tool.object_sdf import ObjectSDF
+from cgen_tool.synthesis import SynthesisConfig, Synthesiser, load_templates, template_names
+
+# Small and quick: one batch of a few hands, a shorter optimisation.
+FAST = SynthesisConfig(batch=6, max_rounds=2, refine_steps=60, push_steps=15, sweep_steps=16,
+                       penetration_volume=False)
+Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])   # z-up primitive -> y-up
+
+
+def cylinder(radius=0.02, height=0.14) -> ObjectMesh:
+    mesh = trimesh.creation.cylinder(radius=radius, height=height, sections=48)
+    return ObjectMesh("cylinder", mesh.vertices @ Y_UP.T, mesh.faces.copy())
+
+
+def exact_sdf(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32)), nsamples=3).numpy()
+
+
+@pytest.fixture(scope="module")
+def hand() -> HandModel:
+    return HandModel.builtin("right")
+
+
+@pytest.fixture(scope="module")
+def synthesiser(hand) -> Synthesiser:
+    torch.set_num_threads(1)
+    return Synthesiser(hand, load_templates(["medium_wrap", "tripod"], hand), FAST)
+
+
+# ------------------------------------------------------------------------------ object SDF
+
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_object_sdf_matches_open3d_near_the_surface(shape):
+    mesh = trimesh.creation.box((0.08, 0.05, 0.12)) if shape == "box" else trimesh.creation.icosphere(4, 0.04)
+    sdf = ObjectSDF(mesh.vertices, mesh.faces)
+    assert sdf.watertight and max(sdf.grid.shape[2:]) <= 64
+    rng = np.random.default_rng(0)
+    surface, _ = trimesh.sample.sample_surface(mesh, 3000, seed=0)
+    near = surface + rng.normal(0.0, 0.004, surface.shape)
+    error = np.abs(sdf(torch.as_tensor(near, dtype=torch.float32)).numpy() - exact_sdf(mesh, near))
+    assert error.mean() < 2e-4 and np.quantile(error, 0.99) < 1.5e-3
+
+
+def test_object_sdf_far_points_keep_their_sign_and_bound_the_distance():
+    mesh = trimesh.creation.box((0.06, 0.06, 0.06))
+    sdf = ObjectSDF(mesh.vertices, mesh.faces)
+    far = np.random.default_rng(1).uniform(-0.3, 0.3, (2000, 3))
+    grid = sdf(torch.as_tensor(far, dtype=torch.float32)).numpy()
+    exact = exact_sdf(mesh, far)
+    assert np.all(np.sign(grid) == np.sign(exact))
+    assert np.all(grid >= exact - 1e-3)           # border value + distance to the box: never an underestimate
+
+
+def test_object_sdf_is_differentiable_and_points_outwards():
+    mesh = trimesh.creation.icosphere(4, 0.04)
+    sdf = ObjectSDF(mesh.vertices, mesh.faces)
+    p = torch.tensor([[0.05, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.0, -0.2]], requires_grad=True)
+    sdf(p).sum().backward()
+    radial = p.detach() / p.detach().norm(dim=1, keepdim=True)
+    cos = (p.grad * radial).sum(1) / p.grad.norm(dim=1)
+    assert torch.all(cos > 0.98)
+
+
+def test_open_mesh_falls_back_to_the_face_normal_sign():
+    mesh = trimesh.creation.box((0.06, 0.06, 0.06))
+    top = mesh.face_normals[:, 2] > 0.9
+    open_mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[~top], process=False)
+    sdf = ObjectSDF(open_mesh.vertices, open_mesh.faces)
+    assert not sdf.watertight
+    inside, outside = np.array([[0.0, 0.0, -0.01], [0.01, -0.01, 0.0]]), np.array([[0.05, 0.0, 0.0], [0.0, 0.0, -0.06]])
+    assert np.all(sdf.exact(inside) < 0) and np.all(sdf.exact(outside) > 0)
+
+
+# --------------------------------------------------------------------------------- templates
+
+def test_every_template_reads_and_suits_some_size(hand):
+    names = template_names()
+    assert len(names) >= 8
+    for template in load_templates(names, hand):
+        assert hand.limits.contains(template.closed_angles[None]) and hand.limits.contains(template.open_angles[None])
+        assert template.size_range[0] < template.size_range[1]
+        assert (13 in template.touch or 14 in template.touch or 15 in template.touch) == template.uses_thumb
+
+
+# --------------------------------------------------------------------------------- synthesis
+
+def contact_parts(hand: HandModel, vertices: np.ndarray, obj: ObjectMesh, tolerance=0.002) -> set[int]:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(obj.vertices.astype(np.float32)), o3d.core.Tensor(obj.faces.astype(np.uint32)))
+    d = scene.compute_signed_distance(o3d.core.Tensor(vertices.astype(np.float32)), nsamples=3).numpy()
+    labels = hand.part_labels.numpy()
+    return {int(p) for p in np.unique(labels[d <= tolerance])}, float(d.min())
+
+
+def test_a_wrap_closes_on_a_cylinder_and_passes_the_filters(hand, synthesiser):
+    obj = cylinder()
+    results = synthesiser.synthesise(obj, 2, seed=3)
+    assert results, "no grasp survived the filters"
+    for grasp, name, scores in results:
+        assert name in ("medium_wrap", "tripod")
+        posed = hand.skin(torch.as_tensor(grasp.pose[None], dtype=torch.float32), None,
+                          torch.as_tensor(grasp.trans[None], dtype=torch.float32))
+        vertices = posed.vertices[0].numpy().astype(np.float64)
+        parts, closest = contact_parts(hand, vertices, obj)
+        assert closest >= -0.003                              # penetration depth at most 3 mm
+        assert len(parts) >= 3 and parts & {13, 14, 15}       # at least 3 parts, the thumb among them
+        assert hand.limits.contains(hand.angles(torch.as_tensor(grasp.pose[None], dtype=torch.float32)), tol=1e-3)
+        shift = metrics.simulation_displacement(vertices, hand.faces.numpy(), obj.vertices, obj.faces,
+                                                gravity=(0.0, -9.8, 0.0))
+        assert shift <= 2.0 and scores["sim_displacement_cm"] <= 2.0
+
+
+def test_same_seed_gives_the_same_grasps(synthesiser):
+    obj = cylinder(0.018, 0.12)
+    first = synthesiser.synthesise(obj, 2, seed=11)
+    second = synthesiser.synthesise(obj, 2, seed=11)
+    assert first and len(first) == len(second)
+    for (a, ta, _), (b, tb, _) in zip(first, second):
+        assert ta == tb
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.trans, b.trans)
+
+
+# ----------------------------------------------------------------------------------- dataset
+
+def write_obj(path, mesh: trimesh.Trimesh) -> None:
+    mesh.export(path)
+
+
+@pytest.fixture()
+def small_objects(tmp_path):
+    folder = tmp_path / "objects"
+    folder.mkdir()
+    c = trimesh.creation.cylinder(radius=0.02, height=0.12, sections=32)
+    c.vertices = c.vertices @ Y_UP.T
+    write_obj(folder / "rod.obj", c)
+    write_obj(folder / "ball.obj", trimesh.creation.icosphere(3, 0.03))
+    (folder / "corrupt.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\nnot an obj at all\n")
+    return folder
+
+
+def fast_config() -> dict:
+    return {"batch": 6, "max_rounds": 1, "refine_steps": 40, "push_steps": 10, "sweep_steps": 12,
+            "penetration_volume": False}
+
+
+def test_dataset_records_a_corrupt_file_and_finishes_the_others(tmp_path, small_objects, monkeypatch, synthesiser):
+    monkeypatch.setitem(dataset._WORKER, "key", None)
+    specs = dataset.resolve_objects([str(small_objects)])
+    assert [s["name"] for s in specs] == ["ball", "corrupt", "rod"]
+    out = tmp_path / "data"
+    manifest = dataset.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
+                                          config=fast_config(), progress=False)
+    objects = manifest["objects"]
+    assert objects["corrupt"]["status"] == "failed" and "corrupt.obj" in objects["corrupt"]["error"]
+    assert objects["ball"]["status"] == objects["rod"]["status"] == "done"
+    on_disk = json.loads((out / "manifest.json").read_text())
+    assert on_disk["totals"]["failed"] == 1 and on_disk["totals"]["done"] == 2
+    rod = dataset.read_object(out / "rod.npz")
+    assert rod["points"].shape == (2048, 3) and rod["normals"].shape == (2048, 3)
+    assert rod["params"].shape[1] == 48 + 6 + 3 and len(rod["templates"]) == len(rod["params"])
+    assert rod["scores"].shape == (len(rod["params"]), len(rod["score_names"]))
+
+
+def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
+    specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] != "corrupt"]
+    out = tmp_path / "data"
+    kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(), progress=False)
+    dataset.synthesise_dataset(out, specs[:1], **kwargs)          # "stopped" after the first object
+    ran = []
+    real = dataset._run_object
+
+    def counting(out_dir, spec, per_object, seed):
+        ran.append(spec["name"])
+        return real(out_dir, spec, per_object, seed)
+
+    monkeypatch.setattr(dataset, "_run_object", counting)
+    manifest = dataset.synthesise_dataset(out, specs, **kwargs)
+    assert ran == [specs[1]["name"]]                             # the finished object was skipped
+    assert manifest["totals"]["done"] == 2
+    ran.clear()
+    dataset.synthesise_dataset(out, specs, **kwargs)
+    assert ran == []
+    with pytest.raises(Exception, match="other settings"):
+        dataset.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
