@@ -1,0 +1,66 @@
+"""Benchmark: recover ground-truth grasps from their own maps (maps -> solver -> hand).
+
+    python bench/recovery.py DATASET [--grasps 50] [--objects 10] [--preset balanced]
+
+DATASET is a synthesis folder (``cgen-tool synth``). For each ground-truth grasp its
+maps are computed, the solver starts from scratch, and the solved hand is compared
+with the ground truth: EPE (cm), AUC over 0-5 cm, F-score at 5 mm and 15 mm, seconds
+per grasp. ContactGen reports EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91 with MANO.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cgen_tool.contact_maps import maps_for_grasp
+from cgen_tool.hand_model import POSE_DIM, HandModel
+from cgen_tool.maps_cache import read_object_grasps
+from cgen_tool.metrics import recovery_metrics
+from cgen_tool.solver import ContactSolver
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--grasps", type=int, default=50)
+    parser.add_argument("--objects", type=int, default=10)
+    parser.add_argument("--preset", default="balanced")
+    args = parser.parse_args()
+
+    hand = HandModel.builtin()
+    solver = ContactSolver(hand)
+    s = hand.shape_dim
+    objects = list(read_object_grasps(args.dataset))
+    chosen = objects[:: max(1, len(objects) // args.objects)][: args.objects]
+    per_object = -(-args.grasps // len(chosen))
+    rows, seconds = [], 0.0
+    for name, points, normals, params in chosen:
+        p = torch.as_tensor(params[:per_object], dtype=hand.dtype)
+        with torch.no_grad():
+            gt = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
+        maps = [maps_for_grasp(points, normals, type(gt)(*(t[k:k + 1] for t in
+                               (gt.vertices, gt.joint_rotations, gt.joint_positions, gt.keypoints))), solver.sdf)
+                for k in range(len(p))]
+        start = time.perf_counter()
+        solved = solver.solve(maps, preset=args.preset)
+        seconds += time.perf_counter() - start
+        for k, g in enumerate(solved):
+            t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
+            pred = hand.skin(t(g.pose), t(g.shape), t(g.trans)).vertices[0].detach().numpy()
+            rows.append(recovery_metrics(pred, gt.vertices[k].numpy()))
+        print(f"{name:28s} {len(solved)} grasps, EPE {np.mean([r['epe'] for r in rows[-len(solved):]]):.2f} cm")
+    n = len(rows)
+    mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
+    print(f"{n} grasps on {len(chosen)} objects, preset {args.preset}")
+    print(f"EPE {mean['epe']:.2f} cm   AUC {mean['auc']:.3f}   F@5mm {mean['f5mm']:.3f}   F@15mm {mean['f15mm']:.3f}")
+    print(f"{seconds / n:.2f} s per grasp (batched per object)")
+    print("paper (MANO, GRAB): EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91")
+
+
+if __name__ == "__main__":
+    main()
