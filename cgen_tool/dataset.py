@@ -30,15 +30,13 @@ order or the number of workers.
 from __future__ import annotations
 
 import concurrent.futures as cf
-from concurrent.futures.process import BrokenProcessPool
 import json
-import math
 import multiprocessing
-import os
 import sys
 import time
 import traceback
 import zlib
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -175,7 +173,8 @@ def _worker_init(config: dict[str, Any], templates: list[str], threads: int = 1)
 
     hand = HandModel.builtin("right")
     config = dict(config)
-    config["wrap_diagonal_deg"] = tuple(config["wrap_diagonal_deg"])
+    for key in ("wrap_diagonal_deg", "hook_diagonal_deg"):
+        config[key] = tuple(config[key])
     config["gravity"] = tuple(config["gravity"])
     _WORKER["synth"] = Synthesiser(hand, load_templates(templates, hand), SynthesisConfig(**config))
     _WORKER["key"] = key
@@ -252,7 +251,9 @@ def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
         handle.write("\n")
 
 
-def _settings(per_object: int, seed: int, templates: list[str], config: dict[str, Any]) -> dict[str, Any]:
+def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
+    """What a resumed run must agree on: the request, not the synthesiser's defaults (those are
+    recorded per run, so a run resumed with a newer version of the code is still accepted)."""
     from .hand_model import HandModel
 
     hand = HandModel.builtin("right")
@@ -260,7 +261,7 @@ def _settings(per_object: int, seed: int, templates: list[str], config: dict[str
         "per_object": per_object, "seed": seed, "templates": templates, "points": N_POINTS,
         "hand": "builtin", "side": "right", "shape_dim": hand.shape_dim,
         "params_layout": f"pose[48] (MANO axis-angle) | shape[{hand.shape_dim}] | trans[3] (metres)",
-        "config": config,
+        "overrides": json.loads(json.dumps(overrides, sort_keys=True)),
     }
 
 
@@ -285,7 +286,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
 
     Returns the manifest. ``config`` overrides :class:`~cgen_tool.synthesis.SynthesisConfig`
     fields. A folder holding a run with other settings (seed, grasps per object,
-    templates, config) is refused rather than mixed.
+    templates, overrides) is refused rather than mixed; each run records the full config.
     """
     from .synthesis import SynthesisConfig, template_names
 
@@ -297,7 +298,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     full_config = asdict(SynthesisConfig(**(config or {})))
     full_config = json.loads(json.dumps(full_config))     # tuples -> lists, as they read back
     names = sorted(templates) if templates else template_names()
-    settings = _settings(per_object, seed, names, full_config)
+    settings = _settings(per_object, seed, names, config or {})
     manifest = read_manifest(out_dir)
     if manifest is None:
         manifest = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "settings": settings,
@@ -342,7 +343,8 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         if record["status"] == "failed":
             say(f"{record['name']}: failed: {record['error']}")
 
-    run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0}
+    run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0,
+           "config": full_config}
     manifest.setdefault("runs", []).append(run)
     wall = time.perf_counter()
     grasps_before = manifest["totals"]["grasps"]

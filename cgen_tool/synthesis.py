@@ -33,14 +33,13 @@ Everything is seeded: the same object, templates, config and seed give the same 
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,12 +49,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from . import metrics
+from .assets import sample_surface
 from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
 from .hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
 from .hand_model import HandModel
 from .hand_sdf import PiecewiseHandSDF
-from .assets import sample_surface
 from .object_sdf import DEFAULT_MARGIN, ObjectSDF
 from .paths import presets_dir
 from .presets import pose_from_spec, read_json
@@ -156,6 +155,7 @@ class SynthesisConfig:
     give_up_after: int = 2          # ... and after this many, stop when fewer than
     give_up_rate: float = 0.03      # this share of the hypotheses so far were accepted
     time_limit: float = 900.0       # seconds per object: no new batch is started after this
+    template_patience: int = 16     # hypotheses a template gets on an object without a success
     surface_samples: int = 4096     # candidate surface points
     sdf_resolution: int = 64        # grid points along the object's longest side, at least ...
     sdf_spacing: float = 0.003      # ... and as many as this spacing needs (thin walls), ...
@@ -164,9 +164,11 @@ class SynthesisConfig:
     approach_extra_palm: float = 0.03   # how far past the planned place power grasps may move in
     approach_extra: float = 0.01
     wrap_diagonal_deg: tuple[float, float] = (15.0, 45.0)   # handle axis from the palm's width axis
+    hook_diagonal_deg: tuple[float, float] = (-10.0, 10.0)  # ... for palm-free grasps (hook)
     antipodal_cos: float = 0.5      # gripped faces oppose within 60°
     sweep_steps: int = 24
     sweep_overshoot: float = 1.6    # the closing path runs to open + 1.6 (closed - open), clamped
+    sweep_self_depth: float = 0.001 # a finger also stops this deep in the palm or another finger
     refine_steps: int = 70
     push_steps: int = 20
     lr_angles: float = 0.02
@@ -457,6 +459,7 @@ class Synthesiser:
         kept_keypoints: list[np.ndarray] = []
         per_template = {t.name: 0 for t in self.templates}
         misfits: dict[int, int] = {}
+        tried_here: dict[int, int] = {}
         tried_before = sum(stats.tried.values())
         try:
             for round_ in range(cfg.max_rounds):
@@ -471,11 +474,16 @@ class Synthesiser:
                                        sdf, misfits)
                 if hyp is None:
                     break
-                for tname in hyp["template_names"]:
+                for ti, tname in zip(hyp["template_index"], hyp["template_names"]):
                     stats.count("tried", tname)
+                    tried_here[ti] = tried_here.get(ti, 0) + 1
                 angles, rot, trans = self._close(hyp, sdf, refine_points)
                 candidates = self._filter(hyp, angles, rot, trans, sdf, object_points, stats)
                 self._accept(candidates, n_grasps, kept, kept_keypoints, per_template, sdf, stability, stats)
+                # A template that keeps failing on this object stops taking slots from the others.
+                for ti in list(eligible):
+                    if tried_here.get(ti, 0) >= cfg.template_patience and per_template[self.templates[ti].name] == 0:
+                        eligible.remove(ti)
                 if log:
                     log(f"{obj.name}: {len(kept)}/{n_grasps} after {sum(stats.tried.values())} hypotheses")
         finally:
@@ -603,7 +611,8 @@ class Synthesiser:
             if power and clarity[i] > 0.5 and rng.random() < 0.85:
                 # A handle lies diagonally across the palm, from the index knuckle to the heel
                 # of the hand: put that hand direction along the least-curved surface direction.
-                phi = rng.uniform(*cfg.wrap_diagonal_deg) * math.pi / 180.0
+                # (a hook takes the handle square across the fingers)
+                phi = rng.uniform(*(cfg.wrap_diagonal_deg if t.palm_contact else cfg.hook_diagonal_deg)) * math.pi / 180.0
                 along = align @ np.array([-math.sin(phi), 0.0, math.cos(phi)])
                 cur = _unit(along - np.dot(along, n) * n)
                 target = axes[i] * (1 if rng.random() < 0.5 else -1)
@@ -670,20 +679,25 @@ class Synthesiser:
     def _sweep(self, start: torch.Tensor, target: torch.Tensor, rows: torch.Tensor, rot, trans,
                sdf: ObjectSDF) -> torch.Tensor:
         """Per finger, move the joints in ``rows`` ``[B, 15]`` from ``start`` towards ``target``
-        and stop just before any vertex of the finger enters the object."""
+        and stop just before any vertex of the finger enters the object, the palm or another
+        finger (a curl round a thin handle ends on the palm, not through it)."""
         cfg = self.config
         b = start.shape[0]
         ts = torch.linspace(0.0, 1.0, cfg.sweep_steps + 1, dtype=start.dtype)
         finger_of = torch.where(self.labels > 0, (self.labels - 1) // 3, torch.full_like(self.labels, -1))
         members = [finger_of == f for f in range(5)]
+        own = finger_of[self._self_vertices]
+        self_members = [own == f for f in range(5)]
         delta = torch.where(rows[..., None], target - start, torch.zeros_like(start))
         blocked = torch.zeros(b, 5, dtype=torch.bool)
         best = torch.zeros(b, 5, dtype=start.dtype)
         for t in ts[1:]:
-            world = self._world(self._local(start + t * delta).vertices, rot, trans)
-            s = sdf(world)                                                      # [B, V]
+            local = self._local(start + t * delta)
+            s = sdf(self._world(local.vertices, rot, trans))                   # [B, V]
+            inner = self._self_depths_per_vertex(local)                         # [B, S]
             for f in range(5):
-                blocked[:, f] |= s[:, members[f]].amin(1) < 0.0
+                hit = (s[:, members[f]].amin(1) < 0.0) | (inner[:, self_members[f]].amin(1) < -cfg.sweep_self_depth)
+                blocked[:, f] |= hit
                 best[:, f] = torch.where(blocked[:, f], best[:, f], t)
             if blocked.all():
                 break
@@ -833,13 +847,17 @@ class Synthesiser:
             })
         return candidates
 
+    def _self_depths_per_vertex(self, posed) -> torch.Tensor:
+        """``[B, S]`` signed distance of each sampled finger vertex to the nearest part it is not
+        attached to (negative: inside it)."""
+        idx = self._self_vertices
+        d = self.hand_sdf.part_distances(posed.vertices[:, idx], posed, cutoff=0.01)
+        allowed = self._adjacent[self.labels[idx]]
+        return torch.where(allowed[None], torch.full_like(d, 1.0), d).amin(-1)
+
     def _self_depths(self, posed) -> torch.Tensor:
         """``[B]`` deepest (most negative) signed distance of a finger vertex inside a non-adjacent part."""
-        idx = self._self_vertices
-        d = self.hand_sdf.part_distances(posed.vertices[:, idx], posed)
-        allowed = self._adjacent[self.labels[idx]]
-        d = torch.where(allowed[None], torch.full_like(d, 1.0), d)
-        return d.amin((1, 2))
+        return self._self_depths_per_vertex(posed).amin(1)
 
 
 def synthesise_object(obj: ObjectMesh, n_grasps: int, seed: int = 0, templates: Sequence[str] | None = None,
