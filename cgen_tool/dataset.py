@@ -32,7 +32,9 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import multiprocessing
+import signal
 import sys
+import threading
 import time
 import traceback
 import zlib
@@ -163,6 +165,17 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(config: dict[str, Any], templates: list[str], threads: int = 1) -> None:
     """Per process: one torch thread (two workers share two cores) and one synthesiser."""
     import torch
+
+    if multiprocessing.parent_process() is not None:
+        # A pool worker: Ctrl-C is the parent's to handle (it stops the workers), and a
+        # worker must not outlive its parent (Linux: ask for SIGTERM when the parent dies).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
     torch.set_num_threads(threads)
     key = json.dumps([config, templates], sort_keys=True)
@@ -348,6 +361,10 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     manifest.setdefault("runs", []).append(run)
     wall = time.perf_counter()
     grasps_before = manifest["totals"]["grasps"]
+    # `kill PID` stops a background run as cleanly as Ctrl-C: workers stopped, manifest intact.
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         if not todo:
             pass
@@ -366,11 +383,17 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     finally:
         if bar is not None:
             bar.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         run.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S"), wall_seconds=round(time.perf_counter() - wall, 1),
                    grasps=manifest["totals"]["grasps"] - grasps_before,
                    objects=sum(1 for spec in todo if manifest["objects"][spec["name"]].get("status") in ("done", "failed")))
         write_manifest(out_dir, manifest)
     return manifest
+
+
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _run_pool(out_dir: Path, todo: list[dict[str, Any]], per_object: int, seed: int, workers: int,
@@ -410,6 +433,16 @@ def _run_pool(out_dir: Path, todo: list[dict[str, Any]], per_object: int, seed: 
                         queue.insert(0, spec)       # run again in a fresh pool
                     running.clear()
                     break
+        except BaseException:
+            # Interrupted (Ctrl-C): stop the workers now; what they were running is not in the
+            # manifest yet, so a resumed run does it again.
+            processes = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.join(5)
+            raise
         finally:
             pool.shutdown(wait=not broken, cancel_futures=True)
 
