@@ -294,7 +294,8 @@ def _object_done(out_dir: Path, record: dict[str, Any] | None) -> bool:
 
 def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object: int = 20, seed: int = 0,
                        workers: int = 2, templates: list[str] | None = None, config: dict[str, Any] | None = None,
-                       retry_failed: bool = False, progress: bool = True, log=None) -> dict[str, Any]:
+                       retry_failed: bool = False, progress: bool = True, log=None,
+                       command: str | None = None) -> dict[str, Any]:
     """Synthesise ``per_object`` grasps on each object into ``out_dir``; resumes a previous run.
 
     Returns the manifest. ``config`` overrides :class:`~cgen_tool.synthesis.SynthesisConfig`
@@ -358,6 +359,8 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
 
     run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0,
            "config": full_config}
+    if command:
+        run["command"] = command
     manifest.setdefault("runs", []).append(run)
     wall = time.perf_counter()
     grasps_before = manifest["totals"]["grasps"]
@@ -508,7 +511,8 @@ def synth_command(out_dir: Path, object_items: tuple[str, ...], per_object: int,
     started = time.perf_counter()
     manifest = synthesise_dataset(out_dir, specs, per_object=per_object, seed=seed, workers=workers,
                                   templates=names, config=config, retry_failed=retry_failed,
-                                  log=lambda m: click.echo(m, err=True))
+                                  log=lambda m: click.echo(m, err=True),
+                                  command=" ".join(["cgen-tool", "synth", *sys.argv[2:]]) if sys.argv[1:2] == ["synth"] else None)
     totals = manifest["totals"]
     minutes = (time.perf_counter() - started) / 60.0
     click.echo(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} grasps "

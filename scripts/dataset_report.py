@@ -128,10 +128,15 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     totals = manifest["totals"]
     settings = manifest["settings"]
     wall = sum(r.get("wall_seconds", 0.0) for r in manifest.get("runs", []))
+    commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
     lines = [
-        f"Dataset `{folder}`: {totals['done']} objects done, {totals['failed']} failed, "
+        f"Dataset `{folder.name}`: {totals['done']} objects done, {totals['failed']} failed, "
         f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']}).",
         "",
+    ]
+    if commands:
+        lines += [f"Made with `{commands[0]}`" + (f" ({len(commands)} runs, resumed)" if len(commands) > 1 else "") + ".", ""]
+    lines += [
         f"Grasps per object: mean {np.mean(grasps_per_object or [0]):.1f}, "
         f"objects with none: {sum(g == 0 for g in grasps_per_object)}.",
     ]
@@ -211,9 +216,15 @@ def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
         "entropy_per_object": float(np.nanmean([r[7] for r in rows])),
     }
     lines = [
-        f"Measured on `{folder}` ({overall['grasps']} grasps on {len(rows)} held-out objects, up to {per_object} "
+        f"Measured on `{folder.name}` ({overall['grasps']} grasps on {len(rows)} held-out objects, up to {per_object} "
         f"each; gravity -y; {(time.perf_counter() - started) / 60:.1f} min):",
         "",
+    ]
+    manifest = dataset.read_manifest(folder)
+    commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
+    if commands:
+        lines += [f"Synthesised with `{commands[0]}`.", ""]
+    lines += [
         "| metric | value | target |", "|---|---:|---:|",
         f"| penetration volume (cm³, mean) | {overall['penetration_volume']:.2f} | ≤ 2 |",
         f"| contact ratio (strict / 2 mm) | {overall['contact_ratio']:.2f} / {overall['contact_ratio_2mm']:.2f} | 1.0 |",
@@ -250,7 +261,19 @@ def main() -> None:
            "", "## Training objects", ""] + lines
     if args.validation:
         vlines, _ = evaluate(args.validation)
-        doc += ["", "## Quality on validation objects", ""] + vlines
+        doc += ["", "## Quality on validation objects", ""] + vlines + [
+            "",
+            "Notes: per-object entropy is ln 20 whenever an object's 20 grasps are distinct (20 clusters for",
+            "20 grasps), so the pooled figure is the informative one. The 1 s horizon is large because the",
+            "hand is static: pybullet resolves the small interpenetration in a few steps and leaves no grip",
+            "force, so over a second most objects slide out unless caged or resting on the hand. It is",
+            "reported, not filtered on (`cgen-tool synth --long-sim` stores it per grasp).",
+        ]
+    doc += ["", "## Running the full synthesis", "",
+            "In the background, resumable: `nohup cgen-tool synth --out data/synth --objects train --per-object 10",
+            "--workers 2 > synth.log 2>&1 &`. Run the same command again to resume (finished objects are skipped,",
+            "failed ones too unless `--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. The folder feeds",
+            "`cgen_tool.maps_cache.build_maps_cache` directly (one `.npz` per object)."]
     doc += ["", f"## Contact sheet", "",
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
             f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "

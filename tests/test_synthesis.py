@@ -4,8 +4,6 @@ determinism, and the resumable dataset writer with its failure handling."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
-
 import numpy as np
 import open3d as o3d
 import pytest
