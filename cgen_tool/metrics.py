@@ -178,7 +178,7 @@ def contact_ratios(grasps: Sequence[ContactCase]) -> dict[str, float]:
 
 
 @contextlib.contextmanager
-def _silenced_stdout() -> Iterator[None]:
+def silenced_stdout() -> Iterator[None]:
     """Send file descriptor 1 to /dev/null (V-HACD prints its progress from C)."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -191,70 +191,86 @@ def _silenced_stdout() -> Iterator[None]:
         os.close(saved)
 
 
-def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in vertices]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    path.write_text("\n".join(lines) + "\n")
+class DropTest:
+    """The simulation test for one object, decomposed into convex parts once, so that each
+    hand tested against it costs only the stepping (see :func:`simulation_displacement`
+    for the protocol). Use as a context manager, or call :meth:`close`."""
 
+    def __init__(self, object_vertices: np.ndarray, object_faces: np.ndarray):
+        self._dir = tempfile.TemporaryDirectory(prefix="cgen_sim_")
+        self.decomposed: str | None = None
+        mesh = trimesh.Trimesh(np.asarray(object_vertices, np.float64), np.asarray(object_faces, np.int64), process=True)
+        if len(mesh.faces) == 0:
+            return
+        # The body's origin is put at the centre of mass, so its base position is the COM.
+        self.com = np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=np.float64)
+        centred = np.asarray(mesh.vertices) - self.com
+        self.scale = np.ptp(centred, axis=0) / _VHACD_BOX_M
+        if np.any(self.scale <= 0.0):
+            return                                  # flat: no volume to simulate
+        source, target = Path(self._dir.name) / "object.obj", Path(self._dir.name) / "object_vhacd.obj"
+        lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in centred / self.scale]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(mesh.faces)]
+        source.write_text("\n".join(lines) + "\n")
+        client = pybullet.connect(pybullet.DIRECT)
+        try:
+            with silenced_stdout():
+                pybullet.vhacd(str(source), str(target), str(Path(self._dir.name) / "vhacd.log"),
+                               resolution=_VHACD_RESOLUTION, physicsClientId=client)
+            if target.exists() and target.stat().st_size > 0:
+                self.decomposed = str(target)
+        finally:
+            pybullet.disconnect(physicsClientId=client)
 
-def _centre_of_mass(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Centre of mass of the solid if the mesh is closed, else the surface's area centroid."""
-    mesh = trimesh.Trimesh(vertices, faces, process=True)
-    if len(mesh.faces) == 0:
-        raise ValueError("the object has no triangles")
-    return np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=np.float64)
+    def __enter__(self) -> "DropTest":
+        return self
 
+    def __exit__(self, *exc) -> None:
+        self.close()
 
-def _simulate(
-    client: int,
-    workdir: Path,
-    hand_vertices: np.ndarray,
-    hand_faces: np.ndarray,
-    object_vertices: np.ndarray,
-    object_faces: np.ndarray,
-    steps: int,
-    gravity: tuple[float, float, float],
-) -> float:
-    time_step = 1.0 / 240.0
-    pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=time_step, physicsClientId=client)
-    pybullet.setGravity(*gravity, physicsClientId=client)
+    def close(self) -> None:
+        self._dir.cleanup()
 
-    hand_shape = pybullet.createCollisionShape(
-        pybullet.GEOM_MESH,
-        vertices=hand_vertices.tolist(),
-        indices=hand_faces.reshape(-1).tolist(),
-        flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH,
-        physicsClientId=client,
-    )
-    hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=hand_shape, physicsClientId=client)
-    pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
-
-    # The body's origin is put at the centre of mass, so its base position is the COM.
-    com = _centre_of_mass(object_vertices, object_faces)
-    centred = object_vertices - com
-    scale = np.ptp(centred, axis=0) / _VHACD_BOX_M
-    if np.any(scale <= 0.0):
-        raise ValueError("the object is flat: it has no volume to simulate")
-    source, decomposed = workdir / "object.obj", workdir / "object_vhacd.obj"
-    _write_obj(source, centred / scale, object_faces)
-    with _silenced_stdout():
-        pybullet.vhacd(
-            str(source), str(decomposed), str(workdir / "vhacd.log"),
-            resolution=_VHACD_RESOLUTION, physicsClientId=client,
-        )
-    object_shape = pybullet.createCollisionShape(
-        pybullet.GEOM_MESH, fileName=str(decomposed), meshScale=scale.tolist(), physicsClientId=client,
-    )
-    body = pybullet.createMultiBody(
-        baseMass=1.0, baseCollisionShapeIndex=object_shape, basePosition=com.tolist(), physicsClientId=client,
-    )
-    pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
-
-    start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-    for _ in range(steps):
-        pybullet.stepSimulation(physicsClientId=client)
-    end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-    return float(np.linalg.norm(end - start) * M_TO_CM)
+    def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray, steps: Sequence[int] = (35,),
+                     gravity: tuple[float, float, float] = (0.0, 0.0, -9.8),
+                     stop_above: float = float("inf")) -> list[float]:
+        """Displacement (cm) of the centre of mass after each horizon in ``steps`` (ascending,
+        in 1/240 s steps); once one exceeds ``stop_above`` the later ones read NaN. A failed
+        simulation reads :data:`FAILED_SIMULATION_CM` at every horizon."""
+        if self.decomposed is None:
+            return [FAILED_SIMULATION_CM] * len(steps)
+        client = pybullet.connect(pybullet.DIRECT)
+        try:
+            pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
+                                               physicsClientId=client)
+            pybullet.setGravity(*gravity, physicsClientId=client)
+            shape = pybullet.createCollisionShape(
+                pybullet.GEOM_MESH, vertices=np.asarray(hand_vertices, np.float64).tolist(),
+                indices=np.asarray(hand_faces, np.int64).reshape(-1).tolist(),
+                flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
+            hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
+            pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
+            object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
+                                                         meshScale=self.scale.tolist(), physicsClientId=client)
+            body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=object_shape,
+                                            basePosition=self.com.tolist(), physicsClientId=client)
+            pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
+            start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+            out, done = [], 0
+            for horizon in steps:
+                if out and out[-1] > stop_above:
+                    out.append(float("nan"))
+                    continue
+                for _ in range(horizon - done):
+                    pybullet.stepSimulation(physicsClientId=client)
+                done = horizon
+                end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+                out.append(float(np.linalg.norm(end - start) * M_TO_CM))
+            return out
+        except Exception:
+            return [FAILED_SIMULATION_CM] * len(steps)
+        finally:
+            pybullet.disconnect(physicsClientId=client)
 
 
 def simulation_displacement(
@@ -274,8 +290,9 @@ def simulation_displacement(
     dynamic, decomposed into convex parts by V-HACD (temporary files), mass 1 kg,
     lateral friction 3, restitution 0.5. After ``steps`` steps (35 ≈ 0.146 s, the
     papers' horizon; 240 = 1 s, stricter) the metric is the distance between the
-    object's initial and final centre of mass. A simulation that raises counts as
-    10 cm, as in the papers.
+    object's initial and final centre of mass. A simulation that fails (or an object
+    with no volume) counts as 10 cm, as in the papers. To test many hands against one
+    object, use :class:`DropTest` directly.
 
     Args:
         hand_vertices: ``[Vh, 3]`` metres. hand_faces: ``[Fh, 3]``.
@@ -283,20 +300,8 @@ def simulation_displacement(
         steps: number of 1/240 s steps.
         gravity: gravity vector, m/s².
     """
-    hand_vertices = np.asarray(hand_vertices, dtype=np.float64)
-    hand_faces = np.asarray(hand_faces, dtype=np.int64)
-    object_vertices = np.asarray(object_vertices, dtype=np.float64)
-    object_faces = np.asarray(object_faces, dtype=np.int64)
-    client = pybullet.connect(pybullet.DIRECT)
-    try:
-        with tempfile.TemporaryDirectory(prefix="cgen_sim_") as workdir:
-            return _simulate(
-                client, Path(workdir), hand_vertices, hand_faces, object_vertices, object_faces, steps, gravity,
-            )
-    except Exception:
-        return FAILED_SIMULATION_CM
-    finally:
-        pybullet.disconnect(physicsClientId=client)
+    with DropTest(object_vertices, object_faces) as test:
+        return test.displacement(hand_vertices, hand_faces, (steps,), gravity)[0]
 
 
 # ------------------------------------------------------------------------------ diversity

@@ -32,18 +32,14 @@ Everything is seeded: the same object, templates, config and seed give the same 
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import sys
-import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet
 import torch
 import trimesh
 from scipy.spatial import cKDTree
@@ -256,97 +252,6 @@ def surface_frames(points: np.ndarray, normals: np.ndarray, k: int = 24) -> tupl
 
 # --------------------------------------------------------------------------- physics
 
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """V-HACD prints from C; send file descriptor 1 to /dev/null meanwhile."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
-class StabilityTest:
-    """ObMan's simulation test (see :func:`cgen_tool.metrics.simulation_displacement`) with the
-    object's convex decomposition done once, so each hand costs only the stepping.
-
-    Same protocol: DIRECT mode, 150 solver iterations, 1/240 s steps, static concave hand
-    (friction 3, restitution 0), dynamic object of 1 kg from V-HACD (friction 3,
-    restitution 0.5) with its origin at the centre of mass; displacement of the centre
-    of mass in cm after each horizon in ``steps``. A failed simulation reads 10 cm.
-    """
-
-    BOX_M = 0.1  # V-HACD runs on the object stretched to this cube (see metrics._VHACD_BOX_M)
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        self._dir = tempfile.TemporaryDirectory(prefix="cgen_synth_")
-        mesh = trimesh.Trimesh(vertices, faces, process=True)
-        self.com = np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=np.float64)
-        centred = np.asarray(mesh.vertices) - self.com
-        self.scale = np.ptp(centred, axis=0) / self.BOX_M
-        self.decomposed: str | None = None
-        if np.all(self.scale > 0):
-            source = Path(self._dir.name) / "object.obj"
-            target = Path(self._dir.name) / "object_vhacd.obj"
-            lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in centred / self.scale]
-            lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(mesh.faces)]
-            source.write_text("\n".join(lines) + "\n")
-            client = pybullet.connect(pybullet.DIRECT)
-            try:
-                with _quiet_stdout():
-                    pybullet.vhacd(str(source), str(target), str(Path(self._dir.name) / "vhacd.log"),
-                                   resolution=10_000, physicsClientId=client)
-                if target.exists() and target.stat().st_size > 0:
-                    self.decomposed = str(target)
-            finally:
-                pybullet.disconnect(physicsClientId=client)
-
-    def close(self) -> None:
-        self._dir.cleanup()
-
-    def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
-                     steps: Sequence[int] = (35, 240), gravity=GRAVITY, stop_above: float = math.inf) -> list[float]:
-        """Displacement (cm) after each horizon in ``steps`` (ascending); once one exceeds
-        ``stop_above`` the simulation stops and later horizons read NaN."""
-        if self.decomposed is None:
-            return [metrics.FAILED_SIMULATION_CM] * len(steps)
-        client = pybullet.connect(pybullet.DIRECT)
-        try:
-            pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0, physicsClientId=client)
-            pybullet.setGravity(*gravity, physicsClientId=client)
-            shape = pybullet.createCollisionShape(
-                pybullet.GEOM_MESH, vertices=np.asarray(hand_vertices, np.float64).tolist(),
-                indices=np.asarray(hand_faces, np.int64).reshape(-1).tolist(),
-                flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
-            hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
-            pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
-            obj_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
-                                                      meshScale=self.scale.tolist(), physicsClientId=client)
-            body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=obj_shape,
-                                            basePosition=self.com.tolist(), physicsClientId=client)
-            pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
-            start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-            out, done = [], 0
-            for horizon in steps:
-                if out and out[-1] > stop_above:
-                    out.append(float("nan"))
-                    continue
-                for _ in range(horizon - done):
-                    pybullet.stepSimulation(physicsClientId=client)
-                done = horizon
-                end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-                out.append(float(np.linalg.norm(end - start) * metrics.M_TO_CM))
-            return out
-        except Exception:
-            return [metrics.FAILED_SIMULATION_CM] * len(steps)
-        finally:
-            pybullet.disconnect(physicsClientId=client)
-
-
 # ------------------------------------------------------------------------ synthesiser
 
 class Synthesiser:
@@ -451,7 +356,7 @@ class Synthesiser:
         axes, clarity = surface_frames(points, normals)
         object_points = torch.as_tensor(points[:: max(1, len(points) // 2048)], dtype=self.hand.dtype)
         refine_points = object_points[:: max(1, len(object_points) // 1024)]
-        stability = StabilityTest(sdf.vertices, sdf.faces)
+        stability = metrics.DropTest(sdf.vertices, sdf.faces)
         eligible = [i for i, t in enumerate(self.templates)
                     if np.any((thickness >= 0.9 * t.size_range[0])
                               & ((thickness <= 1.05 * t.size_range[1]) | (t.approach != "palm")))]
@@ -492,7 +397,7 @@ class Synthesiser:
         return kept
 
     def _accept(self, candidates: list[dict], n_grasps: int, kept: list, kept_keypoints: list, per_template: dict,
-                sdf: ObjectSDF, stability: StabilityTest, stats: SynthesisStats) -> None:
+                sdf: ObjectSDF, stability: metrics.DropTest, stats: SynthesisStats) -> None:
         """Take candidates that passed the geometric filters, template by template (the template
         with the fewest grasps so far first, its best candidate first), until ``n_grasps``:
         drop near-duplicates, simulate, score the penetration volume."""
