@@ -7,6 +7,7 @@ A results folder holds one subfolder per object with ``grasps.json`` (parameters
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Callable
 
@@ -40,22 +41,24 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     if simulate:
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
     keypoints = []
-    for grasp in grasps:
-        hand = hand_for(grasp.side)
-        posed = posed_hand(grasp, hand)
-        verts, faces = posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy()
-        try:
-            out["penetration_volume"].append(metrics.penetration_volume(verts, faces, obj.vertices, obj.faces))
-        except ValueError as exc:
-            raise CgenError(f"{obj.source or obj.name}: {exc}")
-        gap = metrics.contact_distance(verts, obj.vertices, obj.faces)
-        out["contact"].append(float(gap <= 0.0))
-        out["contact_2mm"].append(float(gap <= 0.002))
-        if simulate:
-            out["simulation_displacement"].append(metrics.simulation_displacement(verts, faces, obj.vertices, obj.faces, 35, GRAVITY))
-            out["simulation_displacement_1s"].append(metrics.simulation_displacement(verts, faces, obj.vertices, obj.faces, 240, GRAVITY))
-        kp = posed.keypoints[0].numpy()
-        keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)  # diversity compares right hands
+    with metrics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+        for grasp in grasps:
+            hand = hand_for(grasp.side)
+            posed = posed_hand(grasp, hand)
+            verts, faces = posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy()
+            try:
+                out["penetration_volume"].append(metrics.penetration_volume(verts, faces, obj.vertices, obj.faces))
+            except ValueError as exc:
+                raise CgenError(f"{obj.source or obj.name}: {exc}")
+            gap = metrics.contact_distance(verts, obj.vertices, obj.faces)
+            out["contact"].append(float(gap <= 0.0))
+            out["contact_2mm"].append(float(gap <= 0.002))
+            if simulate:
+                short, long = drop.displacement(verts, faces, (35, 240), GRAVITY)
+                out["simulation_displacement"].append(short)
+                out["simulation_displacement_1s"].append(long)
+            kp = posed.keypoints[0].numpy()
+            keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)  # diversity compares right hands
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
     entropy, size = metrics.diversity(result["keypoints"])
