@@ -10,6 +10,7 @@ import click
 from . import __version__, operators
 from .errors import CgenError
 from .dataset import synth_command
+from .grab import grab_import_command
 from .objects import objects_command
 from .training import train_command
 from .presets import preset_names
@@ -182,6 +183,7 @@ def batch(input_dir: Path, out_dir: Path, source_dir: Path | None, workers: int,
 cli.add_command(objects_command)
 cli.add_command(train_command, name="train")
 cli.add_command(synth_command, name="synth")
+cli.add_command(grab_import_command, name="grab-import")
 
 
 def main() -> None:

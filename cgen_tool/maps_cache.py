@@ -32,21 +32,59 @@ def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarr
                 yield str(data["name"]), data["points"], data["normals"], data["params"]
 
 
+def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
+    """The hand a folder's grasps are parameters of: the built-in one, or MANO for files
+    marked ``hand = "mano"`` (:mod:`cgen_tool.grab`). One kind per cache: direction maps
+    live in the hand's rest axes, and the two hands' axes differ."""
+    kinds = set()
+    for path in sorted(p for p in Path(folder).glob("*.npz") if not p.name.startswith(".")):
+        with np.load(path, allow_pickle=False) as data:
+            kinds.add(str(data["hand"]) if "hand" in data.files else "builtin")
+    if len(kinds) > 1:
+        raise CgenError(f"{folder}: mixes grasps of different hands ({', '.join(sorted(kinds))}); build one cache per hand")
+    if kinds == {"mano"}:
+        if mano_dir is None:
+            raise CgenError(f"{folder}: holds MANO grasps (grab-import); pass mano_dir, the folder with MANO_RIGHT.pkl")
+        from .mano import load_mano_asset
+
+        return HandModel(load_mano_asset(Path(mano_dir), "right"))
+    return HandModel.builtin("right")
+
+
 def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, seed: int = 0,
-                     batch: int = 16) -> MapsCache:
-    hand = HandModel.builtin("right")
-    sdf = PiecewiseHandSDF(hand)
+                     batch: int = 16, mano_dir: Path | None = None) -> MapsCache:
+    hand = dataset_hand(folder, mano_dir)
     s = hand.shape_dim
+    default = hand.default_shape()[0].numpy()
+    sdfs: dict[bytes, PiecewiseHandSDF] = {}
+
+    def sdf_for(shape: np.ndarray) -> PiecewiseHandSDF:
+        """The part SDFs at a grasp's own shape (imported hands differ per subject); a few kept."""
+        key = shape.astype(np.float64).tobytes()
+        if key not in sdfs:
+            if len(sdfs) >= 16:
+                sdfs.pop(next(iter(sdfs)))
+            same = np.array_equal(shape, default)
+            sdfs[key] = PiecewiseHandSDF(hand, None if same else torch.as_tensor(shape, dtype=hand.dtype)[None])
+        return sdfs[key]
+
     arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}
     names = []
     for obj_id, (name, points, normals, params) in enumerate(read_object_grasps(folder)):
         names.append(name)
+        if params.shape[1] != POSE_DIM + s + 3:
+            raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {POSE_DIM + s + 3}")
         pts = torch.as_tensor(points, dtype=hand.dtype)
-        for start in range(0, len(params), batch):
-            p = torch.as_tensor(params[start:start + batch], dtype=hand.dtype)
+        shapes = params[:, POSE_DIM:POSE_DIM + s]
+        start = 0   # batches end where the shape changes: one SDF per batch
+        while start < len(params):
+            same = (shapes[start:start + batch] == shapes[start]).all(1)
+            stop = start + (len(same) if same.all() else int(same.argmin()))
+            p = torch.as_tensor(params[start:stop], dtype=hand.dtype)
             with torch.no_grad():
                 posed = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
-                contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf)
+                contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf_for(shapes[start]))
+            start = stop
             k = len(p)
             arrays["points"].append(np.broadcast_to(points, (k, *points.shape)))
             arrays["normals"].append(np.broadcast_to(normals, (k, *normals.shape)))
