@@ -6,6 +6,8 @@ DATASET is a synthesis folder (``cgen-tool synth``). For each ground-truth grasp
 maps are computed, the solver starts from scratch, and the solved hand is compared
 with the ground truth: EPE (cm), AUC over 0-5 cm, F-score at 5 mm and 15 mm, seconds
 per grasp. ContactGen reports EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91 with MANO.
+It also checks what every solved hand must satisfy: joint angles inside the anatomical
+limits, and no finger deeper than 2 mm inside another part of the hand.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ def main() -> None:
     objects = list(read_object_grasps(args.dataset))
     chosen = objects[:: max(1, len(objects) // args.objects)][: args.objects]
     per_object = -(-args.grasps // len(chosen))
-    rows, seconds = [], 0.0
+    rows, seconds, penetration_mm, outside_limits = [], 0.0, [], 0
     for name, points, normals, params in chosen:
         p = torch.as_tensor(params[:per_object], dtype=hand.dtype)
         with torch.no_grad():
@@ -49,16 +51,22 @@ def main() -> None:
         start = time.perf_counter()
         solved = solver.solve(maps, preset=args.preset)
         seconds += time.perf_counter() - start
-        for k, g in enumerate(solved):
-            t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
-            pred = hand.skin(t(g.pose), t(g.shape), t(g.trans)).vertices[0].detach().numpy()
-            rows.append(recovery_metrics(pred, gt.vertices[k].numpy()))
+        t = lambda a: torch.as_tensor(np.stack(a), dtype=hand.dtype)  # noqa: E731
+        with torch.no_grad():
+            pose = t([g.pose for g in solved])
+            pred = hand.skin(pose, t([g.shape for g in solved]), t([g.trans for g in solved]))
+            outside_limits += int((hand.limit_violation(pose) > 1e-8).sum())
+        penetration_mm += [g.scores["self_depth_mm"] for g in solved]
+        for k in range(len(solved)):
+            rows.append(recovery_metrics(pred.vertices[k].numpy(), gt.vertices[k].numpy()))
         print(f"{name:28s} {len(solved)} grasps, EPE {np.mean([r['epe'] for r in rows[-len(solved):]]):.2f} cm")
     n = len(rows)
     mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
     print(f"{n} grasps on {len(chosen)} objects, preset {args.preset}")
     print(f"EPE {mean['epe']:.2f} cm   AUC {mean['auc']:.3f}   F@5mm {mean['f5mm']:.3f}   F@15mm {mean['f15mm']:.3f}")
     print(f"{seconds / n:.2f} s per grasp (batched per object)")
+    print(f"finger-finger penetration: max {max(penetration_mm):.2f} mm, mean {np.mean(penetration_mm):.2f} mm "
+          f"(limit 2 mm); {outside_limits} of {n} hands outside the joint limits")
     print("paper (MANO, GRAB): EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91")
 
 

@@ -34,6 +34,20 @@ KEYPOINT_NAMES = PART_NAMES + TIP_NAMES
 MIRROR = np.diag([1.0, 1.0, -1.0])
 
 
+def parts_that_may_overlap() -> np.ndarray:
+    """``[16, 16]`` True where the skins of two parts overlap in a healthy hand, so that one
+    lying inside the other is no self-penetration: a part and itself, parent and child,
+    the thumb's proximal phalanx and the palm (the palm holds the thenar muscles around
+    the thumb's metacarpal, whose own part is tiny), and the proximal phalanges of
+    neighbouring fingers, which the skin webs together."""
+    allowed = np.eye(NUM_JOINTS, dtype=bool)
+    pairs = [(child, parent) for child, parent in enumerate(JOINT_PARENTS) if parent >= 0]
+    pairs += [(14, 0), (1, 4), (4, 10), (10, 7)]
+    for a, b in pairs:
+        allowed[a, b] = allowed[b, a] = True
+    return allowed
+
+
 class ShapeSpace(Protocol):
     """Maps shape parameters ``[B, S]`` to offsets from the default rest shape."""
 

@@ -25,8 +25,8 @@ import torch
 from .contact_maps import part_directions
 from .errors import CgenError
 from .grasp import ContactMaps, Grasp
-from .hand_asset import JOINT_PARENTS, MIRROR, NUM_JOINTS
-from .hand_model import HandModel
+from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
+from .hand_model import HandModel, HandPose
 from .hand_sdf import PiecewiseHandSDF
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
@@ -143,7 +143,11 @@ class ContactSolver:
         data = _to_input(maps, self.hand.dtype)
         generator = torch.Generator().manual_seed(seed)
         rot, trans, angles, terms = self._optimise(data, preset, generator)
-        pose = self.hand.pose_from_angles(rot, angles).detach().numpy().astype(np.float64)
+        with torch.no_grad():
+            pose_t = self.hand.pose_from_angles(rot, angles)
+            posed = self.hand.skin(pose_t, self.shape.expand(len(pose_t), -1), trans)
+            terms["self_depth_mm"] = self.self_penetration_depth(posed) * 1000.0
+        pose = pose_t.numpy().astype(np.float64)
         trans_np = trans.detach().numpy().astype(np.float64)
         grasps = []
         for k, m in enumerate(maps):
@@ -155,6 +159,14 @@ class ContactSolver:
                                 trans=t, hand=self.hand.asset.name,
                                 maps=_mirror_maps(m) if side == "left" else m, scores=scores))
         return grasps
+
+    def self_penetration_depth(self, posed: HandPose) -> torch.Tensor:
+        """``[B]`` metres of the deepest hand vertex inside a part its skin may not overlap
+        (:func:`~cgen_tool.hand_asset.parts_that_may_overlap`): how far fingers pass
+        through each other or the palm. 0 when they do not."""
+        allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels]     # [V, 16]
+        d = self.sdf.part_distances(posed.vertices, posed, cutoff=0.01).masked_fill(allowed[None], 1.0)
+        return torch.clamp(-d.amin((1, 2)), min=0.0)
 
     # -- starts -----------------------------------------------------------------------
     def global_starts(self, data: SolverInput, count: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -306,11 +318,7 @@ class ContactSolver:
                 (part_idx := torch.nonzero(labels == p)[:, 0])[torch.randperm(len(part_idx), generator=g)[:per_part]]
                 for p in range(NUM_JOINTS)
             ])
-            # a part may touch itself and the parts it shares a joint with (skin blends there)
-            allowed = torch.eye(NUM_JOINTS, dtype=torch.bool)
-            for child, parent in enumerate(JOINT_PARENTS):
-                if parent >= 0:
-                    allowed[child, parent] = allowed[parent, child] = True
+            allowed = torch.as_tensor(parts_that_may_overlap())
             mask = (~allowed[labels[idx]]).to(self.hand.dtype)
             self._self_points[per_part] = (idx, mask)
         return self._self_points[per_part]

@@ -48,7 +48,7 @@ from . import metrics
 from .assets import sample_surface
 from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
-from .hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
+from .hand_asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
 from .hand_model import HandModel
 from .hand_sdf import PiecewiseHandSDF
 from .object_sdf import DEFAULT_MARGIN, ObjectSDF
@@ -286,25 +286,12 @@ class Synthesiser:
         pads = [np.where((labels == p) & (facing > 0.3))[0] for p in range(NUM_JOINTS)]
         self.pad_groups = [torch.as_tensor(g) for g in pads]
         self.palm_centre = np.asarray(rest_v[0].detach().numpy()[pads[0]].mean(0), dtype=np.float64)
-        self._adjacent = self._adjacency()
+        self._adjacent = torch.as_tensor(parts_that_may_overlap())
         self._self_vertices = self._self_sample()
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 
     # -- set-up ------------------------------------------------------------------------
-    def _adjacency(self) -> torch.Tensor:
-        """``[16, 16]`` True where two parts may overlap: the same part, parent and child, and
-        the thumb's proximal phalanx and the palm (the palm holds the thenar muscles around
-        the thumb's metacarpal, whose own part is tiny), and the proximal phalanges of
-        neighbouring fingers, which skin webs together."""
-        adj = torch.eye(NUM_JOINTS, dtype=torch.bool)
-        for child, parent in enumerate(JOINT_PARENTS):
-            if parent >= 0:
-                adj[child, parent] = adj[parent, child] = True
-        for a, b in ((14, 0), (1, 4), (4, 10), (10, 7)):
-            adj[a, b] = adj[b, a] = True
-        return adj
-
     def _self_sample(self) -> torch.Tensor:
         """Vertices checked for passing through other fingers: every third of the finger parts."""
         idx = torch.nonzero(self.labels > 0)[:, 0]

@@ -88,7 +88,20 @@ def test_solver_recovers_a_grasp_within_limits(hand, solver):
     posed = hand.skin(pose, trans=torch.as_tensor(grasp.trans, dtype=hand.dtype)[None])
     assert epe_cm(posed.vertices[0].numpy(), gt.vertices[0].numpy()) < 1.5
     assert grasp.scores["self"] < 0.01
+    assert grasp.scores["self_depth_mm"] <= 2.0
     assert set(grasp.scores) >= {"contact", "direction", "penetration", "regular", "self", "loss"}
+
+
+def test_self_penetration_depth_ignores_skin_that_overlaps_naturally(hand, solver):
+    """Webbed proximal phalanges and the thenar bulge overlap in every pose; a finger bent
+    through the palm does not."""
+    presets = torch.cat([load_pose(name, hand) for name in ("flat", "relaxed")])
+    depth = solver.self_penetration_depth(hand.skin(presets))
+    assert (depth < 0.002).all(), depth
+    angles = hand.angles(load_pose("fist", hand))
+    angles[:, 0:3, 0] = 2.6                      # index joints flexed 150 degrees: through the palm
+    through = hand.skin(hand.pose_from_angles(torch.zeros(1, 3, dtype=hand.dtype), angles))
+    assert solver.self_penetration_depth(through)[0] > 0.005
 
 
 def test_left_grasps_are_mirrored_right_ones(hand, solver):
