@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator
 
+import click
 import numpy as np
 import torch
 
@@ -52,7 +53,7 @@ def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
 
 
 def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, seed: int = 0,
-                     batch: int = 16, mano_dir: Path | None = None) -> MapsCache:
+                     batch: int = 16, mano_dir: Path | None = None, progress: bool = False) -> MapsCache:
     hand = dataset_hand(folder, mano_dir)
     s = hand.shape_dim
     default = hand.default_shape()[0].numpy()
@@ -70,7 +71,13 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
 
     arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}
     names = []
-    for obj_id, (name, points, normals, params) in enumerate(read_object_grasps(folder)):
+    objects = read_object_grasps(folder)
+    total = sum(1 for p in Path(folder).glob("*.npz") if not p.name.startswith("."))
+    if progress and total:
+        from tqdm import tqdm
+
+        objects = tqdm(objects, total=total, desc="maps", unit="object", dynamic_ncols=True)
+    for obj_id, (name, points, normals, params) in enumerate(objects):
         names.append(name)
         if params.shape[1] != POSE_DIM + s + 3:
             raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {POSE_DIM + s + 3}")
@@ -100,3 +107,23 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
     cache = MapsCache(**data, split=split, source=str(out_path))
     cache.save(out_path)
     return cache
+
+
+@click.command(name="maps")
+@click.argument("dataset", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--out", "out_path", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="The maps cache to write (.npz), for cgen-tool train --data.")
+@click.option("--val-fraction", type=click.FloatRange(0.0, 0.5), default=0.1, show_default=True,
+              help="Share of the objects held out for the validation loss.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the object split.")
+@click.option("--mano", "mano_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Folder with MANO_RIGHT.pkl, for datasets from grab-import.")
+def maps_command(dataset: Path, out_path: Path, val_fraction: float, seed: int, mano_dir: Path | None) -> None:
+    """Compute the contact maps of a grasp dataset (cgen-tool synth or grab-import) for training."""
+    from .atomic import ensure_writable_dir
+
+    ensure_writable_dir(out_path.parent)
+    cache = build_maps_cache(dataset, out_path, val_fraction, seed, mano_dir=mano_dir, progress=True)
+    n_val = int((cache.split == "val").sum())
+    click.echo(f"{len(cache.split)} grasps on {int(cache.object_id.max()) + 1} objects "
+               f"({n_val} of them on held-out objects) -> {out_path}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+from test_cli import assert_one_line_error, run_cli
 
 from cgen_tool.hand_model import HandModel
 from cgen_tool.maps_cache import build_maps_cache
@@ -11,8 +12,8 @@ from cgen_tool.presets import load_pose
 from cgen_tool.training import MapsCache
 
 
-def test_cache_holds_the_grasps_maps(tmp_path):
-    hand = HandModel.builtin("right")
+def write_box_dataset(folder, hand: HandModel) -> None:
+    """Four box objects, each with a relaxed hand resting on it and the same hand 30 cm away."""
     pose = load_pose("relaxed", hand)[0].numpy()
     palm = hand.skin(load_pose("relaxed", hand)).vertices[0].numpy()[hand.part_labels.numpy() == 0]
     for k in range(4):
@@ -21,9 +22,14 @@ def test_cache_holds_the_grasps_maps(tmp_path):
         points, face = trimesh.sample.sample_surface(box, 512, seed=k)
         near = np.concatenate([pose, hand.default_shape()[0].numpy(), [0.0, 0.0, 0.0]])
         far = np.concatenate([pose, hand.default_shape()[0].numpy(), [0.0, 0.3, 0.0]])
-        np.savez(tmp_path / f"obj{k}.npz", points=points.astype(np.float32),
+        np.savez(folder / f"obj{k}.npz", points=points.astype(np.float32),
                  normals=box.face_normals[face].astype(np.float32), params=np.stack([near, far]),
                  templates=np.array(["a", "b"]), name=f"obj{k}")
+
+
+def test_cache_holds_the_grasps_maps(tmp_path):
+    hand = HandModel.builtin("right")
+    write_box_dataset(tmp_path, hand)
     cache = build_maps_cache(tmp_path, tmp_path / "cache.npz", val_fraction=0.25)
     assert len(cache) == 8 and cache.n_points == 512
     assert set(cache.object_id[cache.split == "val"].tolist()).isdisjoint(cache.object_id[cache.split == "train"].tolist())
@@ -33,3 +39,20 @@ def test_cache_holds_the_grasps_maps(tmp_path):
     assert far.max() < 0.05                                   # 30 cm away: no contact
     reloaded = MapsCache.load(tmp_path / "cache.npz")
     np.testing.assert_allclose(reloaded.contact, cache.contact, atol=1e-3)
+
+
+def test_maps_command_writes_the_cache_train_reads(tmp_path, monkeypatch, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    write_box_dataset(data, HandModel.builtin("right"))
+    code, out, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "maps.npz"),
+                             "--val-fraction", "0.25")
+    assert code == 0, err
+    assert "8 grasps on 4 objects (2 of them on held-out objects)" in out
+    cache = MapsCache.load(tmp_path / "maps.npz")
+    assert len(cache) == 8 and (cache.split == "val").sum() == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, out, err = run_cli(monkeypatch, capsys, "maps", str(empty), "--out", str(tmp_path / "none.npz"))
+    assert_one_line_error(code, err, "no synthesised objects")
+    assert not (tmp_path / "none.npz").exists()
