@@ -43,6 +43,7 @@ test-blender: $(STAMP) sysdeps
 
 bench: $(STAMP) sysdeps
 	$(PY) bench/hand.py
+	$(PY) bench/generate.py
 
 # Rebuild the shipped hand asset from anny (installed by the dev extras).
 hand-asset: $(STAMP)

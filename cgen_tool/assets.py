@@ -37,9 +37,13 @@ TRIMESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 SUPPORTED_SUFFIXES = TRIMESH_SUFFIXES + USD_SUFFIXES
 
-# A hand-held object is between 1 cm and 1 m across; unit detection picks the first
-# of these units that puts the asset's largest extent in that range.
+# A hand-held object is between 1 cm and 1 m across, typically about a mug's 12 cm.
+# Unit detection picks, of the units that put the asset's largest extent in that
+# range, the one that puts it nearest (by ratio) to the typical size: an extent of
+# 10-100 fits both cm and mm, and "first fit" read every mm object under 10 cm as cm,
+# ten times too big; the nearest-ratio rule reads up to ~38 as cm and above as mm.
 PLAUSIBLE_EXTENT_M = (0.01, 1.0)
+TYPICAL_EXTENT_M = 0.12
 DETECTABLE_UNITS = ("m", "cm", "mm")
 # Below this ratio of smallest to largest bounding-box side the asset is flat: no
 # volume to grasp, and inside tests are meaningless.
@@ -119,15 +123,16 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
 def detect_units(extent: float) -> tuple[str, str]:
     """``(unit, note)`` for an asset whose largest extent is ``extent`` file units.
 
-    The rule: the first of m, cm, mm that puts the extent between 1 cm and 1 m. An
-    extent that fits none is read in m when tiny and in mm when huge, and the note
-    says the size is implausible either way.
+    The rule: of m, cm, mm, those that put the extent between 1 cm and 1 m, the one
+    nearest by ratio to a typical 12 cm. An extent that fits none is read in m when
+    tiny and in mm when huge, and the note says the size is implausible either way.
     """
     low, high = PLAUSIBLE_EXTENT_M
-    for unit in DETECTABLE_UNITS:
-        if low <= extent * UNITS[unit] <= high:
-            size = extent * UNITS[unit] * 100
-            return unit, f"units: assumed {unit} (largest extent {extent:g} file units = {size:.3g} cm); pass units to override"
+    fits = [unit for unit in DETECTABLE_UNITS if low <= extent * UNITS[unit] <= high]
+    if fits:
+        unit = min(fits, key=lambda u: abs(np.log(extent * UNITS[u] / TYPICAL_EXTENT_M)))
+        size = extent * UNITS[unit] * 100
+        return unit, f"units: assumed {unit} (largest extent {extent:g} file units = {size:.3g} cm); pass units to override"
     unit = "m" if extent * UNITS["m"] < low else "mm"
     size = extent * UNITS[unit] * 100
     return unit, (

@@ -35,6 +35,24 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     return folder
 
 
+def check_writable_dir(path: str | os.PathLike) -> Path:
+    """Check, without creating anything, that the folder ``path`` exists or could be made.
+
+    For commands that read and compute before they write: a bad ``--out`` fails before
+    the work is spent, and a failure elsewhere leaves no empty output folder behind.
+    Walks up to the nearest existing ancestor, which must be a writable folder.
+    """
+    folder = Path(path)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise CgenError(f"{folder}: output folder is not writable ({existing} is not a folder)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise CgenError(f"{folder}: output folder is not writable (permission denied on {existing})")
+    return folder
+
+
 @contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     """Open a temporary file beside ``path``; on success fsync it and rename it over ``path``.

@@ -11,6 +11,7 @@ from . import __version__, operators
 from .errors import CgenError
 from .dataset import synth_command
 from .grab import grab_import_command
+from .maps_cache import maps_command
 from .objects import objects_command
 from .training import train_command
 from .presets import preset_names
@@ -125,6 +126,7 @@ def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: in
     """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
     stage, meshes, parameters and previews under OUT/<object name>/."""
     from .assets import load_object
+    from .atomic import check_writable_dir
     from .batch import Worker
     from .generation import GenerateRequest, generate_grasps, load_generator
     from .results import check_options, write_object_results
@@ -132,6 +134,7 @@ def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: in
 
     options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
     check_options(options)
+    check_writable_dir(out_dir)
     loaded = load_object(object_path, units=units)
     if loaded.note:
         click.echo(f"{object_path}: {loaded.note}", err=True)
@@ -184,6 +187,7 @@ cli.add_command(objects_command)
 cli.add_command(train_command, name="train")
 cli.add_command(synth_command, name="synth")
 cli.add_command(grab_import_command, name="grab-import")
+cli.add_command(maps_command, name="maps")
 
 
 def main() -> None:

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 import open3d as o3d
-import pybullet
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -177,6 +176,14 @@ def contact_ratios(grasps: Sequence[ContactCase]) -> dict[str, float]:
 # ------------------------------------------------------------------ physics simulation
 
 
+def _pybullet() -> Any:
+    """pybullet, imported on first use: its import prints a build-time banner on stderr,
+    which would break the one-line errors of every command that merely imports this module."""
+    import pybullet
+
+    return pybullet
+
+
 @contextlib.contextmanager
 def silenced_stdout() -> Iterator[None]:
     """Send file descriptor 1 to /dev/null (V-HACD prints its progress from C)."""
@@ -212,6 +219,7 @@ class DropTest:
         lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in centred / self.scale]
         lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(mesh.faces)]
         source.write_text("\n".join(lines) + "\n")
+        pybullet = _pybullet()
         client = pybullet.connect(pybullet.DIRECT)
         try:
             with silenced_stdout():
@@ -239,6 +247,7 @@ class DropTest:
         simulation reads :data:`FAILED_SIMULATION_CM` at every horizon."""
         if self.decomposed is None:
             return [FAILED_SIMULATION_CM] * len(steps)
+        pybullet = _pybullet()
         client = pybullet.connect(pybullet.DIRECT)
         try:
             pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,

@@ -127,8 +127,8 @@ def test_a_120_unit_mesh_is_detected_as_millimetres_and_units_override(tmp_path)
 
 
 @pytest.mark.parametrize("extent, unit, plausible", [
-    (0.1, "m", True), (1.0, "m", True), (10.0, "cm", True), (100.0, "cm", True),
-    (120.0, "mm", True), (1000.0, "mm", True), (0.001, "m", False), (5000.0, "mm", False),
+    (0.1, "m", True), (1.0, "m", True), (10.0, "cm", True), (30.0, "cm", True), (60.0, "mm", True),
+    (100.0, "mm", True), (120.0, "mm", True), (1000.0, "mm", True), (0.001, "m", False), (5000.0, "mm", False),
 ])
 def test_unit_rule(extent, unit, plausible):
     chosen, note = detect_units(extent)

@@ -3,7 +3,9 @@ the pipeline from an object file to a validated USD stage and in-limit hands is)
 
 from __future__ import annotations
 
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,10 +60,111 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
 def test_generate_bad_inputs(monkeypatch, capsys, tmp_path, tiny_model):
     missing = tmp_path / "nope.obj"
     code, out = run(monkeypatch, capsys, "generate", str(missing), "--model", str(tiny_model), "--out", str(tmp_path / "o"))
-    assert code == 1 and "nope.obj" in out.err and "Traceback" not in out.err
+    assert_clean_failure(code, out.err, tmp_path / "o", "nope.obj", "file not found")
     obj = tmp_path / "box.obj"
     trimesh.creation.box([60.0, 40.0, 30.0]).export(obj)  # millimetres
     code, out = run(monkeypatch, capsys, "generate", str(obj), "--model", str(tmp_path / "none.pt"),
                     "--out", str(tmp_path / "o"))
     assert code == 1 and "none.pt" in out.err
     assert not (tmp_path / "o").exists()
+
+
+def assert_clean_failure(code: int, err: str, out_dir, *needles: str) -> None:
+    """The contract for bad input: non-zero exit, one ``error:`` line naming the problem,
+    no traceback, and no output folder left behind."""
+    lines = [line for line in err.strip().splitlines() if line]
+    assert code != 0 and "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    assert not out_dir.exists()
+
+
+def write_huge_ply(path, n_faces: int) -> None:
+    """A binary PLY of ``n_faces`` triangles over one tetrahedron's vertices: over a
+    million faces in ~13 MB, written in well under a second."""
+    vertices = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], "<f4")
+    faces = np.zeros(n_faces, np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    faces["n"] = 3
+    faces["v"] = np.tile([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], (n_faces // 4 + 1, 1))[:n_faces]
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+              f"property float z\nelement face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n")
+    path.write_bytes(header.encode() + vertices.tobytes() + faces.tobytes())
+
+
+BAD_OBJECTS = {
+    "corrupt.ply": (b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nend_header\n\x01\xff",
+                    "cannot read"),
+    "empty.obj": (b"", "no triangle geometry"),
+    "nan.obj": (b"v 0 0 0\nv nan 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n", "NaN"),
+    "huge.ply": (None, "too many faces (1,000,002 > limit 1,000,000)"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_OBJECTS))
+def test_generate_refuses_bad_objects_in_one_line(monkeypatch, capsys, tmp_path, tiny_model, name):
+    content, needle = BAD_OBJECTS[name]
+    path = tmp_path / name
+    if content is None:
+        write_huge_ply(path, 1_000_002)
+    else:
+        path.write_bytes(content)
+    out_dir = tmp_path / "out"
+    code, out = run(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
+                    "--preset", "fast", "--out", str(out_dir))
+    assert_clean_failure(code, out.err, out_dir, name, needle)
+
+
+def test_generate_refuses_an_unwritable_out_before_any_work(monkeypatch, capsys, tmp_path, tiny_model):
+    obj = tmp_path / "can.ply"
+    trimesh.creation.cylinder(radius=0.035, height=0.12, sections=24).export(obj)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+
+    def no_generation(*args, **kwargs):
+        raise AssertionError("grasps were generated for an output folder that cannot exist")
+
+    monkeypatch.setattr("cgen_tool.generation.generate_grasps", no_generation)
+    for out_dir in (blocker, blocker / "sub"):
+        code, out = run(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "1",
+                        "--preset", "fast", "--out", str(out_dir))
+        assert code != 0 and "Traceback" not in out.err
+        lines = out.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and "a_file" in lines[0], out.err
+        assert "not writable" in lines[0] or "not a folder" in lines[0]
+        assert blocker.read_text() == "not a folder"
+
+
+def test_generate_on_an_open_mesh_in_millimetres(monkeypatch, capsys, tmp_path, tiny_model):
+    """An open bowl modelled in mm, no --units: a warning line, units detected and reported,
+    and a grasp at metre scale (one generation run covers both, to keep the test short)."""
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=50.0)
+    bowl = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] < 30.0])
+    path = tmp_path / "bowl_mm.stl"
+    bowl.export(path)
+    code, out = run(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
+                    "--preset", "fast", "--no-previews", "--out", str(tmp_path / "out"))
+    assert code == 0, out.err
+    note = [line for line in out.err.splitlines() if line.startswith(str(path))]
+    assert len(note) == 1 and "assumed mm" in note[0] and "warning: open or non-manifold" in note[0], out.err
+    folder = tmp_path / "out" / "bowl_mm"
+    assert len(read_params(folder / "grasps.json")) == 1
+    obj = trimesh.load(folder / "object.obj", force="mesh", process=False)
+    assert obj.extents.max() == pytest.approx(0.1, abs=2e-3)
+    hand = trimesh.load(folder / "hand_000.obj", force="mesh", process=False)
+    assert 0.08 < hand.extents.max() < 0.3                                  # a hand, in metres
+    assert np.linalg.norm(hand.vertices.mean(0) - obj.bounds.mean(0)) < 0.2  # beside the bowl, not 1000x off
+
+
+def test_console_script_prints_only_the_error_line(tmp_path):
+    """Through the installed entry point, so that output below Python's sys.stderr (a C
+    library's banner at import) would show: stderr must hold the error line alone."""
+    bad = tmp_path / "corrupt.ply"
+    bad.write_bytes(BAD_OBJECTS["corrupt.ply"][0])
+    exe = Path(sys.executable).with_name("cgen-tool")
+    result = subprocess.run([str(exe), "generate", str(bad), "--out", str(tmp_path / "out")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: cannot read PLY file"), result.stderr
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,153 @@
+"""Benchmark: `cgen-tool generate` end to end on the demo's mug, 20 grasps vs 1, same run.
+
+    python bench/generate.py [--samples 20] [--preset balanced] [--threads N] [--out DIR]
+
+Runs what ``cgen-tool generate mug.obj -n 20 --preset balanced`` runs, through the
+library: load (object file, shipped model, hand and solver), sample maps (surface
+points and CVAE), solve (contact solver), write (USD stage, meshes, parameters,
+previews). The object is the bundled mug the demo generates on, written once as an
+OBJ so that loading goes through the same reader as a user's asset. The first run is
+cold, like a fresh CLI process; a 1-grasp run after it is the reference. Prints wall
+and CPU seconds per stage (CPU time shows the cost when other jobs share the cores),
+the ratio to the 30 s target, and peak resident memory.
+"""
+
+from __future__ import annotations
+
+import time
+
+_START = time.perf_counter()   # before the heavy imports: the CLI pays for them too
+
+import argparse
+import os
+import resource
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import trimesh
+
+from cgen_tool.assets import load_object
+from cgen_tool.batch import Worker
+from cgen_tool.generation import GenerateRequest, generate_grasps, load_generator
+from cgen_tool.objects import build_object, library
+from cgen_tool.operators import DEMO_OBJECT
+from cgen_tool.results import ExportOptions, write_object_results
+from cgen_tool.solver import ContactSolver
+
+TARGET_S = 30.0
+STAGES = ("load", "sample maps", "solve", "write")
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def current_rss_mib() -> float:
+    """Resident memory now, to show what the run adds on top of the imports."""
+    with open("/proc/self/statm") as handle:
+        return int(handle.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def clock() -> tuple[float, float]:
+    """(wall, CPU) seconds now. CPU time (all threads) says what a stage costs even when
+    other jobs share the cores and stretch the wall time."""
+    return time.perf_counter(), time.process_time()
+
+
+@dataclass
+class Run:
+    """Wall and CPU seconds per stage of one pipeline run, and the peak memory after each stage."""
+
+    wall: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
+    peak_mib: dict[str, float] = field(default_factory=dict)
+
+    def add(self, stage: str, start: tuple[float, float], end: tuple[float, float]) -> None:
+        self.wall[stage] = self.wall.get(stage, 0.0) + end[0] - start[0]
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + end[1] - start[1]
+        self.peak_mib[stage] = peak_rss_mib()
+
+    @property
+    def total(self) -> float:
+        return sum(self.wall.values())
+
+    @property
+    def total_cpu(self) -> float:
+        return sum(self.cpu.values())
+
+
+def pipeline(asset: Path, out_dir: Path, samples: int, preset: str) -> Run:
+    """One `generate` run, timed per stage; the solver is wrapped so that sampling and
+    solving, both inside :func:`generate_grasps`, are told apart without copying it."""
+    run = Run()
+    t = clock()
+    loaded = load_object(asset)
+    model = load_generator()
+    worker = Worker()
+    solver = ContactSolver(worker.hand_for("right"))
+    loaded_at = clock()
+    run.add("load", t, loaded_at)
+
+    solve = solver.solve
+
+    def timed_solve(*args, **kwargs):
+        """Everything before the first solve is sampling; solves of left and right add up."""
+        begin = clock()
+        if "sample maps" not in run.wall:
+            run.add("sample maps", loaded_at, begin)
+        try:
+            return solve(*args, **kwargs)
+        finally:
+            run.add("solve", begin, clock())
+
+    solver.solve = timed_solve   # instance attribute: generate_grasps calls it
+    request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset)
+    grasps = generate_grasps(loaded.mesh, model, solver, request)
+    t = clock()
+    write_object_results(out_dir, asset.stem, loaded.mesh, grasps, worker.hand_for, ExportOptions())
+    run.add("write", t, clock())
+    assert len(grasps) == samples
+    return run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--out", type=Path, help="Keep the results here [default: a temporary folder].")
+    parser.add_argument("--threads", type=int, help="torch threads [default: torch's, one per core].")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    imports = time.perf_counter() - _START
+    after_imports = current_rss_mib()
+
+    with tempfile.TemporaryDirectory(prefix="bench_generate_") as temp:
+        root = args.out or Path(temp)
+        root.mkdir(parents=True, exist_ok=True)
+        spec = next(s for s in library("val") if s.name == DEMO_OBJECT)
+        mug = build_object(spec)
+        asset = root / "mug.obj"
+        trimesh.Trimesh(mug.vertices, mug.faces, process=False).export(asset)
+        runs = {args.samples: pipeline(asset, root / f"n{args.samples}", args.samples, args.preset),
+                1: pipeline(asset, root / "n1", 1, args.preset)}
+
+    print(f"threads {torch.get_num_threads()}, preset {args.preset}, object {DEMO_OBJECT} "
+          f"({len(mug.faces)} faces), imports {imports:.2f} s, load average {os.getloadavg()[0]:.1f}")
+    big, one = runs[args.samples], runs[1]
+    print(f"{'stage':<12} {f'{args.samples} grasps (cold)':>18} {'(CPU)':>9} {'1 grasp (warm)':>16} {'(CPU)':>9} "
+          f"{'peak RSS':>10}")
+    for stage in STAGES:
+        print(f"{stage:<12} {big.wall[stage]:16.2f} s {big.cpu[stage]:7.2f} s {one.wall[stage]:14.2f} s "
+              f"{one.cpu[stage]:7.2f} s {big.peak_mib[stage]:6.0f} MiB")
+    print(f"{'total':<12} {big.total:16.2f} s {big.total_cpu:7.2f} s {one.total:14.2f} s {one.total_cpu:7.2f} s")
+    print(f"{args.samples} grasps / {TARGET_S:.0f} s target = {big.total / TARGET_S:.2f} "
+          f"(with imports {(big.total + imports) / TARGET_S:.2f}); "
+          f"{big.total / args.samples:.2f} s per grasp vs {one.total:.2f} s for one")
+    print(f"memory: {after_imports:.0f} MiB resident after imports, peak {peak_rss_mib():.0f} MiB (ru_maxrss)")
+
+if __name__ == "__main__":
+    main()
