@@ -473,6 +473,19 @@ def iter_objects(out_dir: Path):
             yield read_object(Path(out_dir) / record["file"])
 
 
+def object_grasps(out_dir: Path, per_object: int | None = None):
+    """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation`:
+    the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""
+    from .grasp import Grasp
+
+    shape_dim = read_manifest(out_dir)["settings"]["shape_dim"] if read_manifest(out_dir) else 0
+    for obj in iter_objects(out_dir):
+        params = obj["params"][:per_object]
+        grasps = [Grasp("right", p[:48].astype(np.float64), p[48:48 + shape_dim].astype(np.float64),
+                        p[48 + shape_dim:].astype(np.float64)) for p in params]
+        yield obj["name"], build_mesh(obj["spec"]), grasps
+
+
 # ------------------------------------------------------------------------------ command
 
 @click.command("synth")

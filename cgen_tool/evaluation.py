@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -66,17 +66,11 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     return result
 
 
-def evaluate_folder(results_dir: Path, simulate: bool = True, progress=None) -> dict[str, dict[str, float]]:
-    """Evaluate every object subfolder; returns :func:`metrics.summarise`'s per-object and
-    overall figures, with the diversity of all grasps pooled in ``overall``."""
-    from exporters.params import read_params
-
-    from .assets import load_object
-
-    results_dir = Path(results_dir)
-    folders = sorted(p for p in results_dir.iterdir() if (p / GRASPS_FILE).exists()) if results_dir.is_dir() else []
-    if not folders:
-        raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
+def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True
+                     ) -> dict[str, dict[str, float]]:
+    """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
+    figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
+    ``cluster_size_pooled``: the papers' figures, measured over a whole test set)."""
     hands: dict[str, HandModel] = {}
 
     def hand_for(side: str) -> HandModel:
@@ -85,15 +79,33 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress=None) -> 
         return hands[side]
 
     per_object, pooled = {}, []
-    for folder in (progress(folders) if progress else folders):
-        obj = load_object(folder / OBJECT_FILE, units="m").mesh
-        result = evaluate_grasps(obj, read_params(folder / GRASPS_FILE), hand_for, simulate)
+    for name, obj, grasps in items:
+        if not grasps:
+            continue
+        result = evaluate_grasps(obj, grasps, hand_for, simulate)
         pooled.append(result.pop("keypoints"))
-        per_object[folder.name] = result
+        per_object[name] = result
+    if not per_object:
+        raise CgenError("no grasps to evaluate")
     summary = metrics.summarise(per_object)
     entropy, size = metrics.diversity(np.concatenate(pooled))
     summary["overall"]["entropy_pooled"], summary["overall"]["cluster_size_pooled"] = entropy, size
     return summary
+
+
+def evaluate_folder(results_dir: Path, simulate: bool = True, progress=None) -> dict[str, dict[str, float]]:
+    """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`)."""
+    from exporters.params import read_params
+
+    from .assets import load_object
+
+    results_dir = Path(results_dir)
+    folders = sorted(p for p in results_dir.iterdir() if (p / GRASPS_FILE).exists()) if results_dir.is_dir() else []
+    if not folders:
+        raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
+    items = ((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, read_params(folder / GRASPS_FILE))
+             for folder in (progress(folders) if progress else folders))
+    return evaluate_objects(items, simulate)
 
 
 def format_table(summary: dict[str, dict[str, float]]) -> str:
@@ -108,3 +120,40 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
         cells = " ".join(f"{row.get(k, float('nan')):>9.3f}" for k, _ in columns)
         lines.append(f"{name:<{width}} {cells}")
     return "\n".join(lines)
+
+
+# Literature figures (ContactGen on GRAB, DESIGN.md) beside which our figures are printed.
+PAPER = {"penetration_volume": 2.72, "contact": 0.96, "simulation_displacement": 2.16,
+         "entropy_pooled": 2.88, "cluster_size_pooled": 4.11}
+
+
+def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, dict[str, float]] | None = None,
+                   reference_name: str = "reference") -> list[str]:
+    """The overall figures as a Markdown table beside the paper's (and, optionally, a
+    second summary's), then one row per object."""
+    o = summary["overall"]
+    rows = [("penetration volume (cm³, mean)", "penetration_volume"), ("contact ratio", "contact"),
+            ("contact ratio within 2 mm", "contact_2mm"),
+            ("simulation displacement 0.15 s (cm, mean)", "simulation_displacement"),
+            ("simulation displacement 1 s (cm, mean)", "simulation_displacement_1s"),
+            ("entropy, all grasps pooled (max ln 20 = 3.00)", "entropy_pooled"),
+            ("cluster size, all grasps pooled (cm)", "cluster_size_pooled")]
+    head = "| metric | value |" + (f" {reference_name} |" if reference else "") + " ContactGen paper |"
+    lines = [head, "|---|---:|" + ("---:|" if reference else "") + "---:|"]
+    for label, key in rows:
+        if key not in o:
+            continue
+        cells = [f"{o[key]:.2f}"]
+        if reference:
+            cells.append(f"{reference['overall'].get(key, float('nan')):.2f}")
+        cells.append(f"{PAPER[key]:.2f}" if key in PAPER else "-")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    short = {"penetration_volume": "pen. cm³", "contact": "contact", "contact_2mm": "contact 2 mm",
+             "simulation_displacement": "sim. cm", "simulation_displacement_1s": "sim. 1 s cm",
+             "entropy": "entropy", "cluster_size": "cluster cm"}
+    keys = [k for _, k in rows[:5] if k in o] + ["entropy", "cluster_size"]
+    lines += ["", "| object | " + " | ".join(short[k] for k in keys) + " |", "|---|" + "---:|" * len(keys)]
+    for name, row in summary.items():
+        if name != "overall":
+            lines.append(f"| {name} | " + " | ".join(f"{row.get(k, float('nan')):.2f}" for k in keys) + " |")
+    return lines

@@ -28,12 +28,11 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cgen_tool import dataset, metrics, render  # noqa: E402
+from cgen_tool import dataset, evaluation, render  # noqa: E402
 from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
 
 SKIN = (0.86, 0.66, 0.55)
 OBJECT = (0.55, 0.65, 0.85)
-GRAVITY = (0.0, -9.8, 0.0)
 # Camera directions in the hand's canonical frame (x to the middle finger, palm facing -y,
 # thumb on -z): the thumb side from above the back, the little-finger side from below.
 VIEW_DIRECTIONS = (np.array([0.25, 0.55, -1.0]), np.array([0.35, -0.75, 0.9]))
@@ -172,51 +171,12 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
 
 def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
     """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object)."""
-    hand = HandModel.builtin("right")
-    faces = hand.faces.numpy()
-    rows, pooled = [], defaultdict(list)
-    keypoints_all = []
     started = time.perf_counter()
-    for obj in dataset.iter_objects(folder):
-        params = obj["params"][:per_object]
-        if not len(params):
-            rows.append((obj["name"], 0, *([float("nan")] * 7)))
-            continue
-        mesh = dataset.build_mesh(obj["spec"])
-        hp = posed(hand, params)
-        per = defaultdict(list)
-        for verts in hp.vertices.numpy().astype(np.float64):
-            per["penetration_volume"].append(metrics.penetration_volume(verts, faces, mesh.vertices, mesh.faces))
-            gap = metrics.contact_distance(verts, mesh.vertices, mesh.faces)
-            per["contact"].append(float(gap <= 0.0))
-            per["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
-            per["displacement"].append(metrics.simulation_displacement(verts, faces, mesh.vertices, mesh.faces, 35, GRAVITY))
-            per["displacement_1s"].append(metrics.simulation_displacement(verts, faces, mesh.vertices, mesh.faces, 240, GRAVITY))
-        kp = hp.keypoints.numpy().astype(np.float64)
-        keypoints_all.append(kp)
-        entropy, size = metrics.diversity(kp)
-        for k, v in per.items():
-            pooled[k] += v
-        rows.append((obj["name"], len(params), np.mean(per["penetration_volume"]), np.mean(per["contact"]),
-                     np.mean(per["contact_2mm"]), np.mean(per["displacement"]), np.mean(per["displacement_1s"]),
-                     entropy, size))
-    if not keypoints_all:
-        raise SystemExit(f"{folder}: no grasps to evaluate")
-    entropy, size = metrics.diversity(np.concatenate(keypoints_all))
-    overall = {
-        "grasps": len(pooled["contact"]),
-        "penetration_volume": float(np.mean(pooled["penetration_volume"])),
-        "contact_ratio": float(np.mean(pooled["contact"])),
-        "contact_ratio_2mm": float(np.mean(pooled["contact_2mm"])),
-        "displacement": float(np.mean(pooled["displacement"])),
-        "displacement_std": float(np.std(pooled["displacement"])),
-        "displacement_1s": float(np.mean(pooled["displacement_1s"])),
-        "displacement_1s_std": float(np.std(pooled["displacement_1s"])),
-        "entropy": entropy, "cluster_size": size,
-        "entropy_per_object": float(np.nanmean([r[7] for r in rows])),
-    }
+    summary = evaluation.evaluate_objects(dataset.object_grasps(folder, per_object))
+    n = sum(len(dataset.read_object(folder / dataset.file_name(name))["params"][:per_object])
+            for name in summary if name != "overall")
     lines = [
-        f"Measured on `{folder.name}` ({overall['grasps']} grasps on {len(rows)} held-out objects, up to {per_object} "
+        f"Measured on `{folder.name}` ({n} grasps on {len(summary) - 1} held-out objects, up to {per_object} "
         f"each; gravity -y; {(time.perf_counter() - started) / 60:.1f} min):",
         "",
     ]
@@ -224,22 +184,7 @@ def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
     commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
     if commands:
         lines += [f"Synthesised with `{commands[0]}`.", ""]
-    lines += [
-        "| metric | value | target |", "|---|---:|---:|",
-        f"| penetration volume (cm³, mean) | {overall['penetration_volume']:.2f} | ≤ 2 |",
-        f"| contact ratio (strict / 2 mm) | {overall['contact_ratio']:.2f} / {overall['contact_ratio_2mm']:.2f} | 1.0 |",
-        f"| simulation displacement 0.15 s (cm, mean ± std) | {overall['displacement']:.2f} ± {overall['displacement_std']:.2f} | ≤ 2 |",
-        f"| simulation displacement 1 s (cm, mean ± std) | {overall['displacement_1s']:.2f} ± {overall['displacement_1s_std']:.2f} | - |",
-        f"| diversity entropy, all grasps pooled (max ln 20 = 3.00) | {overall['entropy']:.2f} | ≥ 2.8 |",
-        f"| cluster size (cm) | {overall['cluster_size']:.2f} | - |",
-        f"| diversity entropy per object (mean) | {overall['entropy_per_object']:.2f} | - |",
-        "",
-        "| object | grasps | pen. vol. cm³ | contact | contact 2 mm | disp. cm | disp. 1 s cm | entropy | cluster cm |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(f"| {r[0]} | {r[1]} | " + " | ".join(f"{v:.2f}" for v in r[2:]) + " |")
-    return lines, overall
+    return lines + evaluation.markdown_table(summary), summary
 
 
 def main() -> None:
