@@ -27,6 +27,7 @@ from .errors import CgenError
 from .grasp import ContactMaps, Grasp
 from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
+from .pointnet2 import farthest_point_sample
 from .hand_sdf import PiecewiseHandSDF
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
@@ -310,14 +311,17 @@ class ContactSolver:
         return (torch.relu(-sdf) * mask).sum((1, 2))
 
     def _self_sample(self, per_part: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """A fixed subset of vertices per part and the parts each may not enter."""
+        """A fixed subset of vertices per part, spread evenly over it (farthest point sampling
+        at rest: no stretch of a finger goes unwatched), and the parts each may not enter."""
         if per_part not in self._self_points:
             labels = self.hand.part_labels
-            g = torch.Generator().manual_seed(0)
-            idx = torch.cat([
-                (part_idx := torch.nonzero(labels == p)[:, 0])[torch.randperm(len(part_idx), generator=g)[:per_part]]
-                for p in range(NUM_JOINTS)
-            ])
+            rest = self.hand.rest(self.shape)[0][0].detach()
+            chosen = []
+            for p in range(NUM_JOINTS):
+                part_idx = torch.nonzero(labels == p)[:, 0]
+                spread = farthest_point_sample(rest[part_idx][None], min(per_part, len(part_idx)))[0]
+                chosen.append(part_idx[spread])
+            idx = torch.cat(chosen)
             allowed = torch.as_tensor(parts_that_may_overlap())
             mask = (~allowed[labels[idx]]).to(self.hand.dtype)
             self._self_points[per_part] = (idx, mask)
