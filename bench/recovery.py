@@ -2,7 +2,14 @@
 
     python bench/recovery.py DATASET [--grasps 50] [--objects 10] [--preset balanced]
 
-DATASET is a synthesis folder (``cgen-tool synth``). For each ground-truth grasp its
+DATASET is a synthesis folder (``cgen-tool synth``); the figures in the notes use ten
+held-out objects, made with::
+
+    cgen-tool synth --out data/val10b --per-object 20 --workers 2 --seed 0 \
+        --objects pybullet/mug --objects pybullet/duck --objects pybullet/bunny \
+        --objects pybullet/teddy --objects pybullet/torus --objects pybullet/toy_cylinder \
+        --objects bottle/100000 --objects mug/100001 --objects tool/100002 --objects capsule/100003
+ For each ground-truth grasp its
 maps are computed, the solver starts from scratch, and the solved hand is compared
 with the ground truth: EPE (cm), AUC over 0-5 cm, F-score at 5 mm and 15 mm, seconds
 per grasp. ContactGen reports EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91 with MANO.
