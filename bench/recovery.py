@@ -9,9 +9,9 @@ held-out objects, made with::
         --objects pybullet/mug --objects pybullet/duck --objects pybullet/bunny \
         --objects pybullet/teddy --objects pybullet/torus --objects pybullet/toy_cylinder \
         --objects bottle/100000 --objects mug/100001 --objects tool/100002 --objects capsule/100003
- For each ground-truth grasp its
-maps are computed, the solver starts from scratch, and the solved hand is compared
-with the ground truth: EPE (cm), AUC over 0-5 cm, F-score at 5 mm and 15 mm, seconds
+
+For each ground-truth grasp its maps are computed, the solver starts from scratch, and
+the solved hand is compared with the ground truth: EPE (cm), AUC over 0-5 cm, F-score at 5 mm and 15 mm, seconds
 per grasp. ContactGen reports EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91 with MANO.
 It also checks what every solved hand must satisfy: joint angles inside the anatomical
 limits, and no finger deeper than 2 mm inside another part of the hand.
