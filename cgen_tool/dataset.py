@@ -55,6 +55,7 @@ N_POINTS = 2048
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".usdz")
 # A worker that dies (not an exception: the process itself) takes the objects it was
 # running with it; each is retried this many times before it is recorded as failed.
+OBJECTS_PER_WORKER = 40
 MAX_CRASHES = 2
 
 
@@ -406,8 +407,10 @@ def _run_pool(out_dir: Path, todo: list[dict[str, Any]], per_object: int, seed: 
     queue = list(todo)
     context = multiprocessing.get_context("spawn")   # no inherited torch/OpenMP/Open3D state
     while queue:
+        # Workers are replaced every few dozen objects: a worker's memory grows with each object
+        # (about 1 GB an hour, measured), which a run of many hours cannot afford.
         pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
-                                      initargs=(config, templates, 1))
+                                      initargs=(config, templates, 1), max_tasks_per_child=OBJECTS_PER_WORKER)
         running: dict[cf.Future, dict[str, Any]] = {}
         broken = False
         try:
