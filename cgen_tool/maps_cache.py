@@ -19,6 +19,7 @@ from .contact_maps import compute_maps
 from .errors import CgenError
 from .hand_model import POSE_DIM, HandModel
 from .hand_sdf import PiecewiseHandSDF
+from .sdf_cache import cached_hand_sdf
 from .training import MapsCache
 
 
@@ -66,7 +67,7 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
             if len(sdfs) >= 16:
                 sdfs.pop(next(iter(sdfs)))
             same = np.array_equal(shape, default)
-            sdfs[key] = PiecewiseHandSDF(hand, None if same else torch.as_tensor(shape, dtype=hand.dtype)[None])
+            sdfs[key] = cached_hand_sdf(hand, None if same else torch.as_tensor(shape, dtype=hand.dtype)[None])
         return sdfs[key]
 
     arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}

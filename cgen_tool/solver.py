@@ -29,6 +29,7 @@ from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
 from .pointnet2 import farthest_point_sample
 from .hand_sdf import PiecewiseHandSDF
+from .sdf_cache import cached_hand_sdf
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
 
@@ -123,7 +124,7 @@ class ContactSolver:
             raise ValueError("ContactSolver works on the right hand; left grasps are solved mirrored")
         self.hand = hand
         self.shape = hand.default_shape() if shape is None else shape.to(hand.dtype)
-        self.sdf = sdf or PiecewiseHandSDF(hand, self.shape)
+        self.sdf = sdf or cached_hand_sdf(hand, self.shape)
         rest_vertices, _ = hand.rest(self.shape)
         labels = hand.part_labels
         self.palm_centre = rest_vertices[0, labels == 0].mean(0)

@@ -51,6 +51,7 @@ from .grasp import Grasp, ObjectMesh
 from .hand_asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
 from .hand_model import HandModel
 from .hand_sdf import PiecewiseHandSDF
+from .sdf_cache import cached_hand_sdf
 from .object_sdf import DEFAULT_MARGIN, ObjectSDF
 from .paths import presets_dir
 from .presets import pose_from_spec, read_json
@@ -266,7 +267,7 @@ class Synthesiser:
         self.config = config or SynthesisConfig()
         self.shape = self.hand.default_shape()
         self.faces = self.hand.faces.numpy()
-        self.hand_sdf = hand_sdf or PiecewiseHandSDF(self.hand, self.shape)   # a few seconds to build
+        self.hand_sdf = hand_sdf or cached_hand_sdf(self.hand, self.shape)
         asset = self.hand.asset
         labels = asset.part_labels
         self.labels = torch.as_tensor(labels)
