@@ -34,7 +34,7 @@ def one(posed: HandPose, i: int) -> HandPose:
 
 def test_sdf_matches_the_skinned_mesh(hand, sdf):
     g = torch.Generator().manual_seed(0)
-    poses = torch.cat([load_pose(n, hand) for n in ("flat", "relaxed", "pinch")]
+    poses = torch.cat([load_pose(n, hand) for n in ("flat", "relaxed", "fist", "pinch")]
                       + [hand.project_to_limits(torch.randn(2, 48, generator=g) * 0.4)])
     poses[:, :3] = torch.randn(len(poses), 3, generator=g)
     posed = hand.skin(poses, trans=torch.randn(len(poses), 3, generator=g) * 0.1)
@@ -51,7 +51,17 @@ def test_sdf_matches_the_skinned_mesh(hand, sdf):
     errors, signs = np.concatenate(errors), np.concatenate(signs)
     assert np.median(errors) <= 0.001
     assert np.percentile(errors, 95) <= 0.003
-    assert signs.mean() >= 0.985
+    assert signs.mean() >= 0.99
+
+
+def test_no_gap_deep_inside_between_parts(hand, sdf):
+    # Where two parts' regions meet inside the hand, interpolation must not open a positive seam.
+    posed = hand.skin(hand.zero_pose())
+    verts = posed.vertices[0].numpy()
+    points = np.random.default_rng(5).uniform(verts.min(0), verts.max(0), size=(100000, 3))
+    true = exact_signed_distance(verts, hand.faces.numpy(), points)
+    deep = torch.as_tensor(points[true < -0.002], dtype=torch.float32)[None]
+    assert deep.shape[1] > 1000 and (sdf(deep, posed) < 0).all()
 
 
 def test_sdf_is_differentiable_in_points_and_pose(hand, sdf):
