@@ -92,7 +92,7 @@ class HandModel:
         return self.rest_vertices + dv.to(self.dtype), self.rest_joints + dj.to(self.dtype)
 
     def skin(self, pose: torch.Tensor, shape: torch.Tensor | None = None, trans: torch.Tensor | None = None) -> HandPose:
-        """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` or None, ``trans [B, 3]`` or None."""
+        """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` (or ``[1, S]`` for all) or None, ``trans [B, 3]`` or None."""
         if pose.ndim != 2 or pose.shape[1] != POSE_DIM:
             raise ValueError(f"pose must be [B, {POSE_DIM}], got {tuple(pose.shape)}")
         pose = pose.to(self.dtype)

@@ -147,7 +147,7 @@ class ContactSolver:
         rot, trans, angles, terms = self._optimise(data, preset, generator)
         with torch.no_grad():
             pose_t = self.hand.pose_from_angles(rot, angles)
-            posed = self.hand.skin(pose_t, self.shape.expand(len(pose_t), -1), trans)
+            posed = self.hand.skin(pose_t, self.shape, trans)
             terms["self_depth_mm"] = self.self_penetration_depth(posed) * 1000.0
         pose = pose_t.numpy().astype(np.float64)
         trans_np = trans.detach().numpy().astype(np.float64)
@@ -259,7 +259,7 @@ class ContactSolver:
 
         def loss_terms(use_self: bool) -> dict[str, torch.Tensor]:
             pose = self.hand.pose_from_angles(rot, angles)
-            posed = self.hand.skin(pose, self.shape.expand(len(pose), -1), trans)
+            posed = self.hand.skin(pose, self.shape, trans)   # one shape: blended once, broadcast
             pts = torch.cat([contact_pts, pen_pts], 1)
             sdf = self.sdf.part_distances(pts, posed, cutoff=SDF_CUTOFF)        # [BK, M+P, 16]
             own = torch.gather(sdf[:, :m], 2, contact_part[..., None])[..., 0]

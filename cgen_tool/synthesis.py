@@ -301,7 +301,7 @@ class Synthesiser:
     def _local(self, angles: torch.Tensor):
         """Hands posed by finger angles only (palm fixed at the canonical frame)."""
         glob = torch.zeros(angles.shape[0], 3, dtype=self.hand.dtype)
-        return self.hand.skin(self.hand.pose_from_angles(glob, angles), self.shape.expand(angles.shape[0], -1))
+        return self.hand.skin(self.hand.pose_from_angles(glob, angles), self.shape)
 
     def _geometry(self, t: GraspTemplate) -> dict:
         """Grasp centre, approach and opposition directions of a template, canonical hand frame."""
