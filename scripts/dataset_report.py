@@ -215,10 +215,11 @@ def main() -> None:
             "reported, not filtered on (`cgen-tool synth --long-sim` stores it per grasp).",
         ]
     doc += ["", "## Running the full synthesis", "",
-            "In the background, resumable: `nohup cgen-tool synth --out data/synth --objects train --per-object 10",
-            "--workers 2 > synth.log 2>&1 &`. Run the same command again to resume (finished objects are skipped,",
-            "failed ones too unless `--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. The folder feeds",
-            "`cgen_tool.maps_cache.build_maps_cache` directly (one `.npz` per object)."]
+            "In the background, resumable: `nohup cgen-tool synth --out data/synth --objects train:2199 --per-object 12",
+            "--workers 2 > synth.log 2>&1 &` (`train:N` takes the objects round-robin over the families, so a",
+            "partial run is balanced). Run the same command again to resume (finished objects are skipped,",
+            "failed ones too unless `--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. Then",
+            "`cgen-tool maps data/synth --out data/maps.npz` computes the training maps."]
     doc += ["", f"## Contact sheet", "",
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
             f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
