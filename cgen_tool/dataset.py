@@ -480,12 +480,15 @@ def object_grasps(out_dir: Path, per_object: int | None = None):
     """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation`:
     the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""
     from .grasp import Grasp
+    from .hand_model import POSE_DIM
 
-    shape_dim = read_manifest(out_dir)["settings"]["shape_dim"] if read_manifest(out_dir) else 0
+    manifest = read_manifest(out_dir)
+    if manifest is None:
+        raise CgenError(f"{out_dir}: no {MANIFEST}; not a synthesis folder")
+    s = POSE_DIM + manifest["settings"]["shape_dim"]
     for obj in iter_objects(out_dir):
-        params = obj["params"][:per_object]
-        grasps = [Grasp("right", p[:48].astype(np.float64), p[48:48 + shape_dim].astype(np.float64),
-                        p[48 + shape_dim:].astype(np.float64)) for p in params]
+        params = obj["params"][:per_object].astype(np.float64)
+        grasps = [Grasp("right", p[:POSE_DIM], p[POSE_DIM:s], p[s:]) for p in params]
         yield obj["name"], build_mesh(obj["spec"]), grasps
 
 

@@ -172,9 +172,9 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
 def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
     """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object)."""
     started = time.perf_counter()
-    summary = evaluation.evaluate_objects(dataset.object_grasps(folder, per_object))
-    n = sum(len(dataset.read_object(folder / dataset.file_name(name))["params"][:per_object])
-            for name in summary if name != "overall")
+    items = list(dataset.object_grasps(folder, per_object))
+    summary = evaluation.evaluate_objects(items)
+    n = sum(len(grasps) for _, _, grasps in items)
     lines = [
         f"Measured on `{folder.name}` ({n} grasps on {len(summary) - 1} held-out objects, up to {per_object} "
         f"each; gravity -y; {(time.perf_counter() - started) / 60:.1f} min):",
