@@ -147,13 +147,16 @@ class PiecewiseHandSDF:
         # Bounding sphere of each part at rest: |x - centre| - radius never exceeds its value.
         self.sphere_centres, self.sphere_radii = t(np.stack(centres)), t(np.array(radii))
 
-    def part_distances(self, points: torch.Tensor, posed: HandPose, cutoff: float | None = None) -> torch.Tensor:
+    def part_distances(self, points: torch.Tensor, posed: HandPose,
+                       cutoff: float | torch.Tensor | None = None) -> torch.Tensor:
         """``[B, N, 3]`` points and a posed batch of B hands -> ``[B, N, 16]`` per-part SDF (metres).
 
         With ``cutoff``, parts whose bounding sphere is further than ``cutoff`` from a point
-        are not looked up: their entry is the sphere's distance, a lower bound that is
-        positive and pulls towards the part. Penetration and close contact stay exact, and
-        most of the work is skipped.
+        are not looked up: their entry is the sphere's distance, a lower bound that pulls
+        towards the part. Close contact stays exact and most of the work is skipped. A
+        cutoff of 0 keeps the hand's depth (the minimum over parts, where negative) exact:
+        a point inside the hand lies in its nearest part's sphere. ``cutoff`` may also be a
+        tensor broadcastable to ``[B, N, 16]``, one per (point, part) pair; ``-inf`` skips a pair.
         """
         b, n, _ = points.shape
         # voxel = (R^T (x - P) + J - low) / cell per part, as one affine map: x @ M + c.

@@ -17,6 +17,7 @@ Left hands: the object is mirrored, a right hand solved, and the result mirrored
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -48,6 +49,7 @@ class SolverPreset:
     pose_steps: int
     pose_lr: float
     starts: int
+    start_steps: int
     contact_points: int
     penetration_points: int
     self_points_per_part: int
@@ -167,7 +169,8 @@ class ContactSolver:
         (:func:`~cgen_tool.hand_asset.parts_that_may_overlap`): how far fingers pass
         through each other or the palm. 0 when they do not."""
         allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels]     # [V, 16]
-        d = self.sdf.part_distances(posed.vertices, posed, cutoff=0.01).masked_fill(allowed[None], 1.0)
+        cutoff = torch.zeros(allowed.shape, dtype=self.hand.dtype).masked_fill(allowed, -math.inf)
+        d = self.sdf.part_distances(posed.vertices, posed, cutoff=cutoff).masked_fill(allowed[None], 1.0)
         return torch.clamp(-d.amin((1, 2)), min=0.0)
 
     # -- starts -----------------------------------------------------------------------
@@ -239,39 +242,36 @@ class ContactSolver:
     def _optimise(self, data: SolverInput, preset: SolverPreset, generator: torch.Generator):
         b, n = data.contact.shape
         k = preset.starts
-        m = min(preset.contact_points, n)
-        top = data.contact.topk(m, dim=1).indices                               # [B, M]
-        pen_idx = torch.randperm(n, generator=generator)[: min(preset.penetration_points, n)]
-
-        def expand(t: torch.Tensor) -> torch.Tensor:                            # [B, ...] -> [B K, ...]
-            return t.repeat_interleave(k, 0)
-
-        contact_pts = expand(data.points[top])
-        contact_w = expand(torch.gather(data.contact, 1, top))
-        contact_part = expand(torch.gather(data.part, 1, top))
-        contact_dir = expand(torch.gather(data.direction, 1, top[..., None].expand(-1, -1, 3)))
-        pen_pts = data.points[pen_idx][None].expand(b * k, -1, -1)
+        targets = _Targets.pick(data, preset, generator).repeat(k)
+        self_idx, self_cut = self._self_sample(preset.self_points_per_part)
 
         rot0, trans0 = self.global_starts(data, k)
         rot = rot0.reshape(b * k, 3).clone().requires_grad_(True)
         trans = trans0.reshape(b * k, 3).clone().requires_grad_(True)
-        angles = self.initial_angles.expand(b * k, -1, -1).clone().requires_grad_(True)
+        angles = self.initial_angles.expand(b * k, -1, -1).clone()
 
         def loss_terms(use_self: bool) -> dict[str, torch.Tensor]:
             pose = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose, self.shape, trans)   # one shape: blended once, broadcast
-            pts = torch.cat([contact_pts, pen_pts], 1)
-            sdf = self.sdf.part_distances(pts, posed, cutoff=SDF_CUTOFF)        # [BK, M+P, 16]
-            own = torch.gather(sdf[:, :m], 2, contact_part[..., None])[..., 0]
-            d = part_directions(contact_pts, posed, contact_part)
+            # One lookup for every query: contact points, penetration points, hand vertices.
+            pts, cutoff = [targets.contact_points, targets.penetration_points], [targets.contact_cutoff, targets.penetration_cutoff]
+            if use_self:
+                pts.append(posed.vertices[:, self_idx])
+                cutoff.append(self_cut.expand(len(rot), -1, -1))
+            sdf = self.sdf.part_distances(torch.cat(pts, 1), posed, cutoff=torch.cat(cutoff, 1))
+            m, p = targets.contact_points.shape[1], targets.penetration_points.shape[1]
+            own = torch.gather(sdf[:, :m], 2, targets.contact_part[..., None])[..., 0]
+            d = part_directions(targets.contact_points, posed, targets.contact_part)
+            w = targets.contact_weight
             terms = {
-                "contact": (contact_w * own.abs()).sum(1),
-                "direction": (contact_w * (1 - (d * contact_dir).sum(-1))).sum(1),
-                "penetration": torch.relu(-sdf[:, m:]).sum((1, 2)),
+                "contact": (w * own.abs()).sum(1),
+                "direction": (w * (1 - (d * targets.contact_direction).sum(-1))).sum(1),
+                "penetration": torch.relu(-sdf[:, m:m + p]).sum((1, 2)),
                 "regular": (angles ** 2).sum((1, 2)),
             }
             if use_self:
-                terms["self"] = self._self_penetration(posed, preset.self_points_per_part)
+                # skipped pairs hold the sphere bound, which may be negative: count looked-up ones only
+                terms["self"] = (torch.relu(-sdf[:, m + p:]) * (self_cut == 0)).sum((1, 2))
             return terms
 
         def total(terms: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -290,30 +290,28 @@ class ContactSolver:
                     with torch.no_grad():
                         angles.copy_(self.hand.limits.clamp(angles))
 
-        # Stage 1: global rotation and translation from every start; keep each sample's best.
-        descend([rot], preset.global_steps, preset.global_lr, fingers=False)
+        # Stage 1: global rotation and translation from every start; each sample keeps its
+        # best start once they have settled, and only that one runs to the end.
+        descend([rot], preset.start_steps, preset.global_lr, fingers=False)
         with torch.no_grad():
             best = total(loss_terms(False)).reshape(b, k).argmin(1) + torch.arange(b) * k
-        rot, trans, angles = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans, angles))
-        contact_pts, contact_w, contact_part, contact_dir = (t[best] for t in (contact_pts, contact_w, contact_part, contact_dir))
-        pen_pts = pen_pts[: len(best)]
+        rot, trans = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans))
+        angles = angles[best].clone()
+        targets = targets.take(best)
+        descend([rot], preset.global_steps - preset.start_steps, preset.global_lr, fingers=False)
 
         # Stage 2: everything, with the finger angles projected into the limits.
+        angles.requires_grad_(True)
         descend([rot, angles], preset.pose_steps, preset.pose_lr, fingers=True)
         with torch.no_grad():
             terms = loss_terms(True)
             terms["loss"] = total(terms)
         return rot.detach(), trans.detach(), angles.detach(), terms
 
-    def _self_penetration(self, posed, per_part: int) -> torch.Tensor:
-        """``[B]`` depth of hand vertices inside parts they are not attached to."""
-        idx, mask = self._self_sample(per_part)
-        sdf = self.sdf.part_distances(posed.vertices[:, idx], posed, cutoff=SDF_CUTOFF)  # [B, S, 16]
-        return (torch.relu(-sdf) * mask).sum((1, 2))
-
     def _self_sample(self, per_part: int) -> tuple[torch.Tensor, torch.Tensor]:
         """A fixed subset of vertices per part, spread evenly over it (farthest point sampling
-        at rest: no stretch of a finger goes unwatched), and the parts each may not enter."""
+        at rest: no stretch of a finger goes unwatched), and their SDF cutoffs ``[1, S, 16]``:
+        0 for the parts each may not enter (exact for depth), -inf (skipped) for the others."""
         if per_part not in self._self_points:
             labels = self.hand.part_labels
             rest = self.hand.rest(self.shape)[0][0].detach()
@@ -323,10 +321,48 @@ class ContactSolver:
                 spread = farthest_point_sample(rest[part_idx][None], min(per_part, len(part_idx)))[0]
                 chosen.append(part_idx[spread])
             idx = torch.cat(chosen)
-            allowed = torch.as_tensor(parts_that_may_overlap())
-            mask = (~allowed[labels[idx]]).to(self.hand.dtype)
-            self._self_points[per_part] = (idx, mask)
+            allowed = torch.as_tensor(parts_that_may_overlap())[labels[idx]]
+            cutoff = torch.zeros(allowed.shape, dtype=self.hand.dtype).masked_fill(allowed, -math.inf)
+            self._self_points[per_part] = (idx, cutoff[None])
         return self._self_points[per_part]
+
+
+@dataclass
+class _Targets:
+    """What the losses compare the hand with, per hand in the batch: the M most confident
+    contact points with their weight, part and direction, and P points that must stay
+    outside the hand, each with its SDF cutoffs (see ``PiecewiseHandSDF.part_distances``)."""
+
+    contact_points: torch.Tensor       # [B, M, 3]
+    contact_weight: torch.Tensor       # [B, M]
+    contact_part: torch.Tensor         # [B, M] long
+    contact_direction: torch.Tensor    # [B, M, 3]
+    contact_cutoff: torch.Tensor       # [B, M, 16]: near lookup of the own part only
+    penetration_points: torch.Tensor   # [B, P, 3]
+    penetration_cutoff: torch.Tensor   # [B, P, 16]: 0, exact for depth
+
+    @classmethod
+    def pick(cls, data: SolverInput, preset: SolverPreset, generator: torch.Generator) -> "_Targets":
+        b, n = data.contact.shape
+        top = data.contact.topk(min(preset.contact_points, n), dim=1).indices                 # [B, M]
+        pen_idx = torch.randperm(n, generator=generator)[: min(preset.penetration_points, n)]
+        part = torch.gather(data.part, 1, top)
+        own = torch.nn.functional.one_hot(part, NUM_JOINTS).bool()
+        dtype = data.points.dtype
+        return cls(
+            contact_points=data.points[top], contact_weight=torch.gather(data.contact, 1, top), contact_part=part,
+            contact_direction=torch.gather(data.direction, 1, top[..., None].expand(-1, -1, 3)),
+            contact_cutoff=torch.full(own.shape, -math.inf, dtype=dtype).masked_fill(own, SDF_CUTOFF),
+            penetration_points=data.points[pen_idx][None].expand(b, -1, -1),
+            penetration_cutoff=torch.zeros(1, len(pen_idx), NUM_JOINTS, dtype=dtype).expand(b, -1, -1),
+        )
+
+    def take(self, index: torch.Tensor) -> "_Targets":
+        return _Targets(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    def repeat(self, k: int) -> "_Targets":
+        """Each hand's targets ``k`` times in a row, for ``k`` starts per sample."""
+        return self.take(torch.arange(len(self.contact_points)).repeat_interleave(k))
 
 
 def _principal_axes(points: torch.Tensor, weights: torch.Tensor, normal: torch.Tensor) -> list[torch.Tensor]:

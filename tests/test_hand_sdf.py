@@ -105,3 +105,22 @@ def test_pruned_lookup_is_exact_near_the_hand_and_a_lower_bound_elsewhere(hand, 
     assert near.float().mean() > 0.02
     assert (pruned - exact)[near].abs().max() < 1e-5
     assert (pruned <= exact + 1e-5).all() and (pruned[~near] > 0).all()
+
+
+def test_per_pair_cutoff_keeps_depth_exact_and_skips_pairs(hand, sdf):
+    g = torch.Generator().manual_seed(3)
+    posed = hand.skin(hand.project_to_limits(torch.randn(2, 48, generator=g) * 0.4))
+    points = torch.randn(2, 400, 3, generator=g) * 0.04 + torch.tensor([0.09, -0.02, 0.0])
+    exact = sdf.part_distances(points, posed)
+    depth_only = sdf.part_distances(points, posed, cutoff=0.0)
+    assert (exact < 0).sum() > 30
+    torch.testing.assert_close(torch.relu(-depth_only.amin(-1)), torch.relu(-exact.amin(-1)), atol=1e-6, rtol=0)
+    # one part per point looked up near (the others skipped): exact there, a bound elsewhere
+    part = torch.randint(0, 16, (2, 400), generator=g)
+    own = torch.nn.functional.one_hot(part, 16).bool()
+    chosen = sdf.part_distances(points, posed, cutoff=torch.full(own.shape, -float("inf")).masked_fill(own, 0.02))
+    near = own & (exact < 0.015)
+    assert near.sum() > 20
+    assert (chosen - exact)[near].abs().max() < 1e-5
+    outside = exact >= 0  # there the sphere distance bounds the part distance from below
+    assert (chosen <= exact + 1e-5)[outside].all() and not torch.allclose(chosen[~own], exact[~own])
