@@ -29,6 +29,8 @@ a millimetre (see tests/test_hand_sdf.py).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import open3d as o3d
 import torch
@@ -232,6 +234,12 @@ class PiecewiseHandSDF:
     def __call__(self, points: torch.Tensor, posed: HandPose) -> torch.Tensor:
         """``[B, N]`` signed distance to the whole hand (the minimum over parts)."""
         return self.part_distances(points, posed).min(-1).values
+
+
+def depth_cutoffs(skip: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Per-pair cutoffs for :meth:`PiecewiseHandSDF.part_distances` that ask only how deep
+    points are inside parts (0) and skip the (point, part) pairs marked in ``skip`` (-inf)."""
+    return torch.zeros(skip.shape, dtype=dtype, device=skip.device).masked_fill(skip, -math.inf)
 
 
 def _bounding_sphere(points: np.ndarray, steps: int = 1000) -> tuple[np.ndarray, float]:

@@ -29,7 +29,7 @@ from .grasp import ContactMaps, Grasp
 from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
 from .pointnet2 import farthest_point_sample
-from .hand_sdf import PiecewiseHandSDF
+from .hand_sdf import PiecewiseHandSDF, depth_cutoffs
 from .sdf_cache import cached_hand_sdf
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
@@ -169,8 +169,8 @@ class ContactSolver:
         (:func:`~cgen_tool.hand_asset.parts_that_may_overlap`): how far fingers pass
         through each other or the palm. 0 when they do not."""
         allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels]     # [V, 16]
-        cutoff = torch.zeros(allowed.shape, dtype=self.hand.dtype).masked_fill(allowed, -math.inf)
-        d = self.sdf.part_distances(posed.vertices, posed, cutoff=cutoff).masked_fill(allowed[None], 1.0)
+        d = self.sdf.part_distances(posed.vertices, posed, cutoff=depth_cutoffs(allowed, self.hand.dtype))
+        d = d.masked_fill(allowed[None], 1.0)
         return torch.clamp(-d.amin((1, 2)), min=0.0)
 
     # -- starts -----------------------------------------------------------------------
@@ -322,8 +322,7 @@ class ContactSolver:
                 chosen.append(part_idx[spread])
             idx = torch.cat(chosen)
             allowed = torch.as_tensor(parts_that_may_overlap())[labels[idx]]
-            cutoff = torch.zeros(allowed.shape, dtype=self.hand.dtype).masked_fill(allowed, -math.inf)
-            self._self_points[per_part] = (idx, cutoff[None])
+            self._self_points[per_part] = (idx, depth_cutoffs(allowed, self.hand.dtype)[None])
         return self._self_points[per_part]
 
 

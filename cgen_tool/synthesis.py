@@ -50,7 +50,7 @@ from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
 from .hand_asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
 from .hand_model import HandModel
-from .hand_sdf import PiecewiseHandSDF
+from .hand_sdf import PiecewiseHandSDF, depth_cutoffs
 from .sdf_cache import cached_hand_sdf
 from .object_sdf import DEFAULT_MARGIN, ObjectSDF
 from .paths import presets_dir
@@ -287,8 +287,10 @@ class Synthesiser:
         pads = [np.where((labels == p) & (facing > 0.3))[0] for p in range(NUM_JOINTS)]
         self.pad_groups = [torch.as_tensor(g) for g in pads]
         self.palm_centre = np.asarray(rest_v[0].detach().numpy()[pads[0]].mean(0), dtype=np.float64)
-        self._adjacent = torch.as_tensor(parts_that_may_overlap())
         self._self_vertices = self._self_sample()
+        # the parts each watched vertex may overlap, skipped in its lookups
+        self._self_allowed = torch.as_tensor(parts_that_may_overlap())[self.labels[self._self_vertices]]  # [S, 16]
+        self._self_cutoff = depth_cutoffs(self._self_allowed, hand.dtype)
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 
@@ -608,6 +610,8 @@ class Synthesiser:
         closed = hyp["closed"]
         with torch.no_grad():
             pivot = self._world(torch.as_tensor(self.palm_centre, dtype=angles.dtype).expand(b, 1, 3), rot0, trans0)[:, 0]
+        n_points = len(object_points)
+        hand_cutoff = torch.cat([torch.zeros(n_points, NUM_JOINTS, dtype=angles.dtype), self._self_cutoff])
 
         def transform():
             r = axis_angle_to_matrix(delta_r) @ rot0
@@ -622,12 +626,15 @@ class Synthesiser:
             near = s[:, self.contact_index].amin(-1)                          # [B, 16] nearest usable vertex per part
             contact = (touch * (near + cfg.squeeze).abs()).sum(1) * 100.0
             penetration = torch.relu(-s - slack).sum(1) * 100.0
-            # object points inside the hand: edges and corners poke in between hand vertices
-            inside = self.hand_sdf.part_distances((object_points[None] - t[:, None]) @ r, posed, cutoff=0.01)
+            # One hand-SDF lookup for the object points inside the hand (edges and corners poke
+            # in between hand vertices) and the finger vertices inside other parts.
+            queries = torch.cat([(object_points[None] - t[:, None]) @ r, posed.vertices[:, self._self_vertices]], 1)
+            d = self.hand_sdf.part_distances(queries, posed, cutoff=hand_cutoff)
+            inside, self_d = d[:, :n_points], d[:, n_points:].masked_fill(self._self_allowed, 1.0)
             penetration = penetration + torch.relu(-inside.amin(-1) - slack).sum(1) * 100.0
             prior = ((angles - closed) ** 2).sum((1, 2))
             wrist = cfg.w_rotation * (delta_r ** 2).sum(1) + cfg.w_translation * ((delta_t * 100.0) ** 2).sum(1)
-            self_pen = self._self_penetration(posed)
+            self_pen = torch.relu(-self_d).sum((1, 2)) * 100.0
             if self.trace is not None:
                 self.trace.append({"contact": contact.detach(), "penetration": penetration.detach(),
                                    "prior": prior.detach(), "self": self_pen.detach(), "min_sdf": s.detach().amin(1)})
@@ -660,14 +667,6 @@ class Synthesiser:
         with torch.no_grad():
             r, t = transform()
         return angles.detach(), r.detach(), t.detach()
-
-    def _self_penetration(self, posed) -> torch.Tensor:
-        """``[B]`` cm of sampled finger vertices inside parts they are not attached to."""
-        idx = self._self_vertices
-        d = self.hand_sdf.part_distances(posed.vertices[:, idx], posed, cutoff=0.01)  # [B, S, 16]
-        allowed = self._adjacent[self.labels[idx]]                                  # [S, 16]
-        d = torch.where(allowed[None], torch.full_like(d, 1.0), d)
-        return torch.relu(-d).sum((1, 2)) * 100.0
 
     # -- 4. filters ------------------------------------------------------------------------
     def _filter(self, hyp, angles, rot, trans, sdf: ObjectSDF, object_points, stats: SynthesisStats) -> list[dict]:
@@ -743,10 +742,12 @@ class Synthesiser:
     def _self_depths_per_vertex(self, posed) -> torch.Tensor:
         """``[B, S]`` signed distance of each sampled finger vertex to the nearest part it is not
         attached to (negative: inside it)."""
-        idx = self._self_vertices
-        d = self.hand_sdf.part_distances(posed.vertices[:, idx], posed, cutoff=0.01)
-        allowed = self._adjacent[self.labels[idx]]
-        return torch.where(allowed[None], torch.full_like(d, 1.0), d).amin(-1)
+        return self._self_distances(posed).amin(-1)
+
+    def _self_distances(self, posed) -> torch.Tensor:
+        """``[B, S, 16]`` depth of each watched finger vertex in each part (1 m for parts it may overlap)."""
+        d = self.hand_sdf.part_distances(posed.vertices[:, self._self_vertices], posed, cutoff=self._self_cutoff)
+        return d.masked_fill(self._self_allowed, 1.0)
 
     def _self_depths(self, posed) -> torch.Tensor:
         """``[B]`` deepest (most negative) signed distance of a finger vertex inside a non-adjacent part."""
