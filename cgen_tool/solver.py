@@ -9,9 +9,9 @@ and beyond the paper
   + λs Σ max(-SDF_b(v), 0) over hand vertices v of non-adjacent parts b   (no finger-finger clipping)
 
 Two stages as in the paper: global rotation and translation from several starts derived
-from the maps (the best start per sample is kept), then the finger pose as well. Finger
-angles live in the anatomical (flexion, abduction, twist) space and are projected into
-the joint limits after every step, so a solved hand never bends backwards.
+from the maps (each sample keeps its best start once they have settled), then the finger
+pose as well. Finger angles live in the anatomical (flexion, abduction, twist) space and
+are projected into the joint limits after every step, so a solved hand never bends backwards.
 Left hands: the object is mirrored, a right hand solved, and the result mirrored back.
 """
 
@@ -58,6 +58,10 @@ class SolverPreset:
     w_penetration: float = 3.0
     w_regular: float = 0.01
     w_self: float = 3.0
+
+    def __post_init__(self):
+        if not 0 <= self.start_steps <= self.global_steps:
+            raise CgenError(f"solver preset '{self.name}': start_steps must lie in 0..global_steps ({self.global_steps})")
 
 
 def load_solver_preset(name: str) -> SolverPreset:

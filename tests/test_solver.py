@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -128,3 +130,5 @@ def test_bad_maps_are_rejected(hand, solver):
         solver.solve([empty])
     with pytest.raises(CgenError, match="unknown solver preset"):
         load_solver_preset("ultra")
+    with pytest.raises(CgenError, match="start_steps"):
+        dataclasses.replace(load_solver_preset("fast"), start_steps=1000)
