@@ -96,8 +96,8 @@ def test_solver_recovers_a_grasp_within_limits(hand, solver):
 
 def test_self_penetration_depth_ignores_skin_that_overlaps_naturally(hand, solver):
     """Webbed proximal phalanges and the thenar bulge overlap in every pose; a finger bent
-    through the palm does not."""
-    presets = torch.cat([load_pose(name, hand) for name in ("flat", "relaxed")])
+    through the palm does not. No pose preset, the fist included, clips through itself."""
+    presets = torch.cat([load_pose(name, hand) for name in ("flat", "relaxed", "fist", "pinch")])
     depth = solver.self_penetration_depth(hand.skin(presets))
     assert (depth < 0.002).all(), depth
     angles = hand.angles(load_pose("fist", hand))
