@@ -10,7 +10,7 @@ TORCH   := torch==2.13.0
 # Shared libraries Open3D loads, and the Debian packages that provide them.
 SYSLIBS := libGL.so.1:libgl1 libEGL.so.1:libegl1 libgomp.so.1:libgomp1 libusb-1.0.so.0:libusb-1.0-0
 
-.PHONY: demo test test-blender bench sysdeps hand-asset clean
+.PHONY: demo test test-blender bench sysdeps hand-asset dataset model clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,20 @@ test-blender: $(STAMP) sysdeps
 bench: $(STAMP) sysdeps
 	$(PY) bench/hand.py
 	$(PY) bench/generate.py
+
+# The training data and the shipped model, rebuilt from scratch: about 10 h of synthesis
+# and 4 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
+DATA ?= data
+dataset: $(STAMP) sysdeps
+	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth --objects train:2199 --per-object 12 --workers 2
+	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth_val --objects val --per-object 20 --workers 2
+	$(PY) scripts/dataset_report.py $(DATA)/synth --validation $(DATA)/synth_val
+
+model: dataset
+	$(VENV)/bin/cgen-tool maps $(DATA)/synth --out $(DATA)/maps.npz
+	$(VENV)/bin/cgen-tool train --data $(DATA)/maps.npz --out $(DATA)/train --epochs 20 --points 1024 \
+	  --threads 2 --export model/contactgen_cpu.pt
+	$(PY) scripts/model_report.py $(DATA)/synth_val --work $(DATA)/model_eval
 
 # Rebuild the shipped hand asset from anny (installed by the dev extras).
 hand-asset: $(STAMP)
