@@ -167,7 +167,7 @@ def test_dataset_records_a_corrupt_file_and_finishes_the_others(tmp_path, small_
     assert [s["name"] for s in specs] == ["ball", "corrupt", "rod"]
     out = tmp_path / "data"
     manifest = dataset.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
-                                          config=fast_config(), progress=False)
+                                          config=fast_config(), progress=False, seed=3)  # a seed where both get a grasp
     objects = manifest["objects"]
     assert objects["corrupt"]["status"] == "failed" and "corrupt.obj" in objects["corrupt"]["error"]
     assert objects["ball"]["status"] == objects["rod"]["status"] == "done"
@@ -177,6 +177,20 @@ def test_dataset_records_a_corrupt_file_and_finishes_the_others(tmp_path, small_
     assert rod["points"].shape == (2048, 3) and rod["normals"].shape == (2048, 3)
     assert rod["params"].shape[1] == 48 + 6 + 3 and len(rod["templates"]) == len(rod["params"])
     assert rod["scores"].shape == (len(rod["params"]), len(rod["score_names"]))
+
+    # read back for evaluation: finished objects only, each rebuilt with its grasps on it
+    items = {name: (mesh, grasps) for name, mesh, grasps in dataset.object_grasps(out)}
+    assert sorted(items) == ["ball", "rod"]
+    mesh, grasps = items["rod"]
+    assert len(grasps) == len(rod["params"]) >= 1
+    np.testing.assert_allclose(grasps[0].pose, rod["params"][0, :48])
+    np.testing.assert_allclose(grasps[0].trans, rod["params"][0, -3:])
+    hand = HandModel.builtin()
+    posed = hand.skin(torch.as_tensor(grasps[0].pose[None], dtype=hand.dtype),
+                      torch.as_tensor(grasps[0].shape[None], dtype=hand.dtype),
+                      torch.as_tensor(grasps[0].trans[None], dtype=hand.dtype))
+    sdf = exact_sdf(trimesh.Trimesh(mesh.vertices, mesh.faces), posed.vertices[0].numpy())
+    assert np.abs(sdf).min() < 0.001 and sdf.min() > -0.003    # on the rod, not through it
 
 
 def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
