@@ -258,7 +258,8 @@ class ContactSolver:
             pose = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose, self.shape, trans)   # one shape: blended once, broadcast
             # One lookup for every query: contact points, penetration points, hand vertices.
-            pts, cutoff = [targets.contact_points, targets.penetration_points], [targets.contact_cutoff, targets.penetration_cutoff]
+            pts = [targets.contact_points, targets.penetration_points]
+            cutoff = [targets.contact_cutoff, targets.penetration_cutoff]
             if use_self:
                 pts.append(posed.vertices[:, self_idx])
                 cutoff.append(self_cut.expand(len(rot), -1, -1))
