@@ -15,6 +15,11 @@ the solved hand is compared with the ground truth: EPE (cm), AUC over 0-5 cm, F-
 per grasp. ContactGen reports EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91 with MANO.
 It also checks what every solved hand must satisfy: joint angles inside the anatomical
 limits, and no finger deeper than 2 mm inside another part of the hand.
+
+With ``--physics`` the solved hands and their ground truth are also measured as grasps
+(penetration volume, contact ratio, simulation displacement; :mod:`cgen_tool.evaluation`):
+whether maps that are exactly right give a hand that holds the object, which separates
+the solver's share of a generated grasp's instability from the model's.
 """
 
 from __future__ import annotations
@@ -26,7 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cgen_tool import dataset, evaluation
 from cgen_tool.contact_maps import maps_for_grasp
+from cgen_tool.grasp import Grasp
 from cgen_tool.hand_model import POSE_DIM, HandModel
 from cgen_tool.maps_cache import read_object_grasps
 from cgen_tool.metrics import recovery_metrics
@@ -39,6 +46,7 @@ def main() -> None:
     parser.add_argument("--grasps", type=int, default=50)
     parser.add_argument("--objects", type=int, default=10)
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--physics", action="store_true", help="also measure both sets as grasps")
     args = parser.parse_args()
 
     hand = HandModel.builtin()
@@ -48,6 +56,7 @@ def main() -> None:
     chosen = objects[:: max(1, len(objects) // args.objects)][: args.objects]
     per_object = -(-args.grasps // len(chosen))
     rows, seconds, penetration_mm, outside_limits = [], 0.0, [], 0
+    as_grasps = {"ground truth": [], "solved": []}
     for name, points, normals, params in chosen:
         p = torch.as_tensor(params[:per_object], dtype=hand.dtype)
         with torch.no_grad():
@@ -64,6 +73,10 @@ def main() -> None:
             pred = hand.skin(pose, t([g.shape for g in solved]), t([g.trans for g in solved]))
             outside_limits += int((hand.limit_violation(pose) > 1e-8).sum())
         penetration_mm += [g.scores["self_depth_mm"] for g in solved]
+        truth = [Grasp("right", q[:POSE_DIM], q[POSE_DIM:POSE_DIM + s], q[POSE_DIM + s:])
+                 for q in params[:per_object].astype(np.float64)]
+        as_grasps["ground truth"].append((name, truth))
+        as_grasps["solved"].append((name, solved))
         for k in range(len(solved)):
             rows.append(recovery_metrics(pred.vertices[k].numpy(), gt.vertices[k].numpy()))
         print(f"{name:28s} {len(solved)} grasps, EPE {np.mean([r['epe'] for r in rows[-len(solved):]]):.2f} cm")
@@ -75,6 +88,13 @@ def main() -> None:
     print(f"finger-finger penetration: max {max(penetration_mm):.2f} mm, mean {np.mean(penetration_mm):.2f} mm "
           f"(limit 2 mm); {outside_limits} of {n} hands outside the joint limits")
     print("paper (MANO, GRAB): EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91")
+    if args.physics:
+        meshes = {name: mesh for name, mesh, _ in dataset.object_grasps(args.dataset, per_object=0)}
+        for label, items in as_grasps.items():
+            o = evaluation.evaluate_objects((name, meshes[name], g) for name, g in items)["overall"]
+            print(f"{label:13s}: penetration {o['penetration_volume']:.2f} cm3, contact {o['contact']:.2f}, "
+                  f"simulation displacement {o['simulation_displacement']:.2f} +- "
+                  f"{o['simulation_displacement_std']:.2f} cm")
 
 
 if __name__ == "__main__":
