@@ -333,6 +333,12 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         if record.get("status") == "failed" and not retry_failed:
             continue
         todo.append(spec)
+    run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0,
+           "config": full_config}
+    if command:
+        run["command"] = command
+    manifest.setdefault("runs", []).append(run)
+    wall = time.perf_counter()
     write_manifest(out_dir, manifest)
     say = log or (lambda message: None)  # noqa: E731
     say(f"{len(objects) - len(todo)} of {len(objects)} objects already done or failed; {len(todo)} to run")
@@ -343,6 +349,13 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
 
         bar = tqdm(total=len(todo), desc="synth", unit="object", dynamic_ncols=True, file=sys.stderr)
 
+    def account() -> None:
+        """This run's share so far, kept current so that a killed run still has its figures."""
+        finished = [e for e in (manifest["objects"][spec["name"]] for spec in todo)
+                    if e.get("status") in ("done", "failed")]
+        run.update(wall_seconds=round(time.perf_counter() - wall, 1), objects=len(finished),
+                   grasps=sum(e.get("grasps", 0) for e in finished if e["status"] == "done"))
+
     def finish(record: dict[str, Any]) -> None:
         entry = manifest["objects"][record["name"]]
         crashes = entry.get("crashes", 0)
@@ -350,6 +363,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         entry.update(record)
         if crashes:
             entry["crashes"] = crashes
+        account()
         write_manifest(out_dir, manifest)
         if bar is not None:
             totals = manifest["totals"]
@@ -358,13 +372,6 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         if record["status"] == "failed":
             say(f"{record['name']}: failed: {record['error']}")
 
-    run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "workers": workers, "objects": 0, "grasps": 0,
-           "config": full_config}
-    if command:
-        run["command"] = command
-    manifest.setdefault("runs", []).append(run)
-    wall = time.perf_counter()
-    grasps_before = manifest["totals"]["grasps"]
     # `kill PID` stops a background run as cleanly as Ctrl-C: workers stopped, manifest intact.
     previous = None
     if threading.current_thread() is threading.main_thread():
@@ -389,9 +396,8 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
             bar.close()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-        run.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S"), wall_seconds=round(time.perf_counter() - wall, 1),
-                   grasps=manifest["totals"]["grasps"] - grasps_before,
-                   objects=sum(1 for spec in todo if manifest["objects"][spec["name"]].get("status") in ("done", "failed")))
+        account()
+        run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         write_manifest(out_dir, manifest)
     return manifest
 

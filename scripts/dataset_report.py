@@ -126,7 +126,9 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
             scores[score_name] += obj["scores"][:, k].tolist()
     totals = manifest["totals"]
     settings = manifest["settings"]
-    wall = sum(r.get("wall_seconds", 0.0) for r in manifest.get("runs", []))
+    runs = manifest.get("runs", [])
+    timed = [r for r in runs if r.get("wall_seconds")]   # runs killed before this was recorded have no time
+    wall = sum(r["wall_seconds"] for r in timed)
     commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
     lines = [
         f"Dataset `{folder.name}`: {totals['done']} objects done, {totals['failed']} failed, "
@@ -140,9 +142,11 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
         f"objects with none: {sum(g == 0 for g in grasps_per_object)}.",
     ]
     if wall > 0:
-        workers = max((r.get("workers", 1) for r in manifest.get("runs", [])), default=1)
-        lines.append(f"Throughput: {totals['grasps'] / wall * 60:.1f} accepted grasps per minute of wall time "
-                     f"({workers} workers, {wall / 60:.1f} min in all; {worker_seconds / 60:.1f} worker-minutes).")
+        workers = max((r.get("workers", 1) for r in timed), default=1)
+        grasps = sum(r.get("grasps", 0) for r in timed)
+        lines.append(f"Throughput: {grasps / wall * 60:.1f} accepted grasps per minute of wall time "
+                     f"({workers} workers; {grasps} grasps in {wall / 60:.1f} min over the {len(timed)} of "
+                     f"{len(runs)} runs with a recorded time). All objects: {worker_seconds / 60:.1f} worker-minutes.")
     lines += ["", "### Templates", "",
               "| template | hypotheses | accepted | acceptance | share of grasps |", "|---|---:|---:|---:|---:|"]
     total_accepted = max(1, sum(accepted.values()))

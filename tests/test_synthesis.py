@@ -197,18 +197,23 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
     specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] != "corrupt"]
     out = tmp_path / "data"
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(), progress=False)
-    dataset.synthesise_dataset(out, specs[:1], **kwargs)          # "stopped" after the first object
-    ran = []
+    first = dataset.synthesise_dataset(out, specs[:1], **kwargs)  # "stopped" after the first object
+    assert first["runs"][0]["objects"] == 1 and first["runs"][0]["wall_seconds"] > 0
+    ran, on_disk = [], []
     real = dataset._run_object
 
     def counting(out_dir, spec, per_object, seed):
         ran.append(spec["name"])
+        on_disk.append(json.loads((out / "manifest.json").read_text())["runs"])
         return real(out_dir, spec, per_object, seed)
 
     monkeypatch.setattr(dataset, "_run_object", counting)
     manifest = dataset.synthesise_dataset(out, specs, **kwargs)
     assert ran == [specs[1]["name"]]                             # the finished object was skipped
     assert manifest["totals"]["done"] == 2
+    assert len(on_disk[0]) == 2 and on_disk[0][1]["objects"] == 0  # the run is on record before any object ends
+    run = manifest["runs"][1]
+    assert run["objects"] == 1 and run["grasps"] == manifest["objects"][specs[1]["name"]]["grasps"]
     ran.clear()
     dataset.synthesise_dataset(out, specs, **kwargs)
     assert ran == []
