@@ -741,7 +741,7 @@ class Synthesiser:
 
     def _self_depths_per_vertex(self, posed) -> torch.Tensor:
         """``[B, S]`` signed distance of each sampled finger vertex to the nearest part it is not
-        attached to (negative: inside it)."""
+        attached to: exact where negative (inside it), a lower bound elsewhere."""
         return self._self_distances(posed).amin(-1)
 
     def _self_distances(self, posed) -> torch.Tensor:
