@@ -236,10 +236,11 @@ class PiecewiseHandSDF:
         return self.part_distances(points, posed).min(-1).values
 
 
-def depth_cutoffs(skip: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Per-pair cutoffs for :meth:`PiecewiseHandSDF.part_distances` that ask only how deep
-    points are inside parts (0) and skip the (point, part) pairs marked in ``skip`` (-inf)."""
-    return torch.zeros(skip.shape, dtype=dtype, device=skip.device).masked_fill(skip, -math.inf)
+def pair_cutoffs(look_up: torch.Tensor, cutoff: float = 0.0, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Per-pair cutoffs for :meth:`PiecewiseHandSDF.part_distances`: ``cutoff`` for the
+    (point, part) pairs marked in ``look_up``, -inf (skipped) for the others. The default 0
+    asks only how deep points are inside those parts."""
+    return torch.full(look_up.shape, -math.inf, dtype=dtype, device=look_up.device).masked_fill(look_up, cutoff)
 
 
 def _bounding_sphere(points: np.ndarray, steps: int = 1000) -> tuple[np.ndarray, float]:

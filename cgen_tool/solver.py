@@ -17,7 +17,6 @@ Left hands: the object is mirrored, a right hand solved, and the result mirrored
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -29,7 +28,7 @@ from .grasp import ContactMaps, Grasp
 from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
 from .pointnet2 import farthest_point_sample
-from .hand_sdf import PiecewiseHandSDF, depth_cutoffs
+from .hand_sdf import PiecewiseHandSDF, pair_cutoffs
 from .sdf_cache import cached_hand_sdf
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
@@ -173,7 +172,7 @@ class ContactSolver:
         (:func:`~cgen_tool.hand_asset.parts_that_may_overlap`): how far fingers pass
         through each other or the palm. 0 when they do not."""
         allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels]     # [V, 16]
-        d = self.sdf.part_distances(posed.vertices, posed, cutoff=depth_cutoffs(allowed, self.hand.dtype))
+        d = self.sdf.part_distances(posed.vertices, posed, cutoff=pair_cutoffs(~allowed, dtype=self.hand.dtype))
         d = d.masked_fill(allowed[None], 1.0)
         return torch.clamp(-d.amin((1, 2)), min=0.0)
 
@@ -327,7 +326,7 @@ class ContactSolver:
                 chosen.append(part_idx[spread])
             idx = torch.cat(chosen)
             allowed = torch.as_tensor(parts_that_may_overlap())[labels[idx]]
-            self._self_points[per_part] = (idx, depth_cutoffs(allowed, self.hand.dtype)[None])
+            self._self_points[per_part] = (idx, pair_cutoffs(~allowed, dtype=self.hand.dtype)[None])
         return self._self_points[per_part]
 
 
@@ -356,7 +355,7 @@ class _Targets:
         return cls(
             contact_points=data.points[top], contact_weight=torch.gather(data.contact, 1, top), contact_part=part,
             contact_direction=torch.gather(data.direction, 1, top[..., None].expand(-1, -1, 3)),
-            contact_cutoff=torch.full(own.shape, -math.inf, dtype=dtype).masked_fill(own, SDF_CUTOFF),
+            contact_cutoff=pair_cutoffs(own, SDF_CUTOFF, dtype),
             penetration_points=data.points[pen_idx][None].expand(b, -1, -1),
             penetration_cutoff=torch.zeros(1, len(pen_idx), NUM_JOINTS, dtype=dtype).expand(b, -1, -1),
         )

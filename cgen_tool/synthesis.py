@@ -50,7 +50,7 @@ from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
 from .hand_asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
 from .hand_model import HandModel
-from .hand_sdf import PiecewiseHandSDF, depth_cutoffs
+from .hand_sdf import PiecewiseHandSDF, pair_cutoffs
 from .sdf_cache import cached_hand_sdf
 from .object_sdf import DEFAULT_MARGIN, ObjectSDF
 from .paths import presets_dir
@@ -290,7 +290,7 @@ class Synthesiser:
         self._self_vertices = self._self_sample()
         # the parts each watched vertex may overlap, skipped in its lookups
         self._self_allowed = torch.as_tensor(parts_that_may_overlap())[self.labels[self._self_vertices]]  # [S, 16]
-        self._self_cutoff = depth_cutoffs(self._self_allowed, hand.dtype)
+        self._self_cutoff = pair_cutoffs(~self._self_allowed, dtype=hand.dtype)
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 
