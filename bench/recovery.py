@@ -33,7 +33,6 @@ import torch
 
 from cgen_tool import dataset, evaluation
 from cgen_tool.contact_maps import maps_for_grasp
-from cgen_tool.grasp import Grasp
 from cgen_tool.hand_model import POSE_DIM, HandModel
 from cgen_tool.maps_cache import read_object_grasps
 from cgen_tool.metrics import recovery_metrics
@@ -56,7 +55,7 @@ def main() -> None:
     chosen = objects[:: max(1, len(objects) // args.objects)][: args.objects]
     per_object = -(-args.grasps // len(chosen))
     rows, seconds, penetration_mm, outside_limits = [], 0.0, [], 0
-    as_grasps = {"ground truth": [], "solved": []}
+    solved_by_object = {}
     for name, points, normals, params in chosen:
         p = torch.as_tensor(params[:per_object], dtype=hand.dtype)
         with torch.no_grad():
@@ -73,10 +72,7 @@ def main() -> None:
             pred = hand.skin(pose, t([g.shape for g in solved]), t([g.trans for g in solved]))
             outside_limits += int((hand.limit_violation(pose) > 1e-8).sum())
         penetration_mm += [g.scores["self_depth_mm"] for g in solved]
-        truth = [Grasp("right", q[:POSE_DIM], q[POSE_DIM:POSE_DIM + s], q[POSE_DIM + s:])
-                 for q in params[:per_object].astype(np.float64)]
-        as_grasps["ground truth"].append((name, truth))
-        as_grasps["solved"].append((name, solved))
+        solved_by_object[name] = solved
         for k in range(len(solved)):
             rows.append(recovery_metrics(pred.vertices[k].numpy(), gt.vertices[k].numpy()))
         print(f"{name:28s} {len(solved)} grasps, EPE {np.mean([r['epe'] for r in rows[-len(solved):]]):.2f} cm")
@@ -89,9 +85,11 @@ def main() -> None:
           f"(limit 2 mm); {outside_limits} of {n} hands outside the joint limits")
     print("paper (MANO, GRAB): EPE 1.49 cm, AUC 0.77, F@5mm 0.55, F@15mm 0.91")
     if args.physics:
-        meshes = {name: mesh for name, mesh, _ in dataset.object_grasps(args.dataset, per_object=0)}
+        truth = [item for item in dataset.object_grasps(args.dataset, per_object) if item[0] in solved_by_object]
+        as_grasps = {"ground truth": truth,
+                     "solved": [(name, mesh, solved_by_object[name]) for name, mesh, _ in truth]}
         for label, items in as_grasps.items():
-            o = evaluation.evaluate_objects((name, meshes[name], g) for name, g in items)["overall"]
+            o = evaluation.evaluate_objects(items)["overall"]
             print(f"{label:13s}: penetration {o['penetration_volume']:.2f} cm3, contact {o['contact']:.2f}, "
                   f"simulation displacement {o['simulation_displacement']:.2f} +- "
                   f"{o['simulation_displacement_std']:.2f} cm")
