@@ -129,7 +129,7 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     runs = manifest.get("runs", [])
     timed = [r for r in runs if r.get("wall_seconds")]   # runs killed before this was recorded have no time
     wall = sum(r["wall_seconds"] for r in timed)
-    commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
+    commands = [r["command"] for r in runs if r.get("command")]
     lines = [
         f"Dataset `{folder.name}`: {totals['done']} objects done, {totals['failed']} failed, "
         f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']}).",

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cgen_tool.hand_model import HandModel, HandPose
-from cgen_tool.hand_sdf import PiecewiseHandSDF
+from cgen_tool.hand_sdf import PiecewiseHandSDF, pair_cutoffs
 from cgen_tool.presets import load_pose
 
 
@@ -95,10 +95,14 @@ def test_far_points_are_positive_and_grow(hand, sdf):
     assert (d > 0.3).all() and d[1] > d[0] + 0.4
 
 
+def hands_and_points_around(hand, g: torch.Generator, hands: int, points: int, spread: float):
+    """Random hands within their limits, and points scattered around the hand's middle."""
+    posed = hand.skin(hand.project_to_limits(torch.randn(hands, 48, generator=g) * 0.4))
+    return posed, torch.randn(hands, points, 3, generator=g) * spread + torch.tensor([0.09, -0.02, 0.0])
+
+
 def test_pruned_lookup_is_exact_near_the_hand_and_a_lower_bound_elsewhere(hand, sdf):
-    g = torch.Generator().manual_seed(2)
-    posed = hand.skin(hand.project_to_limits(torch.randn(3, 48, generator=g) * 0.4))
-    points = torch.randn(3, 500, 3, generator=g) * 0.05 + torch.tensor([0.09, -0.02, 0.0])
+    posed, points = hands_and_points_around(hand, torch.Generator().manual_seed(2), 3, 500, 0.05)
     exact = sdf.part_distances(points, posed)
     pruned = sdf.part_distances(points, posed, cutoff=0.02)
     near = exact < 0.015
@@ -109,8 +113,7 @@ def test_pruned_lookup_is_exact_near_the_hand_and_a_lower_bound_elsewhere(hand, 
 
 def test_per_pair_cutoff_keeps_depth_exact_and_skips_pairs(hand, sdf):
     g = torch.Generator().manual_seed(3)
-    posed = hand.skin(hand.project_to_limits(torch.randn(2, 48, generator=g) * 0.4))
-    points = torch.randn(2, 400, 3, generator=g) * 0.04 + torch.tensor([0.09, -0.02, 0.0])
+    posed, points = hands_and_points_around(hand, g, 2, 400, 0.04)
     exact = sdf.part_distances(points, posed)
     depth_only = sdf.part_distances(points, posed, cutoff=0.0)
     assert (exact < 0).sum() > 30
@@ -118,7 +121,7 @@ def test_per_pair_cutoff_keeps_depth_exact_and_skips_pairs(hand, sdf):
     # one part per point looked up near (the others skipped): exact there, a bound elsewhere
     part = torch.randint(0, 16, (2, 400), generator=g)
     own = torch.nn.functional.one_hot(part, 16).bool()
-    chosen = sdf.part_distances(points, posed, cutoff=torch.full(own.shape, -float("inf")).masked_fill(own, 0.02))
+    chosen = sdf.part_distances(points, posed, cutoff=pair_cutoffs(own, 0.02))
     near = own & (exact < 0.015)
     assert near.sum() > 20
     assert (chosen - exact)[near].abs().max() < 1e-5
