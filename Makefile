@@ -47,10 +47,14 @@ bench: $(STAMP) sysdeps
 
 # The training data and the shipped model, rebuilt from scratch: about 10 h of synthesis
 # and 4 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
+# The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
+# so a fresh checkout continues a run instead of starting it again.
 DATA ?= data
 dataset: $(STAMP) sysdeps
-	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth --objects train:2199 --per-object 12 --workers 2
-	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth_val --objects val --per-object 20 --workers 2
+	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth --objects train:2199 --per-object 12 --workers 2 \
+	  --checkpoint checkpoints/synth-train
+	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth_val --objects val --per-object 20 --workers 2 \
+	  --checkpoint checkpoints/synth-val
 	$(PY) scripts/dataset_report.py $(DATA)/synth --validation $(DATA)/synth_val
 
 model: dataset

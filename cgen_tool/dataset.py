@@ -205,10 +205,7 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) 
 
         synth = _WORKER["synth"]
         mesh = build_mesh(spec)
-        from .assets import sample_surface
-
         own_seed = object_seed(seed, spec["name"])
-        points, normals = sample_surface(mesh, N_POINTS, seed=own_seed)
         stats = SynthesisStats()
         results = synth.synthesise(mesh, per_object, seed=own_seed, stats=stats)
         s = synth.hand.shape_dim
@@ -217,14 +214,7 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) 
         for k, (grasp, _, sc) in enumerate(results):
             params[k] = np.concatenate([grasp.pose, grasp.shape, grasp.trans])
             scores[k] = [sc.get(name, np.nan) for name in SCORE_NAMES]
-        target = Path(out_dir) / file_name(spec["name"])
-        with atomic_write(target) as handle:
-            np.savez_compressed(
-                handle, name=np.array(spec["name"]), spec=np.array(json.dumps(spec)),
-                points=points.astype(np.float32), normals=normals.astype(np.float32),
-                params=params, templates=np.array([t for _, t, _ in results], dtype=str),
-                scores=scores, score_names=np.array(SCORE_NAMES), seed=np.array(own_seed),
-            )
+        target = write_object(Path(out_dir), spec, mesh, own_seed, params, [t for _, t, _ in results], scores)
         record.update(status="done", file=target.name, grasps=len(results), stats=stats.as_dict())
     except CgenError as exc:
         record.update(status="failed", error=str(exc))
@@ -233,6 +223,25 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) 
         record.update(status="failed", error=f"{exc.__class__.__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})")
     record["seconds"] = round(time.perf_counter() - started, 2)
     return record
+
+
+def write_object(out_dir: Path, spec: dict[str, Any], mesh, own_seed: int, params: np.ndarray,
+                 templates: list[str], scores: np.ndarray) -> Path:
+    """One object file, atomically; its surface points are sampled here with the object's own
+    seed, so a file rebuilt from a checkpoint has the points the synthesis run wrote."""
+    from .assets import sample_surface
+    from .synthesis import SCORE_NAMES
+
+    points, normals = sample_surface(mesh, N_POINTS, seed=own_seed)
+    target = out_dir / file_name(spec["name"])
+    with atomic_write(target) as handle:
+        np.savez_compressed(
+            handle, name=np.array(spec["name"]), spec=np.array(json.dumps(spec)),
+            points=points.astype(np.float32), normals=normals.astype(np.float32),
+            params=np.asarray(params, np.float32), templates=np.array(templates, dtype=str),
+            scores=np.asarray(scores, np.float32), score_names=np.array(SCORE_NAMES), seed=np.array(own_seed),
+        )
+    return target
 
 
 # ------------------------------------------------------------------------------ manifest
@@ -296,12 +305,16 @@ def _object_done(out_dir: Path, record: dict[str, Any] | None) -> bool:
 def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object: int = 20, seed: int = 0,
                        workers: int = 2, templates: list[str] | None = None, config: dict[str, Any] | None = None,
                        retry_failed: bool = False, progress: bool = True, log=None,
-                       command: str | None = None) -> dict[str, Any]:
+                       command: str | None = None, checkpoint: Path | None = None,
+                       checkpoint_every: int = 50) -> dict[str, Any]:
     """Synthesise ``per_object`` grasps on each object into ``out_dir``; resumes a previous run.
 
     Returns the manifest. ``config`` overrides :class:`~cgen_tool.synthesis.SynthesisConfig`
     fields. A folder holding a run with other settings (seed, grasps per object,
     templates, overrides) is refused rather than mixed; each run records the full config.
+    With ``checkpoint`` (see :mod:`cgen_tool.synth_checkpoint`) the objects saved there are
+    restored first, and a shard is saved every ``checkpoint_every`` finished objects and
+    at the end.
     """
     from .synthesis import SynthesisConfig, template_names
 
@@ -314,6 +327,13 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     full_config = json.loads(json.dumps(full_config))     # tuples -> lists, as they read back
     names = sorted(templates) if templates else template_names()
     settings = _settings(per_object, seed, names, config or {})
+    say = log or (lambda message: None)  # noqa: E731
+    if checkpoint is not None:
+        from .synth_checkpoint import restore_checkpoint, save_checkpoint
+
+        restored = restore_checkpoint(checkpoint, out_dir, settings=settings, progress=progress)
+        if restored:
+            say(f"{restored} objects restored from the checkpoint {checkpoint}")
     manifest = read_manifest(out_dir)
     if manifest is None:
         manifest = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "settings": settings,
@@ -340,7 +360,6 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     manifest.setdefault("runs", []).append(run)
     wall = time.perf_counter()
     write_manifest(out_dir, manifest)
-    say = log or (lambda message: None)  # noqa: E731
     say(f"{len(objects) - len(todo)} of {len(objects)} objects already done or failed; {len(todo)} to run")
 
     bar = None
@@ -356,7 +375,17 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         run.update(wall_seconds=round(time.perf_counter() - wall, 1), objects=len(finished),
                    grasps=sum(e.get("grasps", 0) for e in finished if e["status"] == "done"))
 
+    unsaved = 0
+
+    def save() -> None:
+        nonlocal unsaved
+        shard = save_checkpoint(out_dir, checkpoint)
+        unsaved = 0
+        if shard is not None:
+            say(f"checkpoint: {shard}")
+
     def finish(record: dict[str, Any]) -> None:
+        nonlocal unsaved
         entry = manifest["objects"][record["name"]]
         crashes = entry.get("crashes", 0)
         entry.clear()
@@ -371,6 +400,9 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
             bar.update(1)
         if record["status"] == "failed":
             say(f"{record['name']}: failed: {record['error']}")
+        unsaved += 1
+        if checkpoint is not None and unsaved >= checkpoint_every:
+            save()
 
     # `kill PID` stops a background run as cleanly as Ctrl-C: workers stopped, manifest intact.
     previous = None
@@ -399,6 +431,8 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         account()
         run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         write_manifest(out_dir, manifest)
+        if checkpoint is not None:
+            save()
     return manifest
 
 
@@ -516,8 +550,14 @@ def object_grasps(out_dir: Path, per_object: int | None = None):
 @click.option("--long-sim/--no-long-sim", default=False, show_default=True,
               help="Also simulate 1 s and store that displacement (about 0.5 s more per grasp).")
 @click.option("--retry-failed", is_flag=True, help="Run objects that failed before again.")
+@click.option("--checkpoint", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Folder of committable checkpoint shards (grasps only, ~3 kB per object): restored "
+                   "into --out first, then saved every --checkpoint-every objects, so a run spans checkouts.")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=50, show_default=True,
+              help="Finished objects per checkpoint shard.")
 def synth_command(out_dir: Path, object_items: tuple[str, ...], per_object: int, workers: int, seed: int,
-                  templates: str | None, batch: int | None, long_sim: bool, retry_failed: bool) -> None:
+                  templates: str | None, batch: int | None, long_sim: bool, retry_failed: bool,
+                  checkpoint: Path | None, checkpoint_every: int) -> None:
     """Synthesise a training set: taxonomy templates closed onto objects, filtered for
     penetration, contact and stability; resumable, one object's failure never stops the rest."""
     from .synthesis import load_templates
@@ -536,7 +576,8 @@ def synth_command(out_dir: Path, object_items: tuple[str, ...], per_object: int,
     started = time.perf_counter()
     manifest = synthesise_dataset(out_dir, specs, per_object=per_object, seed=seed, workers=workers,
                                   templates=names, config=config, retry_failed=retry_failed,
-                                  log=lambda m: click.echo(m, err=True),
+                                  log=lambda m: click.echo(m, err=True), checkpoint=checkpoint,
+                                  checkpoint_every=checkpoint_every,
                                   command=" ".join(["cgen-tool", "synth", *sys.argv[2:]]) if sys.argv[1:2] == ["synth"] else None)
     totals = manifest["totals"]
     minutes = (time.perf_counter() - started) / 60.0

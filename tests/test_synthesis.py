@@ -219,3 +219,39 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
     assert ran == []
     with pytest.raises(Exception, match="other settings"):
         dataset.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
+
+
+def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects, monkeypatch):
+    from cgen_tool.synth_checkpoint import read_checkpoint, save_checkpoint
+
+    specs = dataset.resolve_objects([str(small_objects)])
+    kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
+                  progress=False, seed=3)
+    first, shards = tmp_path / "first", tmp_path / "checkpoint"
+    done = dataset.synthesise_dataset(first, specs, checkpoint=shards, checkpoint_every=2, **kwargs)
+    assert sorted(p.name for p in shards.iterdir()) == ["part-0000.npz", "part-0001.npz"]  # 2 objects, then 1
+    assert save_checkpoint(first, shards) is None                                         # nothing new to save
+    header, saved = read_checkpoint(shards)
+    assert sorted(o["name"] for o in saved) == ["ball", "corrupt", "rod"]
+    assert header["runs"][0]["objects"] == 3
+
+    # a fresh checkout: the folder is gone, the run resumes from the checkpoint and runs nothing
+    ran = []
+    monkeypatch.setattr(dataset, "_run_object", lambda *args: ran.append(args[1]["name"]))
+    second = tmp_path / "second"
+    manifest = dataset.synthesise_dataset(second, specs, checkpoint=shards, **kwargs)
+    assert ran == []
+    assert manifest["totals"] == {**done["totals"], "seconds": manifest["totals"]["seconds"]}
+    assert manifest["objects"]["corrupt"]["status"] == "failed"
+    for name in ("ball", "rod"):
+        a, b = dataset.read_object(first / f"{name}.npz"), dataset.read_object(second / f"{name}.npz")
+        for key in ("points", "normals", "params", "scores"):
+            np.testing.assert_array_equal(a[key], b[key])
+        assert a["templates"] == b["templates"] and int(a["seed"]) == int(b["seed"])
+    assert len(manifest["runs"]) == 2                                  # the restored run and this one
+
+    with pytest.raises(Exception, match="checkpoint.*other settings.*per_object"):
+        dataset.synthesise_dataset(tmp_path / "third", specs, checkpoint=shards, **{**kwargs, "per_object": 2})
+    (shards / "part-0002.npz").write_bytes(b"not a zip")
+    with pytest.raises(Exception, match="part-0002.npz: not a readable synthesis checkpoint"):
+        read_checkpoint(shards)
