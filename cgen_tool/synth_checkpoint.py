@@ -48,10 +48,11 @@ def _shards(checkpoint_dir: Path) -> list[Path]:
 def read_checkpoint(checkpoint_dir: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
     """``(header of the newest shard, objects of all shards)``; ``(None, [])`` when there are none.
 
-    Each object is a dict with ``name, record, seed, params, templates, scores``.
+    Each object is a dict with ``name, record, seed, params, templates, scores``; an object
+    saved again (failed, then done in a ``--retry-failed`` run) is read from its last shard.
     """
     header = None
-    objects: list[dict[str, Any]] = []
+    objects: dict[str, dict[str, Any]] = {}
     for path in _shards(checkpoint_dir):
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -63,15 +64,15 @@ def read_checkpoint(checkpoint_dir: Path) -> tuple[dict[str, Any] | None, list[d
             starts = ends - shard["counts"]
             for i, name in enumerate(shard["names"]):
                 rows = slice(int(starts[i]), int(ends[i]))
-                objects.append({"name": str(name), "record": json.loads(str(shard["records"][i])),
-                                "seed": int(shard["seeds"][i]), "params": shard["params"][rows],
-                                "templates": [str(t) for t in shard["templates"][rows]],
-                                "scores": shard["scores"][rows]})
+                objects[str(name)] = {"name": str(name), "record": json.loads(str(shard["records"][i])),
+                                      "seed": int(shard["seeds"][i]), "params": shard["params"][rows],
+                                      "templates": [str(t) for t in shard["templates"][rows]],
+                                      "scores": shard["scores"][rows]}
         except CgenError:
             raise
         except Exception as exc:
             raise CgenError(f"{path}: not a readable synthesis checkpoint shard ({exc})") from exc
-    return header, objects
+    return header, list(objects.values())
 
 
 def save_checkpoint(out_dir: Path, checkpoint_dir: Path) -> Path | None:
@@ -88,10 +89,10 @@ def save_checkpoint(out_dir: Path, checkpoint_dir: Path) -> Path | None:
     previous, saved = read_checkpoint(checkpoint_dir)
     if previous is not None and previous["settings"] != manifest["settings"]:
         raise CgenError(f"{checkpoint_dir}: holds a checkpoint of a run with other settings than {out_dir}")
-    known = {o["name"] for o in saved}
+    known = {o["name"]: o["record"]["status"] for o in saved}
     new = []
     for name, record in manifest["objects"].items():
-        if name in known or record.get("status") not in ("done", "failed"):
+        if record.get("status") not in ("done", "failed") or known.get(name) in (record["status"], "done"):
             continue
         if record["status"] == "done":
             try:
@@ -151,8 +152,13 @@ def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, 
         raise CgenError(f"{out_dir}: holds a synthesis run with other settings than the checkpoint {checkpoint_dir}")
     started = {run.get("started") for run in manifest.setdefault("runs", [])}
     manifest["runs"] += [run for run in header["runs"] if run.get("started") not in started]
-    missing = [o for o in saved if manifest["objects"].get(o["name"], {}).get("status") not in ("done", "failed")
-               or (o["record"]["status"] == "done" and not (out_dir / o["record"]["file"]).exists())]
+    def lacks(obj: dict[str, Any]) -> bool:
+        here = manifest["objects"].get(obj["name"], {})
+        if obj["record"]["status"] == "done":
+            return here.get("status") != "done" or not (out_dir / here.get("file", "")).is_file()
+        return here.get("status") not in ("done", "failed")
+
+    missing = [o for o in saved if lacks(o)]
     bar = None
     if progress and missing:
         import sys

@@ -255,3 +255,26 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
     (shards / "part-0002.npz").write_bytes(b"not a zip")
     with pytest.raises(Exception, match="part-0002.npz: not a readable synthesis checkpoint"):
         read_checkpoint(shards)
+
+
+def test_a_checkpoint_keeps_an_object_that_failed_and_later_succeeded(tmp_path, small_objects):
+    from cgen_tool.synth_checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
+
+    specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] == "rod"]
+    kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
+                  progress=False, seed=3)
+    out, shards = tmp_path / "data", tmp_path / "checkpoint"
+    done = dataset.synthesise_dataset(out, specs, **kwargs)
+    record = done["objects"]["rod"]
+    failed = {**done, "objects": {"rod": {"name": "rod", "spec": record["spec"], "status": "failed", "error": "x"}}}
+    dataset.write_manifest(out, failed)
+    save_checkpoint(out, shards)                                # saved while it had failed
+    dataset.write_manifest(out, done)
+    assert save_checkpoint(out, shards) is not None             # done since: saved again
+    assert save_checkpoint(out, shards) is None
+    _, saved = read_checkpoint(shards)
+    assert [o["record"]["status"] for o in saved] == ["done"]   # the later shard wins
+    fresh = tmp_path / "fresh"
+    assert restore_checkpoint(shards, fresh, progress=False) == 1
+    assert dataset.read_manifest(fresh)["objects"]["rod"]["status"] == "done"
+    assert len(dataset.read_object(fresh / "rod.npz")["params"]) == record["grasps"]
