@@ -78,14 +78,6 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
     from . import objects as library_module
 
     specs: list[dict[str, Any]] = []
-    entries: dict[str, Any] | None = None
-
-    def library_entries() -> dict[str, Any]:
-        nonlocal entries
-        if entries is None:
-            entries = {s.name: s for split in ("train", "val") for s in library_module.library(split)}
-        return entries
-
     for item in items:
         split, _, count = item.partition(":")
         if split in ("train", "val"):
@@ -106,7 +98,7 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
             specs += [{"name": p.stem, "kind": "file", "path": str(p.resolve())} for p in files]
         elif path.suffix.lower() in MESH_SUFFIXES or path.exists():
             specs.append({"name": path.stem, "kind": "file", "path": str(path.resolve())})
-        elif item in library_entries():
+        elif library_module.library_entry(item) is not None:
             specs.append({"name": item, "kind": "library"})
         else:
             raise CgenError(f"--objects {item}: not a split (train, val), a library entry or a mesh file")
@@ -137,9 +129,9 @@ def _spread(specs: list, n: int) -> list:
 def build_mesh(spec: dict[str, Any]):
     """The :class:`ObjectMesh` of a spec; :class:`CgenError` naming the object if it cannot be read."""
     if spec["kind"] == "library":
-        from .objects import build_object, library
+        from .objects import build_object, library_entry
 
-        entry = next((s for split in ("train", "val") for s in library(split) if s.name == spec["name"]), None)
+        entry = library_entry(spec["name"])
         if entry is None:
             raise CgenError(f"{spec['name']}: not in the object library")
         mesh = build_object(entry)
@@ -331,7 +323,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     if checkpoint is not None:
         from .synth_checkpoint import restore_checkpoint, save_checkpoint
 
-        restored = restore_checkpoint(checkpoint, out_dir, settings=settings, progress=progress)
+        restored = restore_checkpoint(checkpoint, out_dir, settings=settings, progress=progress, workers=workers)
         if restored:
             say(f"{restored} objects restored from the checkpoint {checkpoint}")
     manifest = read_manifest(out_dir)

@@ -32,6 +32,7 @@ out slightly bevelled, as on real mugs and tools.
 
 from __future__ import annotations
 
+import functools
 import zlib
 from collections import Counter
 from collections.abc import Callable
@@ -396,6 +397,17 @@ def library(split: str) -> list[ObjectSpec]:
         train += [s for s in _random_urdf_specs() if s.path not in held_out]
         return train
     raise CgenError(f"unknown split {split!r}; use train or val")
+
+
+def library_entry(name: str) -> ObjectSpec | None:
+    """The library object called ``name`` (``bottle/7``, ``pybullet/mug``), from either split."""
+    return _entries().get(name)
+
+
+@functools.lru_cache(maxsize=1)
+def _entries() -> dict[str, ObjectSpec]:
+    # Listing the library reads the random_urdfs folder: once per process, not per object.
+    return {s.name: s for split in ("train", "val") for s in library(split)}
 
 
 def _val_specs() -> list[ObjectSpec]:

@@ -28,7 +28,9 @@ Each shard holds
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import json
+import multiprocessing
 from pathlib import Path
 from typing import Any
 
@@ -128,7 +130,7 @@ def save_checkpoint(out_dir: Path, checkpoint_dir: Path) -> Path | None:
 
 
 def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, Any] | None = None,
-                       progress: bool = True) -> int:
+                       progress: bool = True, workers: int = 1) -> int:
     """Rebuild in ``out_dir`` every checkpointed object it lacks; returns how many were rebuilt.
 
     ``out_dir`` may be empty (a fresh checkout) or hold part of the same run; a folder
@@ -166,19 +168,33 @@ def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, 
         from tqdm import tqdm
 
         bar = tqdm(total=len(missing), desc="restore", unit="object", dynamic_ncols=True, file=sys.stderr)
+    pool = None
     try:
-        for n, obj in enumerate(missing, 1):
-            record = obj["record"]
-            if record["status"] == "done":
-                write_object(out_dir, record["spec"], build_mesh(record["spec"]), obj["seed"],
-                             obj["params"], obj["templates"], obj["scores"])
-            manifest["objects"][obj["name"]] = record
+        if workers > 1 and len(missing) > 1:
+            # Meshes such as mugs take seconds to rebuild: a few thousand objects want both cores.
+            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            rebuilt = pool.map(_rebuild, [out_dir] * len(missing), missing, chunksize=4)
+        else:
+            rebuilt = (_rebuild(out_dir, obj) for obj in missing)
+        for n, (obj, _) in enumerate(zip(missing, rebuilt), 1):
+            manifest["objects"][obj["name"]] = obj["record"]
             if n % 50 == 0:
                 write_manifest(out_dir, manifest)   # an interrupted restore keeps what it rebuilt
             if bar is not None:
                 bar.update(1)
     finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
         if bar is not None:
             bar.close()
         write_manifest(out_dir, manifest)
     return len(missing)
+
+
+def _rebuild(out_dir: Path, obj: dict[str, Any]) -> str:
+    """One checkpointed object's file, with its mesh rebuilt from the spec (in a worker)."""
+    record = obj["record"]
+    if record["status"] == "done":
+        write_object(out_dir, record["spec"], build_mesh(record["spec"]), obj["seed"],
+                     obj["params"], obj["templates"], obj["scores"])
+    return obj["name"]

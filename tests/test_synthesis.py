@@ -222,7 +222,7 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
 
 
 def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects, monkeypatch):
-    from cgen_tool.synth_checkpoint import read_checkpoint, save_checkpoint
+    from cgen_tool.synth_checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
 
     specs = dataset.resolve_objects([str(small_objects)])
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
@@ -249,6 +249,11 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
             np.testing.assert_array_equal(a[key], b[key])
         assert a["templates"] == b["templates"] and int(a["seed"]) == int(b["seed"])
     assert len(manifest["runs"]) == 2                                  # the restored run and this one
+    pooled = tmp_path / "pooled"                                       # rebuilt by two worker processes
+    assert restore_checkpoint(shards, pooled, workers=2, progress=False) == 3
+    assert dataset.read_manifest(pooled)["objects"] == dataset.read_manifest(second)["objects"]
+    np.testing.assert_array_equal(dataset.read_object(pooled / "rod.npz")["points"],
+                                  dataset.read_object(first / "rod.npz")["points"])
 
     with pytest.raises(Exception, match="checkpoint.*other settings.*per_object"):
         dataset.synthesise_dataset(tmp_path / "third", specs, checkpoint=shards, **{**kwargs, "per_object": 2})
