@@ -1,11 +1,12 @@
 """Benchmark: `cgen-tool generate` end to end on the demo's mug, 20 grasps vs 1, same run.
 
-    python bench/generate.py [--samples 20] [--preset balanced] [--threads N] [--out DIR]
+    python bench/generate.py [--samples 20] [--preset balanced] [--candidates 2] [--threads N] [--out DIR]
 
 Runs what ``cgen-tool generate mug.obj -n 20 --preset balanced`` runs, through the
 library: load (object file, shipped model, hand and solver), sample maps (surface
-points and CVAE), solve (contact solver), write (USD stage, meshes, parameters,
-previews). The object is the bundled mug the demo generates on, written once as an
+points and CVAE), solve (contact solver, every candidate), select (drop test and
+penetration of each candidate, :mod:`cgen_tool.selection`), write (USD stage, meshes,
+parameters, previews). The object is the bundled mug the demo generates on, written once as an
 OBJ so that loading goes through the same reader as a user's asset. The first run is
 cold, like a fresh CLI process; a 1-grasp run after it is the reference. Prints wall
 and CPU seconds per stage (CPU time shows the cost when other jobs share the cores),
@@ -28,6 +29,7 @@ from pathlib import Path
 import torch
 import trimesh
 
+from cgen_tool import generation
 from cgen_tool.assets import load_object
 from cgen_tool.batch import Worker
 from cgen_tool.generation import GenerateRequest, generate_grasps, load_generator
@@ -37,7 +39,7 @@ from cgen_tool.results import ExportOptions, write_object_results
 from cgen_tool.solver import ContactSolver
 
 TARGET_S = 30.0
-STAGES = ("load", "sample maps", "solve", "write")
+STAGES = ("load", "sample maps", "solve", "select", "write")
 
 
 def peak_rss_mib() -> float:
@@ -79,9 +81,10 @@ class Run:
         return sum(self.cpu.values())
 
 
-def pipeline(asset: Path, out_dir: Path, samples: int, preset: str) -> Run:
-    """One `generate` run, timed per stage; the solver is wrapped so that sampling and
-    solving, both inside :func:`generate_grasps`, are told apart without copying it."""
+def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: float) -> Run:
+    """One `generate` run, timed per stage; the solver and the selection are wrapped so that
+    sampling, solving and selecting, all inside :func:`generate_grasps`, are told apart
+    without copying it."""
     run = Run()
     t = clock()
     loaded = load_object(asset)
@@ -103,9 +106,22 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str) -> Run:
         finally:
             run.add("solve", begin, clock())
 
+    keep_holding = generation.keep_holding
+
+    def timed_select(*args, **kwargs):
+        begin = clock()
+        try:
+            return keep_holding(*args, **kwargs)
+        finally:
+            run.add("select", begin, clock())
+
     solver.solve = timed_solve   # instance attribute: generate_grasps calls it
-    request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset)
-    grasps = generate_grasps(loaded.mesh, model, solver, request)
+    generation.keep_holding = timed_select
+    request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
+    try:
+        grasps = generate_grasps(loaded.mesh, model, solver, request)
+    finally:
+        generation.keep_holding = keep_holding
     t = clock()
     write_object_results(out_dir, asset.stem, loaded.mesh, grasps, worker.hand_for, ExportOptions())
     run.add("write", t, clock())
@@ -117,6 +133,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=20)
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--candidates", type=float, default=GenerateRequest.candidates,
+                        help="candidates solved per grasp kept [default: the tool's]")
     parser.add_argument("--out", type=Path, help="Keep the results here [default: a temporary folder].")
     parser.add_argument("--threads", type=int, help="torch threads [default: torch's, one per core].")
     args = parser.parse_args()
@@ -132,10 +150,11 @@ def main() -> None:
         mug = build_object(spec)
         asset = root / "mug.obj"
         trimesh.Trimesh(mug.vertices, mug.faces, process=False).export(asset)
-        runs = {args.samples: pipeline(asset, root / f"n{args.samples}", args.samples, args.preset),
-                1: pipeline(asset, root / "n1", 1, args.preset)}
+        runs = {args.samples: pipeline(asset, root / f"n{args.samples}", args.samples, args.preset, args.candidates),
+                1: pipeline(asset, root / "n1", 1, args.preset, args.candidates)}
 
-    print(f"threads {torch.get_num_threads()}, preset {args.preset}, object {DEMO_OBJECT} "
+    print(f"threads {torch.get_num_threads()}, preset {args.preset}, {args.candidates:g} candidates a grasp, "
+          f"object {DEMO_OBJECT} "
           f"({len(mug.faces)} faces), imports {imports:.2f} s, load average {os.getloadavg()[0]:.1f}")
     big, one = runs[args.samples], runs[1]
     print(f"{'stage':<12} {f'{args.samples} grasps (cold)':>18} {'(CPU)':>9} {'1 grasp (warm)':>16} {'(CPU)':>9} "

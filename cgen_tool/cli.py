@@ -94,6 +94,9 @@ def generation_options(command):
                      help="Keep the first sample's contact (and part) code and vary the rest."),
         click.option("--preset", type=click.Choice(preset_names("solver")), default="balanced", show_default=True,
                      help="Solver quality."),
+        click.option("--candidates", type=click.FloatRange(min=1.0), default=2.0, show_default=True,
+                     help="Solve this many times the samples and keep the grasps that hold the object best "
+                          "in a drop test (1: keep every solved sample)."),
         click.option("--model", "model_path", type=click.Path(path_type=Path),
                      help="A trained model file [default: the shipped model]."),
         click.option("--units", type=click.Choice(["m", "cm", "mm", "in"]), help="Units of the assets (default: detect)."),
@@ -121,8 +124,8 @@ def _export_options(export_preset, stage_format, mesh_format, previews, turntabl
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/generate"), show_default=True)
 @generation_options
 def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: int, lock: str | None, preset: str,
-             model_path: Path | None, units: str | None, export_preset: str, stage_format: str, mesh_format: str,
-             previews: bool, turntable: bool) -> None:
+             candidates: float, model_path: Path | None, units: str | None, export_preset: str, stage_format: str,
+             mesh_format: str, previews: bool, turntable: bool) -> None:
     """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
     stage, meshes, parameters and previews under OUT/<object name>/."""
     from .assets import load_object
@@ -140,7 +143,7 @@ def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: in
         click.echo(f"{object_path}: {loaded.note}", err=True)
     model = load_generator(model_path)
     worker = Worker()
-    request = GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset)
+    request = GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset, candidates=candidates)
     grasps = generate_grasps(loaded.mesh, model, ContactSolver(worker.hand_for("right")), request)
     folder = write_object_results(out_dir, object_path.stem, loaded.mesh, grasps, worker.hand_for, options)
     click.echo(f"wrote {len(grasps)} grasps to {folder}")
@@ -154,8 +157,8 @@ def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: in
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
 @generation_options
 def batch(input_dir: Path, out_dir: Path, source_dir: Path | None, workers: int, samples: int, side: str, seed: int,
-          lock: str | None, preset: str, model_path: Path | None, units: str | None, export_preset: str,
-          stage_format: str, mesh_format: str, previews: bool, turntable: bool) -> None:
+          lock: str | None, preset: str, candidates: float, model_path: Path | None, units: str | None,
+          export_preset: str, stage_format: str, mesh_format: str, previews: bool, turntable: bool) -> None:
     """Generate (or export) grasps for every object in INPUT_DIR: a USD stage, meshes,
     parameters and previews per object, and a manifest. Resumes where a previous run stopped.
 
@@ -169,8 +172,8 @@ def batch(input_dir: Path, out_dir: Path, source_dir: Path | None, workers: int,
         source = ParamsSource(source_dir)
     else:
         load_generator(model_path)  # fail now, not once per object, when there is no model
-        source = GenerateSource(GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset),
-                                model_path)
+        source = GenerateSource(GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset,
+                                                candidates=candidates), model_path)
     options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
     summary = run_batch(input_dir, out_dir, source, options, workers, units,
                         progress=lambda **kw: tqdm(desc="batch", unit="object", **kw))

@@ -3,6 +3,7 @@
     object mesh -> 2048 surface points with normals (object-centred)
                 -> CVAE samples of (C, P, D)            [cgen_tool.cvae]
                 -> contact solver per sample           [cgen_tool.solver]
+                -> the ones that hold the object best   [cgen_tool.selection]
                 -> Grasp objects in the object's own frame
 
 Left hands are solved on the mirrored object and mirrored back (in the solver); a
@@ -21,6 +22,7 @@ from .errors import CgenError
 from .grasp import ContactMaps, Grasp, ObjectMesh
 from .hand_model import HandModel
 from .paths import model_dir
+from .selection import keep_holding
 from .solver import ContactSolver, SolverPreset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
@@ -36,6 +38,7 @@ class GenerateRequest:
     seed: int = 0
     lock: str | None = None
     preset: str = "balanced"
+    candidates: float = 2.0     # solve this many times ``samples``, keep those that hold best (1: all)
 
 
 def default_model_path() -> Path:
@@ -80,23 +83,37 @@ def generate_grasps(obj: ObjectMesh, model, solver: ContactSolver, request: Gene
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
     if request.samples < 1:
         raise CgenError(f"the number of samples must be at least 1 (got {request.samples})")
+    if not request.candidates >= 1.0:
+        raise CgenError(f"candidates must be at least 1 (times the samples; got {request.candidates})")
     points, normals, centre = object_points(obj, request.seed)
     local = points - centre
-    maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), request.samples,
-                       request.seed, request.lock)
-    sides = [request.side] * request.samples if request.side != "both" else \
-        ["right" if k % 2 == 0 else "left" for k in range(request.samples)]
+    n = max(request.samples, round(request.samples * request.candidates))
+    maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
+    alternate = ["right" if k % 2 == 0 else "left" for k in range(max(n, request.samples))]
+    sides = [request.side] * n if request.side != "both" else alternate[:n]
+    wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     grasps: list[Grasp] = []
+    hand_for = hand_for_side(solver.hand)
     for side in ("right", "left"):
         chosen = [m for m, s in zip(maps, sides) if s == side]
-        if chosen:
-            grasps += solver.solve(chosen, side, preset or request.preset, request.seed)
-    for g in grasps:  # back to the object's own frame
-        g.trans = g.trans + centre
-        g.maps.points = g.maps.points + centre
+        if not chosen:
+            continue
+        solved = solver.solve(chosen, side, preset or request.preset, request.seed)
+        for g in solved:  # back to the object's own frame
+            g.trans = g.trans + centre
+            g.maps.points = g.maps.points + centre
+        grasps += keep_holding(obj, solved, wanted.count(side), hand_for)
     return grasps
 
 
-def hand_models() -> dict[str, HandModel]:
-    right = HandModel.builtin("right")
-    return {"right": right, "left": right.mirrored()}
+def hand_for_side(right: HandModel):
+    """``side -> HandModel`` from the right hand, the left one mirrored once when first asked for."""
+    hands = {"right": right}
+
+    def hand_for(side: str) -> HandModel:
+        if side not in hands:
+            hands[side] = right.mirrored()
+        return hands[side]
+
+    return hand_for
+

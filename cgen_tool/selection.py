@@ -1,0 +1,68 @@
+"""Keeping the generated grasps that hold the object.
+
+A sampled contact map can be plausible point by point and still give a hand that the
+object slips out of: contacts all on one side, or touching without pressing. The
+synthesiser that made the training data rejects such hands with a drop test; generation
+does the same at the end, as a grasp planner would. It solves more candidates than were
+asked for and keeps those that best hold the object in the evaluation's drop test
+(:class:`cgen_tool.metrics.DropTest`, gravity -y), weighed against how much of the hand
+the object sinks into (holding by penetrating is not holding).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from . import metrics
+from .evaluation import GRAVITY, posed_hand
+from .grasp import Grasp, ObjectMesh
+from .hand_model import HandModel
+
+# cm of drop-test displacement one cm³ of penetration costs. Measured with the first
+# model on 10 validation objects, 10 kept of 20: 0.1 keeps the most holding grasps
+# (2.19 cm, 2.72 cm³), 0.5 the least penetrating (2.44 cm, 1.77 cm³); 0.3 balances them.
+PENETRATION_WEIGHT_CM = 0.3
+# The metric's 1 mm grid takes ~0.8 s a hand; 3 mm reads within ~0.2 cm³ of it in a tenth of that.
+RANKING_VOXEL_M = 0.003
+
+
+def hold_scores(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                keep: int | None = None) -> np.ndarray:
+    """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
+    lower is better; each grasp gets a ``sim_displacement_cm`` score, and a
+    ``penetration_volume_cm3`` one where it was measured. With ``keep``, the volume (the
+    costly part) is measured only while it can still decide which ``keep`` grasps are
+    best, and the others read +inf. An open mesh has no inside: the drop test alone ranks."""
+    faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
+    vertices = []
+    with torch.no_grad():
+        for grasp in grasps:
+            vertices.append(posed_hand(grasp, hand_for(grasp.side)).vertices[0].numpy().astype(np.float64))
+    with metrics.DropTest(obj.vertices, obj.faces) as drop:
+        moved = np.array([drop.displacement(v, faces[g.side], (35,), GRAVITY)[0] for g, v in zip(grasps, vertices)])
+    scores = np.full(len(grasps), np.inf)
+    for i in np.argsort(moved, kind="stable"):
+        grasps[i].scores["sim_displacement_cm"] = float(moved[i])
+        if keep is not None and np.sum(scores <= moved[i]) >= keep:
+            continue    # penetration only adds: this one cannot beat the best `keep` any more
+        try:
+            volume = metrics.penetration_volume(vertices[i], faces[grasps[i].side], obj.vertices, obj.faces,
+                                                voxel=RANKING_VOXEL_M)
+        except ValueError:
+            volume = 0.0
+        grasps[i].scores["penetration_volume_cm3"] = float(volume)
+        scores[i] = moved[i] + PENETRATION_WEIGHT_CM * volume
+    return scores
+
+
+def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int,
+                 hand_for: Callable[[str], HandModel]) -> list[Grasp]:
+    """The ``keep`` grasps of ``grasps`` that hold ``obj`` best (:func:`hold_scores`), in their
+    original order; all of them when there are no more than ``keep``."""
+    if keep >= len(grasps):
+        return list(grasps)
+    chosen = np.sort(np.argsort(hold_scores(obj, grasps, hand_for, keep), kind="stable")[:keep])
+    return [grasps[i] for i in chosen]
