@@ -48,7 +48,8 @@ bench: $(STAMP) sysdeps
 # The training data and the shipped model, rebuilt from scratch: about 10 h of synthesis
 # and 4 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
 # The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
-# so a fresh checkout continues a run instead of starting it again.
+# and training writes its last.pt / best.pt there (~5 MB), so a fresh checkout continues
+# a run instead of starting it again.
 DATA ?= data
 dataset: $(STAMP) sysdeps
 	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth --objects train:2199 --per-object 12 --workers 2 \
@@ -59,7 +60,7 @@ dataset: $(STAMP) sysdeps
 
 model: dataset
 	$(VENV)/bin/cgen-tool maps $(DATA)/synth --out $(DATA)/maps.npz
-	$(VENV)/bin/cgen-tool train --data $(DATA)/maps.npz --out $(DATA)/train --epochs 20 --points 1024 \
+	$(VENV)/bin/cgen-tool train --data $(DATA)/maps.npz --out checkpoints/train --epochs 20 --points 1024 \
 	  --threads 2 --export model/contactgen_cpu.pt
 	$(PY) scripts/model_report.py $(DATA)/synth_val --work $(DATA)/model_eval
 
