@@ -151,7 +151,7 @@ class SynthesisConfig:
     max_rounds: int = 6             # batches per object at most
     give_up_after: int = 2          # ... and after this many, stop when fewer than
     give_up_rate: float = 0.03      # this share of the hypotheses so far were accepted
-    time_limit: float = 900.0       # seconds per object: no new batch is started after this
+    time_limit: float = 900.0       # CPU s per object, then no new batch (CPU: load must not change the data)
     template_patience: int = 16     # hypotheses a template gets on an object without a success
     surface_samples: int = 4096     # candidate surface points
     sdf_resolution: int = 64        # grid points along the object's longest side, at least ...
@@ -330,7 +330,7 @@ class Synthesiser:
                    log=None) -> list[SynthResult]:
         """Up to ``n_grasps`` accepted grasps on ``obj``: ``(Grasp, template name, scores)``."""
         cfg = self.config
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         stats = stats if stats is not None else SynthesisStats()
         span = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) + 2 * DEFAULT_MARGIN
         resolution = int(min(cfg.sdf_max_resolution, max(cfg.sdf_resolution, math.ceil(span / cfg.sdf_spacing) + 1)))
@@ -363,7 +363,7 @@ class Synthesiser:
                 tried = sum(stats.tried.values()) - tried_before
                 if round_ >= cfg.give_up_after and len(kept) < cfg.give_up_rate * tried:
                     break   # an object the templates do not suit: move on
-                if time.perf_counter() - started > cfg.time_limit:
+                if time.process_time() - cpu_started > cfg.time_limit:
                     break
                 hyp = self._hypotheses(eligible, per_template, points, normals, thickness, axes, clarity, rng,
                                        sdf, misfits)
