@@ -280,6 +280,11 @@ def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[
     }
 
 
+def differing_settings(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The keys two runs' settings disagree on, for a message that says what to change."""
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
 def _object_done(out_dir: Path, record: dict[str, Any] | None) -> bool:
     """Finished, and its file is there and readable (a file lost or torn means: run it again)."""
     if not record or record.get("status") != "done":
@@ -331,8 +336,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
         manifest = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "settings": settings,
                     "objects": {}}
     elif manifest.get("settings") != settings:
-        differ = sorted(k for k in set(settings) | set(manifest.get("settings", {}))
-                        if settings.get(k) != manifest.get("settings", {}).get(k))
+        differ = differing_settings(settings, manifest.get("settings", {}))
         raise CgenError(f"{out_dir}: holds a synthesis run with other settings ({', '.join(differ)}); "
                         "use another --out folder, or the same settings to resume it")
     for spec in objects:

@@ -89,7 +89,7 @@ def generate_grasps(obj: ObjectMesh, model, solver: ContactSolver, request: Gene
     local = points - centre
     n = max(request.samples, round(request.samples * request.candidates))
     maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
-    alternate = ["right" if k % 2 == 0 else "left" for k in range(max(n, request.samples))]
+    alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     grasps: list[Grasp] = []
@@ -116,4 +116,3 @@ def hand_for_side(right: HandModel):
         return hands[side]
 
     return hand_for
-

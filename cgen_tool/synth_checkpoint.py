@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from .atomic import atomic_write, ensure_writable_dir
-from .dataset import FORMAT, build_mesh, read_manifest, read_object, write_manifest, write_object
+from .dataset import (FORMAT, build_mesh, differing_settings, read_manifest, read_object, write_manifest,
+                      write_object)
 from .errors import CgenError
 
 CHECKPOINT_FORMAT = "cgen-synth-checkpoint/1"
@@ -91,40 +92,38 @@ def save_checkpoint(out_dir: Path, checkpoint_dir: Path) -> Path | None:
     previous, saved = read_checkpoint(checkpoint_dir)
     if previous is not None and previous["settings"] != manifest["settings"]:
         raise CgenError(f"{checkpoint_dir}: holds a checkpoint of a run with other settings than {out_dir}")
+    from .synthesis import SCORE_NAMES
+
+    width = manifest["settings"]["shape_dim"] + 48 + 3
     known = {o["name"]: o["record"]["status"] for o in saved}
     new = []
     for name, record in manifest["objects"].items():
         if record.get("status") not in ("done", "failed") or known.get(name) in (record["status"], "done"):
             continue
+        entry = {"name": name, "record": record, "seed": 0, "params": np.zeros((0, width), np.float32),
+                 "templates": [], "scores": np.zeros((0, len(SCORE_NAMES)), np.float32)}
         if record["status"] == "done":
             try:
                 obj = read_object(Path(out_dir) / record["file"])
             except Exception:
                 continue        # torn or missing: the run does this object again, so skip it here
-            new.append((name, record, int(obj["seed"]), obj["params"], obj["templates"], obj["scores"]))
-        else:
-            new.append((name, record, 0, None, [], None))
+            entry.update(seed=int(obj["seed"]), params=obj["params"], templates=obj["templates"], scores=obj["scores"])
+        new.append(entry)
     if not new:
         return None
-    from .synthesis import SCORE_NAMES
-
-    width = manifest["settings"]["shape_dim"] + 48 + 3
-    params = [p for *_, p, _, _ in new if p is not None]
-    scores = [s for *_, s in new if s is not None]
     header = {"format": CHECKPOINT_FORMAT, "dataset_format": FORMAT, "created": manifest.get("created"),
               "settings": manifest["settings"], "runs": manifest.get("runs", []), "score_names": list(SCORE_NAMES)}
     target = checkpoint_dir / f"part-{len(_shards(checkpoint_dir)):04d}.npz"
     with atomic_write(target) as handle:
         np.savez_compressed(
             handle, header=np.array(json.dumps(header)),
-            names=np.array([n for n, *_ in new], dtype=str),
-            records=np.array([json.dumps(r, sort_keys=True) for _, r, *_ in new], dtype=str),
-            seeds=np.array([s for _, _, s, *_ in new], np.int64),
-            counts=np.array([0 if p is None else len(p) for *_, p, _, _ in new], np.int64),
-            params=np.concatenate(params).astype(np.float32) if params else np.zeros((0, width), np.float32),
-            templates=np.array([t for *_, ts, _ in new for t in ts], dtype=str),
-            scores=(np.concatenate(scores).astype(np.float32) if scores
-                    else np.zeros((0, len(SCORE_NAMES)), np.float32)),
+            names=np.array([e["name"] for e in new], dtype=str),
+            records=np.array([json.dumps(e["record"], sort_keys=True) for e in new], dtype=str),
+            seeds=np.array([e["seed"] for e in new], np.int64),
+            counts=np.array([len(e["params"]) for e in new], np.int64),
+            params=np.concatenate([e["params"] for e in new]).astype(np.float32),
+            templates=np.array([t for e in new for t in e["templates"]], dtype=str),
+            scores=np.concatenate([e["scores"] for e in new]).astype(np.float32),
         )
     return target
 
@@ -141,8 +140,7 @@ def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, 
     if header is None:
         return 0
     if settings is not None and header["settings"] != settings:
-        differ = sorted(k for k in set(settings) | set(header["settings"])
-                        if settings.get(k) != header["settings"].get(k))
+        differ = differing_settings(settings, header["settings"])
         raise CgenError(f"{checkpoint_dir}: a checkpoint of a run with other settings ({', '.join(differ)}); "
                         "use another --checkpoint folder, or the same settings to resume it")
     out_dir = ensure_writable_dir(out_dir)
@@ -154,6 +152,7 @@ def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, 
         raise CgenError(f"{out_dir}: holds a synthesis run with other settings than the checkpoint {checkpoint_dir}")
     started = {run.get("started") for run in manifest.setdefault("runs", [])}
     manifest["runs"] += [run for run in header["runs"] if run.get("started") not in started]
+
     def lacks(obj: dict[str, Any]) -> bool:
         here = manifest["objects"].get(obj["name"], {})
         if obj["record"]["status"] == "done":
