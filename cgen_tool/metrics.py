@@ -36,6 +36,9 @@ CONTACT_TOLERANCE_M = 0.002
 _INSIDE_RAYS = 3
 # Points per batch in the penetration grid (bounds memory to a few tens of MB).
 _GRID_CHUNK = 1 << 21
+# Grid points per block side in inside tests: a block farther from the surface than its
+# half-diagonal is wholly inside or outside, so its centre's answer stands for all of it.
+_INSIDE_BLOCK = 4
 # V-HACD as built into pybullet voxelises with at least 64 cells across the shortest side
 # of the bounding box, whatever its `resolution` (which can only raise the count): a 3 cm
 # thick torus took 10 s. The object is therefore decomposed with its bounding box
@@ -107,17 +110,47 @@ def penetration_volume(
     axes = [np.arange(a + voxel / 2, b, voxel) for a, b in zip(lo, hi)]
     if any(len(axis) == 0 for axis in axes):
         return 0.0
-    hand_scene, object_scene = _raycasting_scene(hand), _raycasting_scene(obj)
-    yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), -1).reshape(-1, 2)
-    slab = max(1, _GRID_CHUNK // len(yz))  # x values per batch
-    count = 0
-    for start in range(0, len(axes[0]), slab):
-        xs = axes[0][start:start + slab]
-        points = np.concatenate([np.repeat(xs, len(yz))[:, None], np.tile(yz, (len(xs), 1))], axis=1)
-        points = points[_occupancy(hand_scene, points)]
-        if len(points):
-            count += int(_occupancy(object_scene, points).sum())
-    return count * voxel**3 * M3_TO_CM3
+    in_hand = _inside_on_grid(_raycasting_scene(hand), axes, voxel)
+    in_both = _inside_on_grid(_raycasting_scene(obj), axes, voxel, wanted=in_hand)
+    return int(in_both.sum()) * voxel**3 * M3_TO_CM3
+
+
+def _inside_on_grid(scene: o3d.t.geometry.RaycastingScene, axes: Sequence[np.ndarray], spacing: float,
+                    wanted: np.ndarray | None = None, block: int = _INSIDE_BLOCK) -> np.ndarray:
+    """Inside test on the grid ``axes[0] × axes[1] × axes[2]`` (spacing ``spacing``):
+    ``[nx, ny, nz]`` bool, False wherever ``wanted`` (same shape) is False.
+
+    Points are tested in blocks of ``block``³: a block whose centre lies farther from the
+    surface than the block's half-diagonal is not crossed by it and takes the centre's
+    answer; only the blocks the surface passes through are tested point by point.
+    """
+    shape = tuple(len(a) for a in axes)
+    if wanted is None:
+        wanted = np.ones(shape, dtype=bool)
+    padded = np.zeros([-(-n // block) * block for n in shape], dtype=bool)
+    padded[: shape[0], : shape[1], : shape[2]] = wanted
+    nb = [n // block for n in padded.shape]
+    block_wanted = padded.reshape(nb[0], block, nb[1], block, nb[2], block).any(axis=(1, 3, 5))
+    # Centre of each block's full extent (a partial block at the end is smaller, never larger).
+    centres = [a[0] + spacing * (block * np.arange(m) + (block - 1) / 2) for a, m in zip(axes, nb)]
+    ib = np.nonzero(block_wanted)
+    block_points = np.stack([centres[k][ib[k]] for k in range(3)], axis=1)
+    block_inside = np.zeros(nb, dtype=bool)
+    block_near = np.zeros(nb, dtype=bool)
+    if len(block_points):
+        query = o3d.core.Tensor(np.ascontiguousarray(block_points, dtype=np.float32))
+        distance = scene.compute_distance(query).numpy()
+        block_inside[ib] = _occupancy(scene, block_points)
+        block_near[ib] = distance <= np.sqrt(3.0) * spacing * (block - 1) / 2 + 1e-6
+    def per_point(per_block: np.ndarray) -> np.ndarray:
+        return per_block.repeat(block, 0).repeat(block, 1).repeat(block, 2)[: shape[0], : shape[1], : shape[2]]
+    inside = per_point(block_inside & ~block_near) & wanted
+    tested = np.nonzero(per_point(block_near) & wanted)
+    for start in range(0, len(tested[0]), _GRID_CHUNK):
+        index = tuple(t[start:start + _GRID_CHUNK] for t in tested)
+        points = np.stack([axes[k][index[k]] for k in range(3)], axis=1)
+        inside[index] = _occupancy(scene, points)
+    return inside
 
 
 def contact_distance(hand_vertices: np.ndarray, object_vertices: np.ndarray, object_faces: np.ndarray) -> float:

@@ -190,7 +190,7 @@ class SynthesisConfig:
     gravity: tuple[float, float, float] = GRAVITY
     pull_test: bool = True          # also hold the object against a pull out of the hand
     dedup_cm: float = 1.0
-    penetration_volume: bool = True  # score accepted grasps with the metric (about 0.3 s each)
+    penetration_volume: bool = True  # score accepted grasps with the metric (about 0.1 s each)
 
 
 @dataclass
@@ -290,7 +290,7 @@ class Synthesiser:
         self._self_vertices = self._self_sample()
         # the parts each watched vertex may overlap, skipped in its lookups
         self._self_allowed = torch.as_tensor(parts_that_may_overlap())[self.labels[self._self_vertices]]  # [S, 16]
-        self._self_cutoff = pair_cutoffs(~self._self_allowed, dtype=hand.dtype)
+        self._self_cutoff = pair_cutoffs(~self._self_allowed, dtype=self.hand.dtype)
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 

@@ -54,6 +54,23 @@ def test_disjoint_boxes_give_zero():
     assert metrics.penetration_volume(a.vertices, a.faces, b.vertices, b.faces) == 0.0
 
 
+def test_block_inside_test_matches_the_point_by_point_test():
+    """Blocks far from the surface take their centre's answer; that must never change a point."""
+    torus = trimesh.creation.torus(major_radius=0.03, minor_radius=0.011, major_sections=48, minor_sections=24)
+    torus.apply_transform(trimesh.transformations.rotation_matrix(0.4, (1.0, 0.3, 0.0)))
+    scene = metrics._raycasting_scene(torus)
+    lo, hi = torus.bounds
+    spacing = 0.0013
+    axes = [np.arange(a + 0.0004, b, spacing) for a, b in zip(lo, hi)]   # ragged last blocks
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    wanted = grid[..., 0] + 0.5 * grid[..., 2] > -0.01
+    blocks = metrics._inside_on_grid(scene, axes, spacing, wanted=wanted, block=4)
+    points = metrics._inside_on_grid(scene, axes, spacing, wanted=wanted, block=1)
+    assert np.array_equal(blocks, points)
+    assert not blocks[~wanted].any()
+    assert 0.2 < points.sum() / wanted.sum() < 0.8   # the surface really cuts the region
+
+
 def test_open_meshes_are_refused():
     closed = cube(0.04)
     open_faces = closed.faces[1:]

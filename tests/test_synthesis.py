@@ -41,7 +41,7 @@ def hand() -> HandModel:
 @pytest.fixture(scope="module")
 def synthesiser(hand) -> Synthesiser:
     torch.set_num_threads(1)
-    return Synthesiser(hand, load_templates(["medium_wrap", "tripod"], hand), FAST)
+    return Synthesiser(templates=load_templates(["medium_wrap", "tripod"], hand), config=FAST)   # its own built-in hand
 
 
 # ------------------------------------------------------------------------------ object SDF
