@@ -25,7 +25,7 @@ from .hand_model import HandModel
 # model on 10 validation objects, 10 kept of 20: 0.1 keeps the most holding grasps
 # (2.19 cm, 2.72 cm³), 0.5 the least penetrating (2.44 cm, 1.77 cm³); 0.3 balances them.
 PENETRATION_WEIGHT_CM = 0.3
-# The metric's 1 mm grid takes ~0.8 s a hand; 3 mm reads within ~0.2 cm³ of it in a tenth of that.
+# The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
 
 
