@@ -45,7 +45,7 @@ bench: $(STAMP) sysdeps
 	$(PY) bench/hand.py
 	$(PY) bench/generate.py
 
-# The training data and the shipped model, rebuilt from scratch: about 10 h of synthesis
+# The training data and the shipped model, rebuilt from scratch: 15-25 h of synthesis
 # and 4 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
 # The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
 # and training writes its last.pt / best.pt there (~5 MB), so a fresh checkout continues
