@@ -190,7 +190,7 @@ class SynthesisConfig:
     gravity: tuple[float, float, float] = GRAVITY
     pull_test: bool = True          # also hold the object against a pull out of the hand
     dedup_cm: float = 1.0
-    penetration_volume: bool = True  # score accepted grasps with the metric (about 0.1 s each)
+    penetration_volume: bool = True  # score accepted grasps with the metric (about 0.15 s each)
 
 
 @dataclass
