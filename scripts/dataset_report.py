@@ -36,6 +36,13 @@ OBJECT = (0.55, 0.65, 0.85)
 # Camera directions in the hand's canonical frame (x to the middle finger, palm facing -y,
 # thumb on -z): the thumb side from above the back, the little-finger side from below.
 VIEW_DIRECTIONS = (np.array([0.25, 0.55, -1.0]), np.array([0.35, -0.75, 0.9]))
+# What the synthesised grasps on held-out objects must reach: (label, metric, bound, sense).
+QUALITY_TARGETS = (
+    ("penetration volume", "penetration_volume", 2.0, "≤"),
+    ("contact ratio", "contact", 1.0, "≥"),
+    ("simulation displacement", "simulation_displacement", 2.0, "≤"),
+    ("pooled entropy", "entropy_pooled", 2.8, "≥"),
+)
 
 
 def posed(hand: HandModel, params: np.ndarray):
@@ -130,9 +137,11 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     timed = [r for r in runs if r.get("wall_seconds")]   # runs killed before this was recorded have no time
     wall = sum(r["wall_seconds"] for r in timed)
     commands = [r["command"] for r in runs if r.get("command")]
+    pending = totals["objects"] - totals["done"] - totals["failed"]
     lines = [
-        f"Dataset `{folder.name}`: {totals['done']} objects done, {totals['failed']} failed, "
-        f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']}).",
+        f"Dataset `{folder.name}`: {totals['done']} of {totals['objects']} objects done, {totals['failed']} failed, "
+        f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']})"
+        + (f"; **in progress**, {pending} objects still to run." if pending > 0 else "."),
         "",
     ]
     if commands:
@@ -188,6 +197,13 @@ def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
     commands = [r["command"] for r in manifest.get("runs", []) if r.get("command")]
     if commands:
         lines += [f"Synthesised with `{commands[0]}`.", ""]
+    overall = summary["overall"]
+    checks = []
+    for label, key, bound, sign in QUALITY_TARGETS:
+        value = overall.get(key, float("nan"))
+        met = value <= bound if sign == "≤" else value >= bound
+        checks.append(f"{label} {value:.2f} ({sign} {bound:g}: {'met' if met else 'NOT met'})")
+    lines += ["Targets for the training data: " + "; ".join(checks) + ".", ""]
     return lines + evaluation.markdown_table(summary), summary
 
 
@@ -219,10 +235,12 @@ def main() -> None:
             "reported, not filtered on (`cgen-tool synth --long-sim` stores it per grasp).",
         ]
     doc += ["", "## Running the full synthesis", "",
-            "In the background, resumable: `nohup cgen-tool synth --out data/synth --objects train:2199 --per-object 12",
-            "--workers 2 > synth.log 2>&1 &` (`train:N` takes the objects round-robin over the families, so a",
-            "partial run is balanced). Run the same command again to resume (finished objects are skipped,",
-            "failed ones too unless `--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. Then",
+            "`make dataset` runs both splits and this report. In the background, resumable: `nohup cgen-tool synth",
+            "--out data/synth --objects train:2199 --per-object 12 --workers 2 --checkpoint checkpoints/synth-train",
+            "> synth.log 2>&1 &` (`train:N` takes the objects round-robin over the families, so a partial run is",
+            "balanced). Run the same command again to resume (finished objects are skipped, failed ones too unless",
+            "`--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. The checkpoint holds every finished object's",
+            "grasps in committable shards, so a fresh clone restores them and goes on. Then",
             "`cgen-tool maps data/synth --out data/maps.npz` computes the training maps."]
     doc += ["", f"## Contact sheet", "",
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
