@@ -122,6 +122,8 @@ class Scene:
         ).astype(np.uint32)
         self.normals = vertex_normals(self.vertices, self.faces)                                  # [V, 3] unit
         self.albedo = srgb_to_linear(np.concatenate([m.vertex_colors() for m in meshes]))         # [V, 3] linear
+        self.mesh_of_face = np.repeat(np.arange(len(meshes)), [len(m.faces) for m in meshes])   # [F]
+        self._vertex_ranges = [(o, o + len(m.vertices)) for m, o in zip(meshes, offsets)]
         self._raycaster = o3d.t.geometry.RaycastingScene()
         self._raycaster.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
 
@@ -168,6 +170,25 @@ class Scene:
         specular = np.clip(np.einsum("nc,nc->n", normal, half), 0.0, None) ** SHININESS * (lambert_key > 0)
         diffuse = AMBIENT + HEADLIGHT * lambert_head + KEY_LIGHT * lambert_key
         return albedo * diffuse[:, None] + (SPECULAR * specular)[:, None]
+
+    def visible_share(self, camera: Camera, mesh: int) -> float:
+        """Share of mesh number ``mesh``'s vertices that ``camera`` sees unhidden by the other meshes.
+
+        A hand seen only through the object it holds shows nothing of the grasp; this is
+        how previews pick the views that show it. A vertex hidden by its own mesh (the
+        back of the hand) still counts as seen: that mesh is what the pixel shows.
+        """
+        start, stop = self._vertex_ranges[mesh]
+        eye = np.asarray(camera.eye, np.float32)
+        to_points = self.vertices[start:stop] - eye                              # [N, 3]
+        distance = np.linalg.norm(to_points, axis=1)
+        rays = np.concatenate([np.broadcast_to(eye, to_points.shape), to_points / distance[:, None]], axis=1)
+        hits = self._raycaster.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        t_hit, face = hits["t_hit"].numpy(), hits["primitive_ids"].numpy()
+        first = np.isfinite(t_hit)
+        hidden = first & (t_hit < distance - 1e-6 * distance.max())
+        hidden[first] &= self.mesh_of_face[face[first]] != mesh
+        return float(1.0 - hidden.mean()) if len(hidden) else 0.0
 
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
         """``(centre [3], radius)``: centre of the bounding box, radius to the farthest vertex."""
@@ -243,6 +264,20 @@ def framing_camera(
     scene = meshes if isinstance(meshes, Scene) else Scene(meshes)
     centre, radius = scene.bounding_sphere()
     return orbit_camera(centre, radius, azimuth_deg, elevation_deg, fov_deg, aspect)
+
+
+def clearest_view(scene: Scene, cameras: Sequence[Camera], mesh: int, tolerance: float = 0.85) -> int:
+    """Index of the first of ``cameras`` (in order of preference) that sees at least
+    ``tolerance`` times as much of mesh ``mesh`` as the best of them (:meth:`Scene.visible_share`).
+
+    The preferred view is kept unless another one shows the mesh markedly better, so
+    previews stay comparable from grasp to grasp and turn only where the object is in the way.
+    """
+    if not cameras:
+        raise ValueError("clearest_view needs at least one camera")
+    shares = [scene.visible_share(camera, mesh) for camera in cameras]
+    best = max(shares)
+    return next(i for i, share in enumerate(shares) if share >= tolerance * best)
 
 
 def turntable(

@@ -33,6 +33,9 @@ OBJECT_COLOR = (0.62, 0.66, 0.72)
 SKIN_COLOR = (0.86, 0.66, 0.55)
 STAGE_FORMATS = ("usda", "usdc")
 PARTIAL_SUFFIX = ".partial"
+# Preview views: orbit azimuths of the two preferred views (opposite sides), and their elevation.
+PREVIEW_AZIMUTHS = (35.0, 215.0)
+PREVIEW_ELEVATION = 25.0
 
 
 @dataclass(frozen=True)
@@ -68,14 +71,28 @@ def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel, object_colors: 
     ]
 
 
+def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
+    """Two views of a grasp from opposite sides, each turned in azimuth where the object hides the hand."""
+    cameras, taken = [], []
+    for preferred in PREVIEW_AZIMUTHS:
+        # turn in 45° steps, nearest first, never within 60° of a view already taken
+        azimuths = [preferred + step for step in (0.0, 45.0, -45.0, 90.0, -90.0)
+                    if all(abs((preferred + step - t + 180.0) % 360.0 - 180.0) >= 60.0 for t in taken)]
+        candidates = [render.framing_camera(scene, azimuth, PREVIEW_ELEVATION) for azimuth in azimuths]
+        chosen = render.clearest_view(scene, candidates, hand_mesh)
+        taken.append(azimuths[chosen])
+        cameras.append(candidates[chosen])
+    return cameras
+
+
 def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                   size: tuple[int, int] = (320, 240)) -> np.ndarray:
-    """Every grasp from two opposite views, one row of two cells per grasp pair."""
+    """Every grasp from two views, one row of two cells per grasp pair."""
     images, labels = [], []
     for k, grasp in enumerate(grasps):
         scene = render.Scene(scene_meshes(obj, grasp, hand_for(grasp.side)))
-        for azimuth in (35.0, 215.0):
-            images.append(scene.render(render.framing_camera(scene, azimuth, 25.0), *size))
+        for camera in preview_cameras(scene, hand_mesh=1):
+            images.append(scene.render(camera, *size))
             labels.append(f"sample {k} ({grasp.side})")
     return render.contact_sheet(images, columns=4, labels=labels)
 

@@ -52,7 +52,21 @@ def posed(hand: HandModel, params: np.ndarray):
         return hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
 
 
+def _turned_about_fingers(direction: np.ndarray) -> list[np.ndarray]:
+    """``direction`` then turned about the hand's x axis (along the fingers) in 45° steps, nearest first.
+
+    Turning about the fingers swings a view between the back of the hand and the palm,
+    which is where an object held in the hand gets in the way.
+    """
+    turns = []
+    for degrees in (0, 45, -45, 90, -90, 135, -135, 180):
+        c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+        turns.append(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ direction)
+    return turns
+
+
 def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
+    """The grasp from the two views of VIEW_DIRECTIONS, each turned where the object hides the hand."""
     hp = posed(hand, params)
     verts = hp.vertices[0].numpy()
     rotation = hp.joint_rotations[0, 0].numpy()
@@ -63,14 +77,23 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
     pts = np.concatenate([verts, near]) if len(near) else verts
     centre = 0.5 * (pts.min(0) + pts.max(0))
     radius = float(np.linalg.norm(pts - centre, axis=1).max())
-    images = []
-    for d in VIEW_DIRECTIONS:
-        direction = rotation @ (d / np.linalg.norm(d))
-        fov = 35.0
-        distance = radius * 1.1 / math.sin(math.radians(fov) / 2)
+    fov = 35.0
+    distance = radius * 1.1 / math.sin(math.radians(fov) / 2)
+
+    def camera(direction: np.ndarray) -> render.Camera:
+        direction = rotation @ direction
         up = np.array([0.0, 1.0, 0.0]) if abs(direction[1]) < 0.95 else rotation @ np.array([1.0, 0.0, 0.0])
-        camera = render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov)
-        images.append(scene.render(camera, *size))
+        return render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov)
+
+    images, taken = [], []
+    for preferred in VIEW_DIRECTIONS:
+        # a second view within 60° of the first would show nothing new
+        candidates = [d for d in _turned_about_fingers(preferred / np.linalg.norm(preferred))
+                      if all(d @ t < 0.5 for t in taken)]
+        cameras = [camera(d) for d in candidates]
+        chosen = render.clearest_view(scene, cameras, mesh=0)
+        taken.append(candidates[chosen])
+        images.append(scene.render(cameras[chosen], *size))
     return images
 
 

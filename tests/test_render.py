@@ -175,3 +175,47 @@ def test_write_png_rejects_float_images(tmp_path):
 def test_render_mesh_refuses_out_of_range_faces():
     with pytest.raises(ValueError):
         R.RenderMesh(np.zeros((3, 3)), np.array([[0, 1, 3]]))
+
+
+def wall_in_front_of(direction, distance: float, half_size: float) -> R.RenderMesh:
+    """A thin square plate facing ``direction``, ``distance`` from the origin along it."""
+    direction = np.asarray(direction, float) / np.linalg.norm(direction)
+    box = trimesh.creation.box(extents=(2 * half_size, 2 * half_size, 0.02))
+    z = np.array([0.0, 0.0, 1.0])
+    box.apply_transform(trimesh.geometry.align_vectors(z, direction))
+    return R.RenderMesh(box.vertices + distance * direction, box.faces)
+
+
+def test_visible_share_counts_what_other_meshes_hide():
+    ball = sphere(0.5)
+    alone = R.Scene([ball])
+    behind = R.Camera(eye=(0, 0, -6), target=(0, 0, 0))
+    assert alone.visible_share(front_camera(6.0), 0) == 1.0       # its own far side does not hide it
+    walled = R.Scene([ball, wall_in_front_of((0, 0, 1), 1.5, 1.0)])
+    assert walled.visible_share(front_camera(6.0), 0) == 0.0
+    assert walled.visible_share(behind, 0) == 1.0
+
+
+def test_clearest_view_keeps_the_preferred_view_unless_it_is_hidden():
+    blocked, clear = front_camera(6.0), R.Camera(eye=(6, 0, 0), target=(0, 0, 0))
+    walled = R.Scene([sphere(0.5), wall_in_front_of((0, 0, 1), 1.5, 1.0)])
+    assert R.clearest_view(walled, [blocked, clear], mesh=0) == 1
+    assert R.clearest_view(walled, [clear, blocked], mesh=0) == 0
+    open_scene = R.Scene([sphere(0.5)])
+    assert R.clearest_view(open_scene, [blocked, clear], mesh=0) == 0
+
+
+def test_previews_turn_away_from_an_object_hiding_the_hand():
+    from cgen_tool.results import PREVIEW_AZIMUTHS, PREVIEW_ELEVATION, preview_cameras
+
+    az, el = math.radians(PREVIEW_AZIMUTHS[0]), math.radians(PREVIEW_ELEVATION)
+    towards_first_view = (math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az))
+    scene = R.Scene([wall_in_front_of(towards_first_view, 1.2, 0.8), sphere(0.5)])
+    preferred = R.framing_camera(scene, PREVIEW_AZIMUTHS[0], PREVIEW_ELEVATION)
+    assert scene.visible_share(preferred, 1) < 0.3
+    cameras = preview_cameras(scene, hand_mesh=1)
+    assert len(cameras) == 2
+    assert all(scene.visible_share(camera, 1) > 0.9 for camera in cameras)
+    centre, _ = scene.bounding_sphere()
+    first, second = (R._unit(np.subtract(c.eye, centre)) for c in cameras)
+    assert first @ second < math.cos(math.radians(50))           # still two different sides
