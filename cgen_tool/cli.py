@@ -64,17 +64,24 @@ def demo(out_dir: Path) -> None:
               help="Run the pybullet stability test (0.15 s and 1 s); slower.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path),
               help="Where to write the metrics as JSON [default: RESULTS_DIR/eval.json].")
-def eval_command(results_dir: Path, simulate: bool, json_path: Path | None) -> None:
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Objects measured at once, one process each.")
+def eval_command(results_dir: Path, simulate: bool, json_path: Path | None, workers: int) -> None:
     """Measure the grasps in a results folder: penetration volume, contact ratio,
-    simulation displacement and diversity, per object and overall."""
+    simulation displacement and diversity, per object and overall.
+
+    Each object's figures are cached (CGEN_TOOL_CACHE, default ~/.cache/cgen-tool) under
+    a key of its mesh and grasps, so an interrupted or repeated run measures only what changed."""
     import json
 
     from tqdm import tqdm
 
     from .atomic import atomic_write
     from .evaluation import evaluate_folder, format_table
+    from .paths import cache_dir
 
-    summary = evaluate_folder(results_dir, simulate, progress=lambda xs: tqdm(xs, desc="eval", unit="object"))
+    summary = evaluate_folder(results_dir, simulate, workers=workers, cache=cache_dir() / "evaluation",
+                              progress=lambda results, n: tqdm(results, total=n, desc="eval", unit="object"))
     click.echo(format_table(summary))
     json_path = json_path or results_dir / "eval.json"
     with atomic_write(json_path, "w") as handle:

@@ -7,18 +7,26 @@ A results folder holds one subfolder per object with ``grasps.json`` (parameters
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
+import hashlib
+import inspect
+import multiprocessing
+import sys
+import zipfile
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator, Sized
 
 import numpy as np
 import torch
 
-from . import metrics
+from . import hand_model, metrics
+from .atomic import atomic_write
 from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
-from .hand_asset import MIRROR
+from .hand_asset import BUILTIN_ASSET, MIRROR
 from .hand_model import HandModel
+from .paths import model_dir
 
 GRAVITY = (0.0, -9.8, 0.0)
 OBJECT_FILE = "object.obj"
@@ -66,11 +74,8 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     return result
 
 
-def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True
-                     ) -> dict[str, dict[str, float]]:
-    """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
-    figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
-    ``cluster_size_pooled``: the papers' figures, measured over a whole test set)."""
+def _builtin_hands() -> Callable[[str], HandModel]:
+    """A ``hand_for(side)`` that builds each side's built-in hand once."""
     hands: dict[str, HandModel] = {}
 
     def hand_for(side: str) -> HandModel:
@@ -78,11 +83,107 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
             hands[side] = HandModel.builtin(side)
         return hands[side]
 
+    return hand_for
+
+
+def _code_and_hand_digest() -> bytes:
+    """What every cached result depends on besides its own inputs: this code and the hand."""
+    digest = hashlib.sha256()
+    for module in (metrics, hand_model, sys.modules[__name__]):
+        digest.update(inspect.getsource(module).encode())
+    digest.update((model_dir() / BUILTIN_ASSET).read_bytes())
+    return digest.digest()
+
+
+def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
+    digest = hashlib.sha256(base)
+    digest.update(np.ascontiguousarray(obj.vertices, np.float64).tobytes())
+    digest.update(np.ascontiguousarray(obj.faces, np.int64).tobytes())
+    for grasp in grasps:
+        digest.update(grasp.side.encode())
+        for array in (grasp.pose, grasp.shape, grasp.trans):
+            digest.update(np.ascontiguousarray(array, np.float64).tobytes())
+    digest.update(repr((simulate, GRAVITY)).encode())
+    return digest.hexdigest()[:24]
+
+
+def _evaluate_in_worker(obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> dict[str, object]:
+    return evaluate_grasps(obj, grasps, _builtin_hands(), simulate)
+
+
+def _read_result(path: Path) -> dict[str, object] | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
+               cache: Path | None) -> Iterator[tuple[str, dict[str, object]]]:
+    """``(name, evaluate_grasps result)`` in the order of ``items``: from ``cache`` where an
+    earlier run stored it, else measured (by a pool of ``workers`` one-thread processes) and stored."""
+    base = _code_and_hand_digest() if cache is not None else b""
+    hand_for = _builtin_hands()
+    pool = None
+    if workers > 1:
+        pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=torch.set_num_threads, initargs=(1,))
+    pending: list[tuple[str, Path | None, cf.Future | dict[str, object]]] = []
+
+    def finished(name: str, path: Path | None, work) -> tuple[str, dict[str, object]]:
+        result = work.result() if isinstance(work, cf.Future) else work
+        if path is not None:
+            with contextlib.suppress(OSError, CgenError):      # a cache that cannot be written is skipped
+                with atomic_write(path) as handle:
+                    np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
+        return name, result
+
+    try:
+        for name, obj, grasps in items:
+            if not grasps:
+                continue
+            path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None else None
+            stored = _read_result(path) if path is not None else None
+            if stored is not None:
+                pending.append((name, None, stored))
+            elif pool is None:
+                pending.append((name, path, evaluate_grasps(obj, grasps, hand_for, simulate)))
+            else:
+                pending.append((name, path, pool.submit(_evaluate_in_worker, obj, grasps, simulate)))
+            # hand results on in order, as soon as the oldest is ready; wait once the pool is full
+            while pending and (not isinstance(pending[0][2], cf.Future) or pending[0][2].done()
+                               or len(pending) > 2 * workers):
+                yield finished(*pending.pop(0))
+        while pending:
+            yield finished(*pending.pop(0))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+
+Progress = Callable[[Iterable, "int | None"], Iterable]   # (results, how many) -> the same, with a progress bar
+
+
+def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
+                     workers: int = 1, cache: Path | None = None, progress: Progress | None = None
+                     ) -> dict[str, dict[str, float]]:
+    """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
+    figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
+    ``cluster_size_pooled``: the papers' figures, measured over a whole test set).
+
+    ``workers`` > 1 measures objects in that many processes. With a ``cache`` folder each
+    object's measurements are stored there, keyed by its mesh, its grasps and the code
+    and hand that measured them, so an interrupted evaluation resumes and a repeated one
+    (the same validation grasps in two reports) costs nothing. ``progress`` sees each
+    object as its measurements come in.
+    """
+    results = _evaluated(items, simulate, workers, cache)
+    if progress is not None:
+        results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
-    for name, obj, grasps in items:
-        if not grasps:
-            continue
-        result = evaluate_grasps(obj, grasps, hand_for, simulate)
+    for name, result in results:
+        result = dict(result)
         pooled.append(result.pop("keypoints"))
         per_object[name] = result
     if not per_object:
@@ -93,7 +194,8 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     return summary
 
 
-def evaluate_folder(results_dir: Path, simulate: bool = True, progress=None) -> dict[str, dict[str, float]]:
+def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
+                    cache: Path | None = None) -> dict[str, dict[str, float]]:
     """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`)."""
     from exporters.params import read_params
 
@@ -104,8 +206,9 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress=None) -> 
     if not folders:
         raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
     items = ((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, read_params(folder / GRASPS_FILE))
-             for folder in (progress(folders) if progress else folders))
-    return evaluate_objects(items, simulate)
+             for folder in folders)
+    return evaluate_objects(items, simulate, workers, cache,
+                            progress and (lambda results, _: progress(results, len(folders))))
 
 
 def format_table(summary: dict[str, dict[str, float]]) -> str:

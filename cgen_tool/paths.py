@@ -1,4 +1,5 @@
-"""Where the shipped data lives: the hand asset and model in ``model/``, presets in ``presets/``."""
+"""Where things live: the shipped hand asset and model in ``model/``, presets in ``presets/``,
+and the user's cache of recomputable results."""
 
 from __future__ import annotations
 
@@ -18,3 +19,9 @@ def model_dir() -> Path:
 
 def presets_dir() -> Path:
     return project_root() / "presets"
+
+
+def cache_dir() -> Path:
+    """Recomputable results kept between runs; ``CGEN_TOOL_CACHE`` overrides ``~/.cache/cgen-tool``."""
+    override = os.environ.get("CGEN_TOOL_CACHE")
+    return Path(override) if override else Path.home() / ".cache" / "cgen-tool"

@@ -4,7 +4,7 @@ Building a :class:`~cgen_tool.hand_sdf.PiecewiseHandSDF` casts millions of rays 
 takes several seconds (12 s on one busy core), which every ``cgen-tool generate`` used
 to pay before its first grasp. The grids depend only on the hand asset, the shape, the
 grid settings and the code that builds them, so they are stored under a key hashed from
-exactly those, in ``$CGEN_TOOL_CACHE`` (default ``~/.cache/cgen-tool``). A cache that
+exactly those, in :func:`~cgen_tool.paths.cache_dir`. A cache that
 cannot be written or read is skipped, never an error: the grids are then built.
 """
 
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import os
 import zipfile
 from pathlib import Path
 
@@ -23,11 +22,7 @@ from . import hand_sdf
 from .atomic import atomic_write
 from .hand_model import HandModel
 from .hand_sdf import PiecewiseHandSDF
-
-
-def cache_dir() -> Path:
-    override = os.environ.get("CGEN_TOOL_CACHE")
-    return Path(override) if override else Path.home() / ".cache" / "cgen-tool"
+from .paths import cache_dir
 
 
 def _key(hand: HandModel, shape: torch.Tensor | None, options: dict) -> str:

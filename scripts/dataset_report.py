@@ -1,11 +1,12 @@
 """Contact sheet and summary of a synthesised grasp dataset (``cgen-tool synth --out DIR``).
 
     python scripts/dataset_report.py DIR [--validation VAL_DIR] \
-        [--sheet docs/synthesis_contact_sheet.png] [--summary docs/synthesis_summary.md]
+        [--sheet docs/synthesis_contact_sheet.png] [--summary docs/synthesis_summary.md] [--workers 2]
 
 The sheet shows 16 accepted grasps drawn at random (seeded), two views each, placed
 relative to the hand so that the contacts are in sight: from the thumb side above the
-back of the hand, and from the little-finger side below the palm. The summary gives
+back of the hand, and from the little-finger side below the palm, each turned about the
+fingers where the object would hide the hand. The summary gives
 counts, acceptance per template, the rejection reasons and the distributions of the
 stored quality scores. With ``--validation``, a second dataset (synthesised on held-out
 objects) is measured with the literature's definitions (:mod:`cgen_tool.metrics`:
@@ -24,12 +25,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from cgen_tool import dataset, evaluation, render  # noqa: E402
 from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
+from cgen_tool.paths import cache_dir  # noqa: E402
 
 SKIN = (0.86, 0.66, 0.55)
 OBJECT = (0.55, 0.65, 0.85)
@@ -205,15 +208,23 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     return lines, {"tried": tried, "accepted": accepted}
 
 
-def evaluate(folder: Path, per_object: int = 20) -> tuple[list[str], dict]:
-    """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object)."""
+def progress_bar(description: str):
+    """An ``evaluation.Progress`` drawing a tqdm bar."""
+    return lambda results, n: tqdm(results, total=n, desc=description, unit="object")
+
+
+def evaluate(folder: Path, per_object: int = 20, workers: int = 2) -> tuple[list[str], dict]:
+    """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object),
+    cached per object (:func:`cgen_tool.evaluation.evaluate_objects`), so a rerun is quick."""
     started = time.perf_counter()
     items = list(dataset.object_grasps(folder, per_object))
-    summary = evaluation.evaluate_objects(items)
+    summary = evaluation.evaluate_objects(items, workers=workers, cache=cache_dir() / "evaluation",
+                                          progress=progress_bar("evaluate"))
+    print(f"evaluated {folder} in {(time.perf_counter() - started) / 60:.1f} min", flush=True)
     n = sum(len(grasps) for _, _, grasps in items)
     lines = [
         f"Measured on `{folder.name}` ({n} grasps on {len(summary) - 1} held-out objects, up to {per_object} "
-        f"each; gravity -y; {(time.perf_counter() - started) / 60:.1f} min):",
+        "each; gravity -y):",
         "",
     ]
     manifest = dataset.read_manifest(folder)
@@ -237,6 +248,7 @@ def main() -> None:
     parser.add_argument("--sheet", type=Path, default=ROOT / "docs" / "synthesis_contact_sheet.png")
     parser.add_argument("--summary", type=Path, default=ROOT / "docs" / "synthesis_summary.md")
     parser.add_argument("--seed", type=int, default=0, help="which grasps the sheet shows")
+    parser.add_argument("--workers", type=int, default=2, help="validation objects measured at once")
     args = parser.parse_args()
     torch.set_num_threads(1)
     captions = contact_sheet(args.folder, args.sheet, seed=args.seed)
@@ -248,7 +260,7 @@ def main() -> None:
            "under gravity and when pulled out of the hand (≤ 2 cm), and no near-duplicate was kept before.",
            "", "## Training objects", ""] + lines
     if args.validation:
-        vlines, _ = evaluate(args.validation)
+        vlines, _ = evaluate(args.validation, workers=args.workers)
         doc += ["", "## Quality on validation objects", ""] + vlines + [
             "",
             "Notes: per-object entropy is ln 20 whenever an object's 20 grasps are distinct (20 clusters for",
@@ -268,7 +280,7 @@ def main() -> None:
     doc += ["", f"## Contact sheet", "",
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
             f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
-            "below the palm.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+            "below the palm, each turned about the fingers where the object would hide the hand.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
     from cgen_tool.atomic import atomic_write
 
     with atomic_write(args.summary, "w") as handle:

@@ -6,33 +6,42 @@ import json
 import sys
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
 from cgen_tool.cli import main
-from cgen_tool.grasp import Grasp
+from cgen_tool import evaluation
+from cgen_tool.grasp import Grasp, ObjectMesh
 from cgen_tool.hand_model import HandModel
 from cgen_tool.presets import load_pose
 from exporters.mesh import write_mesh
 from exporters.params import write_params
 
 
-def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
+def box_under_the_palm() -> tuple[ObjectMesh, Grasp, Grasp]:
+    """A box pressed 2 mm into the palm from below; the grasp touching it, and the hand 20 cm away."""
     hand = HandModel.builtin("right")
     pose = load_pose("relaxed", hand)
     verts = hand.skin(pose).vertices[0].numpy()
     palm = verts[hand.part_labels.numpy() == 0]
-    # A box pressed 2 mm into the palm from below, and the same box with the hand 20 cm away.
     box = trimesh.creation.box([0.06, 0.04, 0.06])
     box.apply_translation([palm[:, 0].mean(), palm[:, 1].min() - 0.02 + 0.002, palm[:, 2].mean()])
     touching = Grasp("right", pose[0].numpy().astype(np.float64), hand.default_shape()[0].numpy(), np.zeros(3))
     away = Grasp("right", touching.pose, touching.shape, np.array([0.0, 0.2, 0.0]))
+    return ObjectMesh("box", np.asarray(box.vertices), np.asarray(box.faces)), touching, away
+
+
+def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
+    box, touching, away = box_under_the_palm()
     for name, grasp in (("touching", touching), ("away", away)):
-        folder = tmp_path / name
-        folder.mkdir()
+        folder = tmp_path / "results" / name
+        folder.mkdir(parents=True)
         write_mesh(folder / "object.obj", box.vertices, box.faces)
         write_params(folder / "grasps.json", [grasp, grasp])
 
+    monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "cache"))
+    tmp_path = tmp_path / "results"
     monkeypatch.setattr(sys, "argv", ["cgen-tool", "eval", str(tmp_path)])
     try:
         main()
@@ -48,3 +57,26 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     assert 8.0 < summary["away"]["simulation_displacement"] < 12.0
     assert summary["overall"]["contact"] == 0.5
     assert torch.isfinite(torch.tensor(summary["overall"]["entropy_pooled"]))
+
+
+def test_evaluation_in_two_processes_and_from_the_cache_gives_the_same_figures(monkeypatch, tmp_path):
+    box, touching, away = box_under_the_palm()
+    items = [("touching", box, [touching, touching]), ("away", box, [away, away])]
+    fresh = evaluation.evaluate_objects(items)
+    cache = tmp_path / "cache"
+    parallel = evaluation.evaluate_objects(items, workers=2, cache=cache)
+    assert list(parallel) == list(fresh)                       # objects keep their order
+    for name in fresh:
+        assert parallel[name] == pytest.approx(fresh[name])
+    assert len(list(cache.glob("*.npz"))) == 2
+
+    measured = []
+    real = evaluation.evaluate_grasps
+    monkeypatch.setattr(evaluation, "evaluate_grasps", lambda obj, grasps, *a: measured.append(grasps) or real(obj, grasps, *a))
+    again = evaluation.evaluate_objects(items, cache=cache)
+    assert measured == []                                      # all of it read back
+    for name in fresh:
+        assert again[name] == pytest.approx(fresh[name])
+    nearer = Grasp("right", away.pose, away.shape, away.trans * 0.5)
+    evaluation.evaluate_objects([items[0], ("away", box, [nearer, nearer])], cache=cache)
+    assert len(measured) == 1 and measured[0][0] is nearer     # only the changed object measured again

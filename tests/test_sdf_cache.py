@@ -6,8 +6,9 @@ import torch
 
 from cgen_tool.hand_model import HandModel
 from cgen_tool.hand_sdf import PiecewiseHandSDF
+from cgen_tool.paths import cache_dir
 from cgen_tool.presets import load_pose
-from cgen_tool.sdf_cache import cache_dir, cached_hand_sdf
+from cgen_tool.sdf_cache import cached_hand_sdf
 
 
 def test_cached_sdf_equals_a_fresh_one_and_is_reused(tmp_path, monkeypatch):
