@@ -10,6 +10,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import hashlib
+import importlib.metadata
 import inspect
 import multiprocessing
 import sys
@@ -20,7 +21,7 @@ from typing import Callable, Iterable, Iterator, Sized
 import numpy as np
 import torch
 
-from . import hand_model, metrics
+from . import hand_asset, hand_model, metrics, rotations
 from .atomic import atomic_write
 from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
@@ -86,29 +87,35 @@ def _builtin_hands() -> Callable[[str], HandModel]:
     return hand_for
 
 
-def _code_and_hand_digest() -> bytes:
-    """What every cached result depends on besides its own inputs: this code and the hand."""
+# What the figures are computed by, besides each object's own mesh and grasps: a cached
+# result is reused only while all of these are unchanged.
+MEASURING_MODULES = (metrics, hand_model, hand_asset, rotations)
+MEASURING_LIBRARIES = ("numpy", "scipy", "torch", "open3d", "trimesh", "pybullet")
+
+Progress = Callable[[Iterable, "int | None"], Iterable]   # (results, how many) -> the same, with a progress bar
+
+
+def _measuring_digest() -> bytes:
     digest = hashlib.sha256()
-    for module in (metrics, hand_model, sys.modules[__name__]):
+    for module in (*MEASURING_MODULES, sys.modules[__name__]):
         digest.update(inspect.getsource(module).encode())
+    for library in MEASURING_LIBRARIES:
+        digest.update(f"{library}=={importlib.metadata.version(library)}".encode())
     digest.update((model_dir() / BUILTIN_ASSET).read_bytes())
     return digest.digest()
 
 
 def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
     digest = hashlib.sha256(base)
-    digest.update(np.ascontiguousarray(obj.vertices, np.float64).tobytes())
-    digest.update(np.ascontiguousarray(obj.faces, np.int64).tobytes())
+    digest.update(repr((simulate, GRAVITY, len(grasps))).encode())
+    arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
     for grasp in grasps:
         digest.update(grasp.side.encode())
-        for array in (grasp.pose, grasp.shape, grasp.trans):
-            digest.update(np.ascontiguousarray(array, np.float64).tobytes())
-    digest.update(repr((simulate, GRAVITY)).encode())
+        arrays += [np.asarray(a, np.float64) for a in (grasp.pose, grasp.shape, grasp.trans)]
+    for array in arrays:            # shapes too, so that no two inputs hash the same bytes
+        digest.update(repr(array.shape).encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
     return digest.hexdigest()[:24]
-
-
-def _evaluate_in_worker(obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> dict[str, object]:
-    return evaluate_grasps(obj, grasps, _builtin_hands(), simulate)
 
 
 def _read_result(path: Path) -> dict[str, object] | None:
@@ -119,50 +126,53 @@ def _read_result(path: Path) -> dict[str, object] | None:
         return None
 
 
+def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | None,
+             hand_for: Callable[[str], HandModel] | None = None) -> dict[str, object]:
+    """:func:`evaluate_grasps`, stored at ``path`` as soon as it is known (a cache that
+    cannot be written is skipped). Run in the pool's workers, or here without one."""
+    result = evaluate_grasps(obj, grasps, hand_for or _builtin_hands(), simulate)
+    if path is not None:
+        with contextlib.suppress(OSError, CgenError):
+            with atomic_write(path) as handle:
+                np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
+    return result
+
+
 def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
-               cache: Path | None) -> Iterator[tuple[str, dict[str, object]]]:
-    """``(name, evaluate_grasps result)`` in the order of ``items``: from ``cache`` where an
-    earlier run stored it, else measured (by a pool of ``workers`` one-thread processes) and stored."""
-    base = _code_and_hand_digest() if cache is not None else b""
+               cache: Path | None) -> Iterator[tuple[str, dict[str, object] | None]]:
+    """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
+    without grasps): from ``cache`` where an earlier run stored it, else measured, by a
+    pool of ``workers`` one-thread processes when there are several."""
+    base = _measuring_digest() if cache is not None else b""
     hand_for = _builtin_hands()
     pool = None
     if workers > 1:
         pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                       initializer=torch.set_num_threads, initargs=(1,))
-    pending: list[tuple[str, Path | None, cf.Future | dict[str, object]]] = []
-
-    def finished(name: str, path: Path | None, work) -> tuple[str, dict[str, object]]:
-        result = work.result() if isinstance(work, cf.Future) else work
-        if path is not None:
-            with contextlib.suppress(OSError, CgenError):      # a cache that cannot be written is skipped
-                with atomic_write(path) as handle:
-                    np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
-        return name, result
-
+    pending: list[tuple[str, cf.Future | dict[str, object] | None]] = []
     try:
         for name, obj, grasps in items:
-            if not grasps:
-                continue
-            path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None else None
+            path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
             stored = _read_result(path) if path is not None else None
-            if stored is not None:
-                pending.append((name, None, stored))
+            if not grasps or stored is not None:
+                pending.append((name, stored))
             elif pool is None:
-                pending.append((name, path, evaluate_grasps(obj, grasps, hand_for, simulate)))
+                pending.append((name, _measure(obj, grasps, simulate, path, hand_for)))
             else:
-                pending.append((name, path, pool.submit(_evaluate_in_worker, obj, grasps, simulate)))
+                pending.append((name, pool.submit(_measure, obj, grasps, simulate, path)))
             # hand results on in order, as soon as the oldest is ready; wait once the pool is full
-            while pending and (not isinstance(pending[0][2], cf.Future) or pending[0][2].done()
+            while pending and (not isinstance(pending[0][1], cf.Future) or pending[0][1].done()
                                or len(pending) > 2 * workers):
-                yield finished(*pending.pop(0))
+                yield _in_hand(*pending.pop(0))
         while pending:
-            yield finished(*pending.pop(0))
+            yield _in_hand(*pending.pop(0))
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
 
 
-Progress = Callable[[Iterable, "int | None"], Iterable]   # (results, how many) -> the same, with a progress bar
+def _in_hand(name: str, work: cf.Future | dict[str, object] | None) -> tuple[str, dict[str, object] | None]:
+    return name, work.result() if isinstance(work, cf.Future) else work
 
 
 def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
@@ -183,6 +193,8 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
         results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
     for name, result in results:
+        if result is None:
+            continue
         result = dict(result)
         pooled.append(result.pop("keypoints"))
         per_object[name] = result
@@ -207,8 +219,8 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
         raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
     items = ((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, read_params(folder / GRASPS_FILE))
              for folder in folders)
-    return evaluate_objects(items, simulate, workers, cache,
-                            progress and (lambda results, _: progress(results, len(folders))))
+    counted = None if progress is None else lambda results, _: progress(results, len(folders))
+    return evaluate_objects(items, simulate, workers, cache, counted)
 
 
 def format_table(summary: dict[str, dict[str, float]]) -> str:

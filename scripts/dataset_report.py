@@ -208,6 +208,14 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     return lines, {"tried": tried, "accepted": accepted}
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number of at least 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def progress_bar(description: str):
     """An ``evaluation.Progress`` drawing a tqdm bar."""
     return lambda results, n: tqdm(results, total=n, desc=description, unit="object")
@@ -248,7 +256,7 @@ def main() -> None:
     parser.add_argument("--sheet", type=Path, default=ROOT / "docs" / "synthesis_contact_sheet.png")
     parser.add_argument("--summary", type=Path, default=ROOT / "docs" / "synthesis_summary.md")
     parser.add_argument("--seed", type=int, default=0, help="which grasps the sheet shows")
-    parser.add_argument("--workers", type=int, default=2, help="validation objects measured at once")
+    parser.add_argument("--workers", type=positive_int, default=2, help="validation objects measured at once")
     args = parser.parse_args()
     torch.set_num_threads(1)
     captions = contact_sheet(args.folder, args.sheet, seed=args.seed)

@@ -31,7 +31,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from dataset_report import grasp_views, progress_bar  # noqa: E402
+from dataset_report import grasp_views, positive_int, progress_bar  # noqa: E402
 
 from cgen_tool import dataset, evaluation, render  # noqa: E402
 from cgen_tool.atomic import atomic_write  # noqa: E402
@@ -80,12 +80,14 @@ def generate_all(validation: Path, work: Path, model: Path, request: GenerateReq
     path = {name: work / dataset.file_name(name) for name, _, _ in objects}
     todo = [(name, mesh) for name, mesh, _ in objects if read_generated(path[name]) is None]
     if todo:
-        context = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker,
-                                    initargs=(str(model),)) as pool:
+        pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=_start_worker, initargs=(str(model),))
+        try:
             futures = {pool.submit(_generate, mesh, request): name for name, mesh in todo}
             for future in tqdm(cf.as_completed(futures), total=len(futures), desc="generate", unit="object"):
                 write_generated(path[futures[future]], *future.result())
+        finally:       # on an error or Ctrl-C, do not wait for the objects still queued
+            pool.shutdown(cancel_futures=True)
     return [(name, mesh, *read_generated(path[name]), reference) for name, mesh, reference in objects]
 
 
@@ -101,7 +103,7 @@ def main() -> None:
     parser.add_argument("--sheet", type=Path, default=ROOT / "docs" / "generated_contact_sheet.png")
     parser.add_argument("--report", type=Path, default=ROOT / "docs" / "model_report.md")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2, help="objects generated and measured at once")
+    parser.add_argument("--workers", type=positive_int, default=2, help="objects generated and measured at once")
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.work.mkdir(parents=True, exist_ok=True)

@@ -61,14 +61,17 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
 
 def test_evaluation_in_two_processes_and_from_the_cache_gives_the_same_figures(monkeypatch, tmp_path):
     box, touching, away = box_under_the_palm()
-    items = [("touching", box, [touching, touching]), ("away", box, [away, away])]
+    # the first object takes longest, so a pool that handed results on as they finish would reorder them
+    items = [("slow", box, [touching] * 6), ("empty", box, []), ("quick", box, [away])]
     fresh = evaluation.evaluate_objects(items)
+    assert list(fresh) == ["slow", "quick", "overall"]
     cache = tmp_path / "cache"
     parallel = evaluation.evaluate_objects(items, workers=2, cache=cache)
-    assert list(parallel) == list(fresh)                       # objects keep their order
+    assert list(parallel) == list(fresh)
     for name in fresh:
         assert parallel[name] == pytest.approx(fresh[name])
-    assert len(list(cache.glob("*.npz"))) == 2
+    stored = sorted(cache.glob("*.npz"))
+    assert len(stored) == 2
 
     measured = []
     real = evaluation.evaluate_grasps
@@ -78,5 +81,21 @@ def test_evaluation_in_two_processes_and_from_the_cache_gives_the_same_figures(m
     for name in fresh:
         assert again[name] == pytest.approx(fresh[name])
     nearer = Grasp("right", away.pose, away.shape, away.trans * 0.5)
-    evaluation.evaluate_objects([items[0], ("away", box, [nearer, nearer])], cache=cache)
+    evaluation.evaluate_objects([items[0], ("quick", box, [nearer])], cache=cache)
     assert len(measured) == 1 and measured[0][0] is nearer     # only the changed object measured again
+
+
+def test_a_corrupt_or_unwritable_evaluation_cache_is_passed_over(monkeypatch, tmp_path):
+    box, touching, away = box_under_the_palm()
+    items = [("touching", box, [touching]), ("away", box, [away])]
+    cache = tmp_path / "cache"
+    fresh = evaluation.evaluate_objects(items, simulate=False, cache=cache)
+    for path in cache.glob("*.npz"):
+        path.write_bytes(b"not a zip file")
+    again = evaluation.evaluate_objects(items, simulate=False, cache=cache)
+    assert again["overall"] == pytest.approx(fresh["overall"])
+    assert all(evaluation._read_result(path) is not None for path in cache.glob("*.npz"))   # measured and stored again
+    blocker = tmp_path / "a file"
+    blocker.write_text("")
+    beside = evaluation.evaluate_objects(items, simulate=False, cache=blocker / "cache")
+    assert beside["overall"] == pytest.approx(fresh["overall"])

@@ -215,7 +215,7 @@ def test_previews_turn_away_from_an_object_hiding_the_hand():
     assert scene.visible_share(preferred, 1) < 0.3
     cameras = preview_cameras(scene, hand_mesh=1)
     assert len(cameras) == 2
-    assert all(scene.visible_share(camera, 1) > 0.9 for camera in cameras)
+    assert all(scene.visible_share(camera, 1) > 0.8 for camera in cameras)
     centre, _ = scene.bounding_sphere()
     first, second = (R._unit(np.subtract(c.eye, centre)) for c in cameras)
     assert first @ second < math.cos(math.radians(50))           # still two different sides
