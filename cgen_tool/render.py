@@ -280,6 +280,25 @@ def clearest_view(scene: Scene, cameras: Sequence[Camera], mesh: int, tolerance:
     return next(i for i, share in enumerate(shares) if share >= tolerance * best)
 
 
+def clearest_views(scene: Scene, candidates: Sequence[Sequence[Camera]], mesh: int,
+                   min_separation_deg: float = 60.0) -> list[Camera]:
+    """One camera per view: the :func:`clearest_view` of that view's ``candidates`` (in order
+    of preference) among those more than ``min_separation_deg`` from the views already
+    chosen, seen from their target, since a second view close to the first shows nothing new."""
+    chosen: list[Camera] = []
+    directions: list[np.ndarray] = []
+    for options in candidates:
+        apart = []
+        for camera in options:
+            direction = _unit(np.subtract(camera.eye, camera.target, dtype=np.float64))
+            if all(direction @ d < math.cos(math.radians(min_separation_deg)) for d in directions):
+                apart.append((camera, direction))
+        camera, direction = apart[clearest_view(scene, [c for c, _ in apart], mesh)]
+        chosen.append(camera)
+        directions.append(direction)
+    return chosen
+
+
 def turntable(
     meshes: Sequence[RenderMesh],
     n_frames: int = 36,

@@ -72,17 +72,12 @@ def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel, object_colors: 
 
 
 def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
-    """Two views of a grasp from opposite sides, each turned in azimuth where the object hides the hand."""
-    cameras, taken = [], []
-    for preferred in PREVIEW_AZIMUTHS:
-        # turn in 45° steps, nearest first, never within 60° of a view already taken
-        azimuths = [preferred + step for step in (0.0, 45.0, -45.0, 90.0, -90.0)
-                    if all(abs((preferred + step - t + 180.0) % 360.0 - 180.0) >= 60.0 for t in taken)]
-        candidates = [render.framing_camera(scene, azimuth, PREVIEW_ELEVATION) for azimuth in azimuths]
-        chosen = render.clearest_view(scene, candidates, hand_mesh)
-        taken.append(azimuths[chosen])
-        cameras.append(candidates[chosen])
-    return cameras
+    """Two views of a grasp from opposite sides, each turned in azimuth (45° steps, nearest
+    first) where the object hides the hand."""
+    centre, radius = scene.bounding_sphere()
+    candidates = [[render.orbit_camera(centre, radius, azimuth + step, PREVIEW_ELEVATION)
+                   for step in (0.0, 45.0, -45.0, 90.0, -90.0)] for azimuth in PREVIEW_AZIMUTHS]
+    return render.clearest_views(scene, candidates, hand_mesh)
 
 
 def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],

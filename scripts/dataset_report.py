@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 from cgen_tool import dataset, evaluation, render  # noqa: E402
 from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
 from cgen_tool.paths import cache_dir  # noqa: E402
+from cgen_tool.rotations import axis_angle_to_matrix  # noqa: E402
 
 SKIN = (0.86, 0.66, 0.55)
 OBJECT = (0.55, 0.65, 0.85)
@@ -55,17 +56,10 @@ def posed(hand: HandModel, params: np.ndarray):
         return hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
 
 
-def _turned_about_fingers(direction: np.ndarray) -> list[np.ndarray]:
-    """``direction`` then turned about the hand's x axis (along the fingers) in 45° steps, nearest first.
-
-    Turning about the fingers swings a view between the back of the hand and the palm,
-    which is where an object held in the hand gets in the way.
-    """
-    turns = []
-    for degrees in (0, 45, -45, 90, -90, 135, -135, 180):
-        c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-        turns.append(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ direction)
-    return turns
+# Turns about the hand's x axis (along the fingers), nearest first: they swing a view between
+# the back of the hand and the palm, which is where an object held in the hand gets in the way.
+TURNS_ABOUT_FINGERS = axis_angle_to_matrix(torch.tensor(
+    [[math.radians(d), 0.0, 0.0] for d in (0, 45, -45, 90, -90, 135, -135, 180)], dtype=torch.float64)).numpy()
 
 
 def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
@@ -88,16 +82,8 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
         up = np.array([0.0, 1.0, 0.0]) if abs(direction[1]) < 0.95 else rotation @ np.array([1.0, 0.0, 0.0])
         return render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov)
 
-    images, taken = [], []
-    for preferred in VIEW_DIRECTIONS:
-        # a second view within 60° of the first would show nothing new
-        candidates = [d for d in _turned_about_fingers(preferred / np.linalg.norm(preferred))
-                      if all(d @ t < 0.5 for t in taken)]
-        cameras = [camera(d) for d in candidates]
-        chosen = render.clearest_view(scene, cameras, mesh=0)
-        taken.append(candidates[chosen])
-        images.append(scene.render(cameras[chosen], *size))
-    return images
+    candidates = [[camera(turn @ (d / np.linalg.norm(d))) for turn in TURNS_ABOUT_FINGERS] for d in VIEW_DIRECTIONS]
+    return [scene.render(c, *size) for c in render.clearest_views(scene, candidates, mesh=0)]
 
 
 def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[str]:

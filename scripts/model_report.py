@@ -78,17 +78,20 @@ def generate_all(validation: Path, work: Path, model: Path, request: GenerateReq
     soon as they are made, so an interrupted run resumes."""
     objects = list(dataset.object_grasps(validation, request.samples))
     path = {name: work / dataset.file_name(name) for name, _, _ in objects}
-    todo = [(name, mesh) for name, mesh, _ in objects if read_generated(path[name]) is None]
+    made = {name: read_generated(path[name]) for name in path}
+    todo = [(name, mesh) for name, mesh, _ in objects if made[name] is None]
     if todo:
         pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                       initializer=_start_worker, initargs=(str(model),))
         try:
             futures = {pool.submit(_generate, mesh, request): name for name, mesh in todo}
             for future in tqdm(cf.as_completed(futures), total=len(futures), desc="generate", unit="object"):
-                write_generated(path[futures[future]], *future.result())
+                name = futures[future]
+                made[name] = future.result()
+                write_generated(path[name], *made[name])
         finally:       # on an error or Ctrl-C, do not wait for the objects still queued
             pool.shutdown(cancel_futures=True)
-    return [(name, mesh, *read_generated(path[name]), reference) for name, mesh, reference in objects]
+    return [(name, mesh, *made[name], reference) for name, mesh, reference in objects]
 
 
 def main() -> None:

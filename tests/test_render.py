@@ -217,5 +217,5 @@ def test_previews_turn_away_from_an_object_hiding_the_hand():
     assert len(cameras) == 2
     assert all(scene.visible_share(camera, 1) > 0.8 for camera in cameras)
     centre, _ = scene.bounding_sphere()
-    first, second = (R._unit(np.subtract(c.eye, centre)) for c in cameras)
+    first, second = (np.subtract(c.eye, centre) / np.linalg.norm(np.subtract(c.eye, centre)) for c in cameras)
     assert first @ second < math.cos(math.radians(50))           # still two different sides
