@@ -10,31 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from cli_run import assert_one_line_error, run_cli
 from PIL import Image
 
 from cgen_tool import __version__
-from cgen_tool.cli import main
-
-
-def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    """Run ``cgen-tool ARGS`` in-process through the real entry point."""
-    monkeypatch.setattr(sys, "argv", ["cgen-tool", *args])
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def assert_one_line_error(code: int, err: str, *needles: str) -> None:
-    assert code != 0
-    lines = [line for line in err.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0]
 
 
 def test_version(monkeypatch, capsys):

@@ -15,14 +15,7 @@ from cgen_tool.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstractio
                                  three_nn_interpolate)
 from cgen_tool.training import MapsDataset, synthetic_cache
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors run faster (and steadier on a shared machine) on one thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def sphere_points(b: int, n: int, seed: int = 0, radius: float = 0.05) -> torch.Tensor:

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
 import torch
 import trimesh
+from cli_run import run_cli
 
-from cgen_tool.cli import main
 from cgen_tool import evaluation
 from cgen_tool.grasp import Grasp, ObjectMesh
 from cgen_tool.hand_model import HandModel
@@ -42,12 +41,8 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
 
     monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "cache"))
     tmp_path = tmp_path / "results"
-    monkeypatch.setattr(sys, "argv", ["cgen-tool", "eval", str(tmp_path)])
-    try:
-        main()
-    except SystemExit as exc:
-        assert exc.code in (0, None)
-    out = capsys.readouterr().out
+    code, out, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path))
+    assert code == 0, err
     assert "touching" in out and "overall" in out
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["touching"]["contact"] == 1.0 and summary["away"]["contact"] == 0.0

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from cli_run import assert_one_line_error, run_cli
 from pxr import Usd, UsdSkel
 
-from cgen_tool.cli import main
 from cgen_tool.cvae import CVAEConfig
 from cgen_tool.hand_model import HandModel
 from cgen_tool.training import export_model, synthetic_cache, train
@@ -28,22 +28,12 @@ def tiny_model(tmp_path_factory):
     return export_model(result["last"], root / "tiny.pt")
 
 
-def run(monkeypatch, capsys, *args):
-    monkeypatch.setattr(sys, "argv", ["cgen-tool", *args])
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code or 0
-    return code, capsys.readouterr()
-
-
 def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path, tiny_model):
     obj = tmp_path / "can.ply"
     trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48).export(obj)
-    code, out = run(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "3",
-                    "--side", "both", "--preset", "fast", "--out", str(tmp_path / "out"))
-    assert code == 0, out.err
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "3",
+                           "--side", "both", "--preset", "fast", "--out", str(tmp_path / "out"))
+    assert code == 0, err
     folder = tmp_path / "out" / "can"
     grasps = read_params(folder / "grasps.json")
     assert [g.side for g in grasps].count("left") == 1 and len(grasps) == 3
@@ -59,24 +49,20 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
 
 def test_generate_bad_inputs(monkeypatch, capsys, tmp_path, tiny_model):
     missing = tmp_path / "nope.obj"
-    code, out = run(monkeypatch, capsys, "generate", str(missing), "--model", str(tiny_model), "--out", str(tmp_path / "o"))
-    assert_clean_failure(code, out.err, tmp_path / "o", "nope.obj", "file not found")
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(missing), "--model", str(tiny_model),
+                           "--out", str(tmp_path / "o"))
+    assert_clean_failure(code, err, tmp_path / "o", "nope.obj", "file not found")
     obj = tmp_path / "box.obj"
     trimesh.creation.box([60.0, 40.0, 30.0]).export(obj)  # millimetres
-    code, out = run(monkeypatch, capsys, "generate", str(obj), "--model", str(tmp_path / "none.pt"),
-                    "--out", str(tmp_path / "o"))
-    assert code == 1 and "none.pt" in out.err
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tmp_path / "none.pt"),
+                           "--out", str(tmp_path / "o"))
+    assert code == 1 and "none.pt" in err
     assert not (tmp_path / "o").exists()
 
 
 def assert_clean_failure(code: int, err: str, out_dir, *needles: str) -> None:
-    """The contract for bad input: non-zero exit, one ``error:`` line naming the problem,
-    no traceback, and no output folder left behind."""
-    lines = [line for line in err.strip().splitlines() if line]
-    assert code != 0 and "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
+    """The contract for bad input: one ``error:`` line naming the problem, and no output folder."""
+    assert_one_line_error(code, err, *needles)
     assert not out_dir.exists()
 
 
@@ -110,9 +96,9 @@ def test_generate_refuses_bad_objects_in_one_line(monkeypatch, capsys, tmp_path,
     else:
         path.write_bytes(content)
     out_dir = tmp_path / "out"
-    code, out = run(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
-                    "--preset", "fast", "--out", str(out_dir))
-    assert_clean_failure(code, out.err, out_dir, name, needle)
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
+                           "--preset", "fast", "--out", str(out_dir))
+    assert_clean_failure(code, err, out_dir, name, needle)
 
 
 def test_generate_refuses_an_unwritable_out_before_any_work(monkeypatch, capsys, tmp_path, tiny_model):
@@ -126,12 +112,10 @@ def test_generate_refuses_an_unwritable_out_before_any_work(monkeypatch, capsys,
 
     monkeypatch.setattr("cgen_tool.generation.generate_grasps", no_generation)
     for out_dir in (blocker, blocker / "sub"):
-        code, out = run(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "1",
-                        "--preset", "fast", "--out", str(out_dir))
-        assert code != 0 and "Traceback" not in out.err
-        lines = out.err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("error: ") and "a_file" in lines[0], out.err
-        assert "not writable" in lines[0] or "not a folder" in lines[0]
+        code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "1",
+                               "--preset", "fast", "--out", str(out_dir))
+        assert_one_line_error(code, err, "a_file")
+        assert "not writable" in err or "not a folder" in err
         assert blocker.read_text() == "not a folder"
 
 
@@ -142,11 +126,11 @@ def test_generate_on_an_open_mesh_in_millimetres(monkeypatch, capsys, tmp_path, 
     bowl = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] < 30.0])
     path = tmp_path / "bowl_mm.stl"
     bowl.export(path)
-    code, out = run(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
-                    "--preset", "fast", "--no-previews", "--out", str(tmp_path / "out"))
-    assert code == 0, out.err
-    note = [line for line in out.err.splitlines() if line.startswith(str(path))]
-    assert len(note) == 1 and "assumed mm" in note[0] and "warning: open or non-manifold" in note[0], out.err
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "1",
+                           "--preset", "fast", "--no-previews", "--out", str(tmp_path / "out"))
+    assert code == 0, err
+    note = [line for line in err.splitlines() if line.startswith(str(path))]
+    assert len(note) == 1 and "assumed mm" in note[0] and "warning: open or non-manifold" in note[0], err
     folder = tmp_path / "out" / "bowl_mm"
     assert len(read_params(folder / "grasps.json")) == 1
     obj = trimesh.load(folder / "object.obj", force="mesh", process=False)

@@ -17,10 +17,10 @@ import open3d as o3d
 import pytest
 import torch
 import trimesh
+from cli_run import assert_one_line_error, run_cli
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from test_cli import assert_one_line_error, run_cli
-from test_mano import _mano_forward, _synthetic_right, _write_mano
+from synthetic_mano import mano_forward
 
 from cgen_tool.contact_maps import contact_from_distance
 from cgen_tool.errors import CgenError
@@ -74,7 +74,7 @@ class Scene:
     def hand(self, subject: str, pose48: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """GRAB's hand: MANO with the subject template as v_template and zero betas."""
         m = {**self.mano, "v_template": self.templates[subject]}
-        return _mano_forward(m, pose48, np.zeros(m["shapedirs"].shape[-1]), trans)[0]
+        return mano_forward(m, pose48, np.zeros(m["shapedirs"].shape[-1]), trans)[0]
 
     def touching_pose(self, subject: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """A hand pose and translation, in the object's frame, with the palm on the sphere."""
@@ -134,18 +134,6 @@ class Scene:
         path.parent.mkdir(parents=True, exist_ok=True)
         (np.savez_compressed if compressed else np.savez)(path, **seq)
         return path
-
-
-@pytest.fixture(scope="module")
-def mano_data() -> dict:
-    return _synthetic_right()
-
-
-@pytest.fixture(scope="module")
-def mano_dir(tmp_path_factory: pytest.TempPathFactory, mano_data: dict) -> Path:
-    folder = tmp_path_factory.mktemp("mano")
-    _write_mano(folder / "MANO_RIGHT.pkl", mano_data)
-    return folder
 
 
 def _frame(scene: Scene, subject: str, seed: int, part: int = 41, away: float = 0.0) -> dict:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-from test_cli import assert_one_line_error, run_cli
+from cli_run import assert_one_line_error, run_cli
 
 from cgen_tool.hand_model import HandModel
 from cgen_tool.maps_cache import build_maps_cache

@@ -15,15 +15,8 @@ from cgen_tool.errors import CgenError
 from cgen_tool.training import (MapsCache, MapsDataset, export_model, kl_weight, load_checkpoint, load_model,
                                 random_rotations, synthetic_cache, train, train_command)
 
+pytestmark = pytest.mark.usefixtures("one_thread")
 TINY = CVAEConfig.tiny()
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
