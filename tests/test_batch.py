@@ -82,7 +82,8 @@ def test_name_clash_and_bad_options_fail_before_writing(tmp_path):
     assert not out.exists()
 
 
-def run_cli(*args: str, **kwargs) -> subprocess.Popen:
+def start_console_script(*args: str, **kwargs) -> subprocess.Popen:
+    """``cgen-tool ARGS`` as its own process group, so a test can interrupt or kill it."""
     exe = Path(sys.executable).with_name("cgen-tool")
     return subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, **kwargs)
@@ -92,7 +93,7 @@ def test_killed_batch_resumes_without_redoing(tmp_path):
     inputs, params = make_inputs(tmp_path, 10)
     out = tmp_path / "out"
     args = ("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "2", "--no-previews")
-    proc = run_cli(*args)
+    proc = start_console_script(*args)
     manifest = out / "manifest.json"
     deadline = time.time() + 240
     while time.time() < deadline:
@@ -106,7 +107,7 @@ def test_killed_batch_resumes_without_redoing(tmp_path):
     assert 3 <= len(first) < 10
     stamps = {name: (out / name / "stage.usda").stat().st_mtime_ns for name in first}
 
-    proc = run_cli(*args)
+    proc = start_console_script(*args)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 3, err  # the corrupt file fails, so the exit status says so
     final = json.loads(manifest.read_text())["objects"]
@@ -120,7 +121,8 @@ def test_killed_batch_resumes_without_redoing(tmp_path):
 def test_ctrl_c_stops_cleanly(tmp_path):
     inputs, params = make_inputs(tmp_path, 6, corrupt=False)
     out = tmp_path / "out"
-    proc = run_cli("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1", "--no-previews")
+    proc = start_console_script("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1",
+                                "--no-previews")
     manifest = out / "manifest.json"
     deadline = time.time() + 240
     while time.time() < deadline and not (manifest.exists() and json.loads(manifest.read_text())["objects"]):
