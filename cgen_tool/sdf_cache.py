@@ -3,14 +3,15 @@
 Building a :class:`~cgen_tool.hand_sdf.PiecewiseHandSDF` casts millions of rays and
 takes several seconds (12 s on one busy core), which every ``cgen-tool generate`` used
 to pay before its first grasp. The grids depend only on the hand asset, the shape, the
-grid settings and the code that builds them, so they are stored under a key hashed from
-exactly those, in :func:`~cgen_tool.paths.cache_dir`. A cache that
+grid settings, the code that builds them and the Open3D that casts the rays, so they are
+stored under a key hashed from exactly those, in :func:`~cgen_tool.paths.cache_dir`. A cache that
 cannot be written or read is skipped, never an error: the grids are then built.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import inspect
 import zipfile
 from pathlib import Path
@@ -20,6 +21,7 @@ import torch
 
 from . import hand_sdf
 from .atomic import atomic_write
+from .errors import CgenError
 from .hand_model import HandModel
 from .hand_sdf import PiecewiseHandSDF
 from .paths import cache_dir
@@ -27,8 +29,9 @@ from .paths import cache_dir
 
 def _key(hand: HandModel, shape: torch.Tensor | None, options: dict) -> str:
     digest = hashlib.sha256(inspect.getsource(hand_sdf).encode())
+    digest.update(f"open3d=={importlib.metadata.version('open3d')}".encode())
     rest_vertices, rest_joints = hand.rest(shape, 1)
-    for array in (rest_vertices, rest_joints, hand.faces, hand.part_labels):
+    for array in (rest_vertices, rest_joints, hand.faces, hand.part_labels, hand.weights):
         digest.update(np.ascontiguousarray(array.detach().cpu().numpy()).tobytes())
     digest.update(repr(sorted(options.items())).encode())
     digest.update(str(hand.dtype).encode())
@@ -56,6 +59,6 @@ def cached_hand_sdf(hand: HandModel, shape: torch.Tensor | None = None, **option
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_write(path) as handle:
                 np.savez(handle, **arrays)
-        except OSError:
+        except (OSError, CgenError):   # CgenError: the cache folder is not writable
             pass
     return sdf

@@ -45,3 +45,10 @@ def test_a_corrupt_or_unwritable_cache_is_skipped(tmp_path, monkeypatch):
     blocker.write_text("x")
     monkeypatch.setenv("CGEN_TOOL_CACHE", str(blocker / "cache"))   # under a file: cannot be made
     assert cached_hand_sdf(hand, resolution=12)(posed.vertices, posed).shape == (1, len(posed.vertices[0]))
+    # a folder that exists but may not be written (a shared or read-only cache; as root,
+    # permission bits do not stop writes, so the permission check is what says no)
+    monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "read_only"))
+    (tmp_path / "read_only").mkdir()
+    monkeypatch.setattr("cgen_tool.atomic.os.access", lambda *args, **kwargs: False)
+    assert cached_hand_sdf(hand, resolution=12)(posed.vertices, posed).shape == (1, len(posed.vertices[0]))
+    assert not list((tmp_path / "read_only").iterdir())
