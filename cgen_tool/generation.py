@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from .errors import CgenError
+from .geometry import bounding_box_centre
 from .grasp import ContactMaps, Grasp, ObjectMesh
 from .hand_model import HandModel
 from .paths import model_dir
@@ -60,7 +61,7 @@ def object_points(obj: ObjectMesh, seed: int, n: int = POINTS) -> tuple[np.ndarr
     from .assets import sample_surface
 
     points, normals = sample_surface(obj, n, seed)
-    centre = 0.5 * (obj.vertices.min(0) + obj.vertices.max(0))
+    centre = bounding_box_centre(points)
     return points, normals, centre
 
 

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse
 
 from .errors import CgenError
+from .geometry import unit
 from .hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES, HandAsset, LinearShapes
 
 try:
@@ -267,10 +268,6 @@ def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
 def _tip_vertices(
     path: Path, vertices: np.ndarray, labels: np.ndarray, joints: np.ndarray, original_count: int
 ) -> np.ndarray:
@@ -306,7 +303,7 @@ def _joint_frames(joints: np.ndarray, tips: np.ndarray, side: str) -> np.ndarray
     is 50-70° off.
     """
     sign = 1.0 if side == "right" else -1.0
-    palmar = _unit(sign * np.cross(joints[1] - joints[0], joints[7] - joints[0]))
+    palmar = unit(sign * np.cross(joints[1] - joints[0], joints[7] - joints[0]))
     palm_centre = joints[[0, 1, 4, 7, 10]].mean(0)
     distal_tip = {distal: tips[k] for k, (distal, _) in enumerate(_TIP_BONES)}
     frames = np.zeros((NUM_JOINTS, 3, 3))
@@ -317,9 +314,9 @@ def _joint_frames(joints: np.ndarray, tips: np.ndarray, side: str) -> np.ndarray
             end = distal_tip[j]
         else:
             end = joints[j + 1]
-        y = _unit(end - joints[j])
-        z = palmar + _unit(palm_centre - joints[j]) if j in _THUMB else palmar
-        z = _unit(z - (z @ y) * y)
+        y = unit(end - joints[j])
+        z = palmar + unit(palm_centre - joints[j]) if j in _THUMB else palmar
+        z = unit(z - (z @ y) * y)
         frames[j] = np.stack([np.cross(y, z), y, z], axis=1)
     return frames
 
@@ -332,7 +329,7 @@ def _rest_flexion(joints: np.ndarray, frames: np.ndarray) -> np.ndarray:
     for j in range(1, NUM_JOINTS):
         if j == _THUMB[0]:
             continue
-        local = frames[j].T @ _unit(joints[j] - joints[JOINT_PARENTS[j]])
+        local = frames[j].T @ unit(joints[j] - joints[JOINT_PARENTS[j]])
         flexion[j] = np.arctan2(-local[2], local[1])
     return flexion
 

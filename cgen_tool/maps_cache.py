@@ -2,8 +2,11 @@
 
 Grasps are stored as parameters; their maps (C, P, D on the object's 2048 points) are
 recomputed here with the hand SDF, in batches, and written as one ``.npz``
-(:class:`cgen_tool.training.MapsCache`). Objects, not grasps, are split into train and
-validation, so the validation loss is measured on objects the model never saw.
+(:class:`cgen_tool.training.MapsCache`), with each object's points about the centre
+generation takes them about (:func:`~cgen_tool.geometry.bounding_box_centre`): the maps do
+not change when the whole scene moves, but the network's input does. Objects, not grasps,
+are split into train and validation, so the validation loss is measured on objects the
+model never saw.
 """
 
 from __future__ import annotations
@@ -11,27 +14,49 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator
 
+import zipfile
+
 import click
 import numpy as np
 import torch
 
 from .contact_maps import compute_maps
 from .errors import CgenError
+from .geometry import bounding_box_centre
 from .hand_model import POSE_DIM, HandModel
 from .hand_sdf import PiecewiseHandSDF
 from .sdf_cache import cached_hand_sdf
 from .training import MapsCache
 
 
-def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """``(name, points [N,3], normals [N,3], params [K, 48 + S + 3])`` for each object file."""
+OBJECT_KEYS = ("name", "points", "normals", "params")
+
+
+def _object_files(folder: Path) -> list[Path]:
     files = sorted(p for p in Path(folder).glob("*.npz") if not p.name.startswith("."))
     if not files:
         raise CgenError(f"{folder}: no synthesised objects (*.npz) found")
-    for path in files:
+    return files
+
+
+def _read_object_file(path: Path, keys: tuple[str, ...] = OBJECT_KEYS) -> dict[str, np.ndarray]:
+    """Those of ``keys`` that one object file of a dataset holds, or a one-line error naming it."""
+    try:
         with np.load(path, allow_pickle=False) as data:
-            if len(data["params"]):
-                yield str(data["name"]), data["points"], data["normals"], data["params"]
+            missing = [k for k in OBJECT_KEYS if k not in data.files]
+            if missing:
+                raise CgenError(f"{path}: not an object file of a grasp dataset (no {', '.join(missing)})")
+            return {k: data[k] for k in keys if k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise CgenError(f"{path}: cannot read this object file ({exc})") from exc
+
+
+def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(name, points [N,3], normals [N,3], params [K, 48 + S + 3])`` for each object with grasps."""
+    for path in _object_files(folder):
+        data = _read_object_file(path)
+        if len(data["params"]):
+            yield str(data["name"]), data["points"], data["normals"], data["params"]
 
 
 def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
@@ -39,9 +64,12 @@ def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
     marked ``hand = "mano"`` (:mod:`cgen_tool.grab`). One kind per cache: direction maps
     live in the hand's rest axes, and the two hands' axes differ."""
     kinds = set()
-    for path in sorted(p for p in Path(folder).glob("*.npz") if not p.name.startswith(".")):
-        with np.load(path, allow_pickle=False) as data:
-            kinds.add(str(data["hand"]) if "hand" in data.files else "builtin")
+    for path in _object_files(folder):
+        data = _read_object_file(path, ("params", "hand"))
+        if len(data["params"]):
+            kinds.add(str(data["hand"]) if "hand" in data else "builtin")
+    if not kinds:
+        raise CgenError(f"{folder}: no object in this dataset has any grasps")
     if len(kinds) > 1:
         raise CgenError(f"{folder}: mixes grasps of different hands ({', '.join(sorted(kinds))}); build one cache per hand")
     if kinds == {"mano"}:
@@ -73,7 +101,7 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
     arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}
     names = []
     objects = read_object_grasps(folder)
-    total = sum(1 for p in Path(folder).glob("*.npz") if not p.name.startswith("."))
+    total = len(_object_files(folder))
     if progress and total:
         from tqdm import tqdm
 
@@ -83,6 +111,7 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
         if params.shape[1] != POSE_DIM + s + 3:
             raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {POSE_DIM + s + 3}")
         pts = torch.as_tensor(points, dtype=hand.dtype)
+        centre = bounding_box_centre(points)
         shapes = params[:, POSE_DIM:POSE_DIM + s]
         start = 0   # batches end where the shape changes: one SDF per batch
         while start < len(params):
@@ -94,7 +123,7 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
                 contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf_for(shapes[start]))
             start = stop
             k = len(p)
-            arrays["points"].append(np.broadcast_to(points, (k, *points.shape)))
+            arrays["points"].append(np.broadcast_to(points - centre, (k, *points.shape)))
             arrays["normals"].append(np.broadcast_to(normals, (k, *normals.shape)))
             arrays["contact"].append(contact.numpy())
             arrays["part"].append(part.numpy())
@@ -102,12 +131,18 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
             arrays["object_id"].append(np.full(k, obj_id))
     data = {k: np.concatenate(v) for k, v in arrays.items()}
     rng = np.random.default_rng(seed)
-    n_objects = len(names)
-    val_objects = set(rng.permutation(n_objects)[: max(1, round(val_fraction * n_objects))].tolist())
+    val_objects = set(rng.permutation(len(names))[:validation_count(len(names), val_fraction)].tolist())
     split = np.array(["val" if o in val_objects else "train" for o in data["object_id"]])
     cache = MapsCache(**data, split=split, source=str(out_path))
     cache.save(out_path)
     return cache
+
+
+def validation_count(n_objects: int, val_fraction: float) -> int:
+    """How many objects to hold out: at least one when asked for any, never all of them."""
+    if val_fraction <= 0 or n_objects < 2:
+        return 0
+    return min(max(1, round(val_fraction * n_objects)), n_objects - 1)
 
 
 @click.command(name="maps")

@@ -23,6 +23,7 @@ import open3d as o3d
 from PIL import Image, ImageDraw, ImageFont
 
 from .atomic import atomic_write
+from .geometry import unit, vertex_normals
 
 RGB = tuple[float, float, float]
 
@@ -83,11 +84,11 @@ class Camera:
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Orthonormal ``(forward, right, up)`` of the image plane, each ``[3]``."""
-        forward = _unit(np.subtract(self.target, self.eye, dtype=np.float64))
+        forward = unit(np.subtract(self.target, self.eye, dtype=np.float64))
         right = np.cross(forward, np.asarray(self.up, np.float64))
         if np.linalg.norm(right) < 1e-9:
             raise ValueError("camera up vector is parallel to the viewing direction")
-        right = _unit(right)
+        right = unit(right)
         return forward, right, np.cross(right, forward)
 
     def rays(self, width: int, height: int) -> np.ndarray:
@@ -155,7 +156,7 @@ class Scene:
     ) -> np.ndarray:
         """``[N, 3]`` linear-light colour of each hit: ambient + Lambert (headlight, key) + Blinn-Phong."""
         weights = np.stack([1.0 - uvs[:, 0] - uvs[:, 1], uvs[:, 0], uvs[:, 1]], axis=1)   # [N, 3]
-        normal = _unit(np.einsum("nk,nkc->nc", weights, self.normals[triangles]))
+        normal = unit(np.einsum("nk,nkc->nc", weights, self.normals[triangles]))
         albedo = np.einsum("nk,nkc->nc", weights, self.albedo[triangles])
         # Two-sided lighting: turn normals of back faces towards the viewer, so open or
         # inconsistently wound meshes still shade (the hand and most assets are closed).
@@ -166,7 +167,7 @@ class Scene:
         key = (_KEY_IN_CAMERA[0] * -forward + _KEY_IN_CAMERA[1] * up + _KEY_IN_CAMERA[2] * right).astype(np.float32)
         lambert_head = np.clip(normal @ -forward.astype(np.float32), 0.0, None)
         lambert_key = np.clip(normal @ key, 0.0, None)
-        half = _unit(to_viewer + key)
+        half = unit(to_viewer + key)
         specular = np.clip(np.einsum("nc,nc->n", normal, half), 0.0, None) ** SHININESS * (lambert_key > 0)
         diffuse = AMBIENT + HEADLIGHT * lambert_head + KEY_LIGHT * lambert_key
         return albedo * diffuse[:, None] + (SPECULAR * specular)[:, None]
@@ -290,7 +291,7 @@ def clearest_views(scene: Scene, candidates: Sequence[Sequence[Camera]], mesh: i
     for options in candidates:
         apart = []
         for camera in options:
-            direction = _unit(np.subtract(camera.eye, camera.target, dtype=np.float64))
+            direction = unit(np.subtract(camera.eye, camera.target, dtype=np.float64))
             if all(direction @ d < math.cos(math.radians(min_separation_deg)) for d in directions):
                 apart.append((camera, direction))
         camera, direction = apart[clearest_view(scene, [c for c, _ in apart], mesh)]
@@ -367,31 +368,9 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
-# -- geometry helpers -----------------------------------------------------------------
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``[V, 3]`` unit normals: sum of adjacent face normals weighted by face area.
-
-    Area weighting keeps thin sliver triangles (common at the capped wrist and in
-    scanned assets) from tilting the normal.
-    """
-    tri = vertices[faces]                                                     # [F, 3, 3]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])          # [F, 3], |n| = 2 area
-    normals = np.zeros_like(vertices, dtype=np.float32)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_n)
-    return _unit(normals)
-
-
 def _to_uint8(c: np.ndarray) -> np.ndarray:
     """Colours in 0..1 (clipped) to 0..255."""
     return np.round(np.clip(c, 0.0, 1.0) * 255).astype(np.uint8)
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    """Normalise along the last axis; zero vectors stay zero."""
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.maximum(norm, 1e-12)
 
 
 # -- images ---------------------------------------------------------------------------

@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from . import metrics
 from .assets import sample_surface
 from .errors import CgenError
+from .geometry import unit
 from .grasp import Grasp, ObjectMesh
 from .hand_asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
 from .hand_model import HandModel
@@ -216,22 +217,18 @@ SynthResult = tuple[Grasp, str, dict[str, float]]
 
 # ---------------------------------------------------------------------------- geometry
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
-
-
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (``[3, 3]``)."""
     v, c = np.cross(a, b), float(np.dot(a, b))
     if c < -1.0 + 1e-9:  # opposite: turn half way round any perpendicular axis
-        axis = _unit(np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        axis = unit(np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0]))
         return 2.0 * np.outer(axis, axis) - np.eye(3)
     k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + k + k @ k / (1.0 + c)
 
 
 def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = _unit(np.asarray(axis, dtype=np.float64))
+    axis = unit(np.asarray(axis, dtype=np.float64))
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
 
@@ -246,7 +243,7 @@ def surface_frames(points: np.ndarray, normals: np.ndarray, k: int = 24) -> tupl
     cov = np.einsum("nki,nkj->nij", nb, nb) / nb.shape[1]
     values, vectors = np.linalg.eigh(cov)                               # ascending
     axis = vectors[..., 0]
-    axis = _unit(axis - np.sum(axis * normals, -1, keepdims=True) * normals)
+    axis = unit(axis - np.sum(axis * normals, -1, keepdims=True) * normals)
     clarity = (values[:, 1] - values[:, 0]) / np.maximum(values[:, 1], 1e-12)
     return axis, np.clip(clarity, 0.0, 1.0)
 
@@ -315,11 +312,11 @@ class Synthesiser:
         if t.approach == "palm":
             approach = np.array([0.0, -1.0, 0.0])
         else:
-            approach = _unit(centre - self.palm_centre)
+            approach = unit(centre - self.palm_centre)
         thumb = [p for p in t.touch if p in THUMB_PARTS]
         rest = [p for p in t.touch if p not in THUMB_PARTS and p != 0]
         if thumb and rest:
-            opposition = _unit(np.concatenate([opened[pads[p]] for p in rest]).mean(0)
+            opposition = unit(np.concatenate([opened[pads[p]] for p in rest]).mean(0)
                                - np.concatenate([opened[pads[p]] for p in thumb]).mean(0))
         else:
             opposition = np.array([0.0, 0.0, 1.0])
@@ -509,7 +506,7 @@ class Synthesiser:
                 # (a hook takes the handle square across the fingers)
                 phi = rng.uniform(*(cfg.wrap_diagonal_deg if t.palm_contact else cfg.hook_diagonal_deg)) * math.pi / 180.0
                 along = align @ np.array([-math.sin(phi), 0.0, math.cos(phi)])
-                cur = _unit(along - np.dot(along, n) * n)
+                cur = unit(along - np.dot(along, n) * n)
                 target = axes[i] * (1 if rng.random() < 0.5 else -1)
                 angle = math.atan2(np.dot(np.cross(cur, target), n), np.dot(cur, target)) + rng.normal(0, 0.1)
             else:

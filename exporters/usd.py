@@ -53,6 +53,7 @@ from scipy.spatial import cKDTree
 
 from cgen_tool.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.errors import CgenError
+from cgen_tool.geometry import vertex_normals
 from cgen_tool.grasp import Grasp, ObjectMesh
 from cgen_tool.hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
 from cgen_tool.hand_model import POSE_DIM, HandModel
@@ -235,15 +236,6 @@ def top_influences(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.nda
     top = np.take_along_axis(weights, order, 1)
     top = top / top.sum(1, keepdims=True)
     return order.astype(np.int32), top
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals; faces wind outward, so they point out of the surface."""
-    face_normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
 # -- authoring helpers --------------------------------------------------------------------

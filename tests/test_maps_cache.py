@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
 from cgen_tool.hand_model import HandModel
-from cgen_tool.maps_cache import build_maps_cache
+from cgen_tool.maps_cache import build_maps_cache, validation_count
 from cgen_tool.presets import load_pose
 from cgen_tool.training import MapsCache
 
@@ -37,6 +38,11 @@ def test_cache_holds_the_grasps_maps(tmp_path):
     near, far = cache.contact[0::2], cache.contact[1::2]
     assert near.max() > 0.9 and (near > 0.5).mean() > 0.05   # the palm rests on the box
     assert far.max() < 0.05                                   # 30 cm away: no contact
+    # the boxes sit under the palm, centimetres off the origin; the cache holds them centred
+    with np.load(tmp_path / "obj0.npz") as raw:
+        assert np.linalg.norm(0.5 * (raw["points"].min(0) + raw["points"].max(0))) > 0.03
+    centres = 0.5 * (cache.points.min(1) + cache.points.max(1))
+    assert np.abs(centres).max() < 1e-6
     reloaded = MapsCache.load(tmp_path / "cache.npz")
     np.testing.assert_allclose(reloaded.contact, cache.contact, atol=1e-3)
 
@@ -56,3 +62,41 @@ def test_maps_command_writes_the_cache_train_reads(tmp_path, monkeypatch, capsys
     code, out, err = run_cli(monkeypatch, capsys, "maps", str(empty), "--out", str(tmp_path / "none.npz"))
     assert_one_line_error(code, err, "no synthesised objects")
     assert not (tmp_path / "none.npz").exists()
+
+
+@pytest.mark.parametrize("n_objects, fraction, expected", [
+    (4, 0.25, 1), (40, 0.1, 4), (3, 0.01, 1), (2, 0.5, 1), (1, 0.1, 0), (10, 0.0, 0)])
+def test_validation_count_holds_out_some_but_never_all(n_objects, fraction, expected):
+    assert validation_count(n_objects, fraction) == expected
+
+
+def test_a_single_object_dataset_still_trains(tmp_path):
+    hand = HandModel.builtin("right")
+    write_box_dataset(tmp_path, hand)
+    for k in range(1, 4):
+        (tmp_path / f"obj{k}.npz").unlink()
+    cache = build_maps_cache(tmp_path, tmp_path / "cache.npz", val_fraction=0.1)
+    assert (cache.split == "train").all() and len(cache) == 2
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("foreign", "maps.npz: not an object file of a grasp dataset (no name, normals, params)"),
+    ("truncated", "obj0.npz: cannot read this object file"),
+    ("no_grasps", "no object in this dataset has any grasps"),
+])
+def test_bad_dataset_folders_fail_in_one_line(tmp_path, monkeypatch, capsys, case, needle):
+    data = tmp_path / "data"
+    data.mkdir()
+    write_box_dataset(data, HandModel.builtin("right"))
+    if case == "foreign":   # an earlier run's output written into the dataset folder
+        np.savez(data / "maps.npz", points=np.zeros((1, 4, 3)))
+    elif case == "truncated":
+        (data / "obj0.npz").write_bytes((data / "obj0.npz").read_bytes()[:200])
+    else:
+        for path in data.glob("*.npz"):
+            with np.load(path) as d:
+                arrays = dict(d)
+            np.savez(path, **{**arrays, "params": arrays["params"][:0]})
+    code, _, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "maps.npz"))
+    assert_one_line_error(code, err, needle)
+    assert not (tmp_path / "maps.npz").exists()
