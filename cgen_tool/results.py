@@ -10,7 +10,9 @@
 
 The folder is assembled under a temporary name and renamed when complete, so a folder
 with the final name is always whole: resuming a batch skips it, and an interrupted
-object leaves nothing behind but its temporary folder, removed on the next run.
+object leaves nothing behind but its temporary folder, removed on the next run. An
+earlier folder of the same name is moved aside before the new one takes its name, and
+put back if that fails, so it is replaced whole or kept whole.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ OBJECT_COLOR = (0.62, 0.66, 0.72)
 SKIN_COLOR = (0.86, 0.66, 0.55)
 STAGE_FORMATS = ("usda", "usdc")
 PARTIAL_SUFFIX = ".partial"
+REPLACED_SUFFIX = ".replaced"
 # Preview views: orbit azimuths of the two preferred views (opposite sides), and their elevation.
 PREVIEW_AZIMUTHS = (35.0, 215.0)
 PREVIEW_ELEVATION = 25.0
@@ -116,7 +119,9 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
     out_dir = ensure_writable_dir(out_dir)
     final = out_dir / name
     partial = out_dir / f".{name}{PARTIAL_SUFFIX}"
-    shutil.rmtree(partial, ignore_errors=True)
+    replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
+    for leftover in (partial, replaced):
+        shutil.rmtree(leftover, ignore_errors=True)
     partial.mkdir()
     try:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
@@ -136,9 +141,12 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
                                       width=options.preview_size[0], height=options.preview_size[1])
             render.write_gif(partial / "turntable.gif", frames, fps=12)
         if final.exists():
-            shutil.rmtree(final)
+            final.rename(replaced)
         partial.rename(final)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
+        if replaced.exists() and not final.exists():
+            replaced.rename(final)
         raise
+    shutil.rmtree(replaced, ignore_errors=True)
     return final
