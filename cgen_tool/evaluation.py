@@ -29,7 +29,6 @@ from .hand_asset import BUILTIN_ASSET, MIRROR
 from .hand_model import HandModel
 from .paths import model_dir
 
-GRAVITY = (0.0, -9.8, 0.0)
 OBJECT_FILE = "object.obj"
 GRASPS_FILE = "grasps.json"
 
@@ -51,8 +50,9 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
     keypoints = []
     with metrics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
-        for grasp in grasps:
+        for index, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
+            hand.check_fits(grasp, f"{obj.source or obj.name}: grasp {index}")
             posed = posed_hand(grasp, hand)
             verts, faces = posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy()
             try:
@@ -61,9 +61,9 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
                 raise CgenError(f"{obj.source or obj.name}: {exc}")
             gap = metrics.contact_distance(verts, obj.vertices, obj.faces)
             out["contact"].append(float(gap <= 0.0))
-            out["contact_2mm"].append(float(gap <= 0.002))
+            out["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
             if simulate:
-                short, long = drop.displacement(verts, faces, (35, 240), GRAVITY)
+                short, long = drop.displacement(verts, faces, (35, 240), metrics.GRAVITY)
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
             kp = posed.keypoints[0].numpy()
@@ -107,7 +107,7 @@ def _measuring_digest() -> bytes:
 
 def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
     digest = hashlib.sha256(base)
-    digest.update(repr((simulate, GRAVITY, len(grasps))).encode())
+    digest.update(repr((simulate, metrics.GRAVITY, len(grasps))).encode())
     arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
     for grasp in grasps:
         digest.update(grasp.side.encode())
@@ -217,10 +217,14 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
     folders = sorted(p for p in results_dir.iterdir() if (p / GRASPS_FILE).exists()) if results_dir.is_dir() else []
     if not folders:
         raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
-    items = ((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, read_params(folder / GRASPS_FILE))
-             for folder in folders)
-    counted = None if progress is None else lambda results, _: progress(results, len(folders))
-    return evaluate_objects(items, simulate, workers, cache, counted)
+    hand_for = _builtin_hands()
+    items = []
+    for folder in folders:   # all read and checked first, so a bad file stops eval before any measuring
+        grasps = read_params(folder / GRASPS_FILE)
+        for index, grasp in enumerate(grasps):
+            hand_for(grasp.side).check_fits(grasp, f"{folder / GRASPS_FILE}: grasp {index}")
+        items.append((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, grasps))
+    return evaluate_objects(items, simulate, workers, cache, progress)
 
 
 def format_table(summary: dict[str, dict[str, float]]) -> str:

@@ -9,13 +9,18 @@ its parent in world-aligned rest axes, exactly MANO's layout.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from . import joint_limits
+from .errors import CgenError
 from .hand_asset import JOINT_PARENTS, NUM_JOINTS, HandAsset, load_builtin_asset
 from .rotations import axis_angle_to_matrix
+
+if TYPE_CHECKING:
+    from .grasp import Grasp
 
 POSE_DIM = 3 * NUM_JOINTS
 # Joints grouped by depth in the kinematic tree, so FK takes one batched product per level.
@@ -70,12 +75,23 @@ class HandModel:
         return HandModel(self.asset.mirrored(), dtype=self.dtype, device=self.device)
 
     @property
-    def num_vertices(self) -> int:
-        return self.rest_vertices.shape[0]
-
-    @property
     def shape_dim(self) -> int:
         return len(self.asset.shape_space.names)
+
+    def check_fits(self, grasp: "Grasp", where: str) -> None:
+        """Refuse, with a one-line error starting ``where``, a grasp this hand cannot pose:
+        another side, another hand model (MANO values read as this hand's would pose the
+        wrong hand) or parameters of the wrong size or not finite."""
+        if grasp.side != self.side:
+            raise CgenError(f"{where}: a {grasp.side} grasp was given a {self.side} hand model")
+        if grasp.hand != self.asset.name:
+            raise CgenError(f"{where}: posed for the {grasp.hand} hand, not the {self.asset.name} one used here")
+        for field, size in (("pose", POSE_DIM), ("shape", self.shape_dim), ("trans", 3)):
+            values = np.asarray(getattr(grasp, field), np.float64)
+            if values.size != size:
+                raise CgenError(f"{where}: {field} must have {size} values, got {values.size}")
+            if not np.isfinite(values).all():
+                raise CgenError(f"{where}: {field} contains NaN or infinite values")
 
     def default_shape(self, batch: int = 1) -> torch.Tensor:
         return torch.as_tensor(self.asset.shape_space.default, dtype=self.dtype, device=self.device).expand(batch, -1).clone()

@@ -31,6 +31,7 @@ M_TO_CM = 100.0
 M3_TO_CM3 = 1e6
 FAILED_SIMULATION_CM = 10.0
 CONTACT_TOLERANCE_M = 0.002
+GRAVITY = (0.0, -9.8, 0.0)   # m/s²: the scene frame is Y-up
 # Odd number of rays for the parity inside test: a majority vote over 3 rays survives a
 # ray grazing an edge, which grid points aligned with a mesh's faces otherwise provoke.
 _INSIDE_RAYS = 3
@@ -239,6 +240,14 @@ class DropTest:
     def __init__(self, object_vertices: np.ndarray, object_faces: np.ndarray):
         self._dir = tempfile.TemporaryDirectory(prefix="cgen_sim_")
         self.decomposed: str | None = None
+        try:
+            self._decompose(object_vertices, object_faces)
+        except BaseException:
+            self._dir.cleanup()
+            raise
+
+    def _decompose(self, object_vertices: np.ndarray, object_faces: np.ndarray) -> None:
+        """The object centred on its centre of mass and split into convex parts, in the temporary folder."""
         mesh = trimesh.Trimesh(np.asarray(object_vertices, np.float64), np.asarray(object_faces, np.int64), process=True)
         if len(mesh.faces) == 0:
             return
@@ -273,7 +282,7 @@ class DropTest:
         self._dir.cleanup()
 
     def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray, steps: Sequence[int] = (35,),
-                     gravity: tuple[float, float, float] = (0.0, 0.0, -9.8),
+                     gravity: tuple[float, float, float] = GRAVITY,
                      stop_above: float = float("inf")) -> list[float]:
         """Displacement (cm) of the centre of mass after each horizon in ``steps`` (ascending,
         in 1/240 s steps); once one exceeds ``stop_above`` the later ones read NaN. A failed
@@ -321,13 +330,13 @@ def simulation_displacement(
     object_vertices: np.ndarray,
     object_faces: np.ndarray,
     steps: int = 35,
-    gravity: tuple[float, float, float] = (0.0, 0.0, -9.8),
+    gravity: tuple[float, float, float] = GRAVITY,
 ) -> float:
     """How far the object's centre of mass moves when dropped into the static hand, in cm.
 
     ObMan/GraspTTA protocol, in pybullet's DIRECT mode (a private physics client per
     call, closed afterwards): 150 solver iterations, time step 1/240 s, ``gravity`` in
-    m/s² (default 9.8 along -z; pass the scene's down axis). The hand is static (mass
+    m/s² (default 9.8 along -y, the scene's down axis). The hand is static (mass
     0), a concave triangle mesh, lateral friction 3, restitution 0. The object is
     dynamic, decomposed into convex parts by V-HACD (temporary files), mass 1 kg,
     lateral friction 3, restitution 0.5. After ``steps`` steps (35 ≈ 0.146 s, the

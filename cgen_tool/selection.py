@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import metrics
-from .evaluation import GRAVITY, posed_hand
+from .evaluation import posed_hand
 from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel
 
@@ -42,7 +42,7 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], 
         for grasp in grasps:
             vertices.append(posed_hand(grasp, hand_for(grasp.side)).vertices[0].numpy().astype(np.float64))
     with metrics.DropTest(obj.vertices, obj.faces) as drop:
-        moved = np.array([drop.displacement(v, faces[g.side], (35,), GRAVITY)[0] for g, v in zip(grasps, vertices)])
+        moved = np.array([drop.displacement(v, faces[g.side], (35,), metrics.GRAVITY)[0] for g, v in zip(grasps, vertices)])
     scores = np.full(len(grasps), np.inf)
     for i in np.argsort(moved, kind="stable"):
         grasps[i].scores["sim_displacement_cm"] = float(moved[i])

@@ -61,7 +61,6 @@ from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
 APPROACHES = ("palm", "side", "top")
 THUMB_PARTS = (13, 14, 15)
 FINGER_PARTS = tuple(tuple(range(1 + 3 * f, 4 + 3 * f)) for f in range(5))  # index, middle, pinky, ring, thumb
-GRAVITY = (0.0, -9.8, 0.0)  # library objects are y-up
 SCORE_NAMES = (
     "max_depth_mm", "contact_parts", "touch_coverage", "palm_distance_mm", "self_depth_mm",
     "sim_displacement_cm", "sim_displacement_1s_cm", "sim_pull_cm", "penetration_volume_cm3", "quality",
@@ -188,7 +187,7 @@ class SynthesisConfig:
     max_displacement_cm: float = 2.0
     sim_steps: int = 35
     sim_steps_long: int = 0         # also simulate this long (240 = 1 s, stricter) and score it; 0: off
-    gravity: tuple[float, float, float] = GRAVITY
+    gravity: tuple[float, float, float] = metrics.GRAVITY
     pull_test: bool = True          # also hold the object against a pull out of the hand
     dedup_cm: float = 1.0
     penetration_volume: bool = True  # score accepted grasps with the metric (about 0.15 s each)
@@ -343,7 +342,6 @@ class Synthesiser:
         axes, clarity = surface_frames(points, normals)
         object_points = torch.as_tensor(points[:: max(1, len(points) // 2048)], dtype=self.hand.dtype)
         refine_points = object_points[:: max(1, len(object_points) // 1024)]
-        stability = metrics.DropTest(sdf.vertices, sdf.faces)
         eligible = [i for i, t in enumerate(self.templates)
                     if np.any((thickness >= 0.9 * t.size_range[0])
                               & ((thickness <= 1.05 * t.size_range[1]) | (t.approach != "palm")))]
@@ -353,6 +351,7 @@ class Synthesiser:
         misfits: dict[int, int] = {}
         tried_here: dict[int, int] = {}
         tried_before = sum(stats.tried.values())
+        stability = metrics.DropTest(sdf.vertices, sdf.faces)
         try:
             for round_ in range(cfg.max_rounds):
                 if len(kept) >= n_grasps or not eligible:

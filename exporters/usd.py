@@ -429,20 +429,6 @@ def _hand_lookup(hand_for: HandSource) -> Callable[[str], HandModel]:
     return hand_for
 
 
-def _check_grasp(index: int, grasp: Grasp, hand: HandModel) -> None:
-    """Reject a grasp the stage could not represent, with the grasp's index in the message."""
-    where = f"grasp {index}"
-    if hand.side != grasp.side:
-        raise CgenError(f"{where}: a {grasp.side} grasp was given a {hand.side} hand model")
-    expected = {"pose": POSE_DIM, "shape": hand.shape_dim, "trans": 3}
-    for field, size in expected.items():
-        values = np.asarray(getattr(grasp, field), np.float64)
-        if values.size != size:
-            raise CgenError(f"{where}: {field} must have {size} values, got {values.size}")
-        if not np.isfinite(values).all():
-            raise CgenError(f"{where}: {field} contains NaN or infinite values")
-
-
 def _check_open_pose(open_pose: np.ndarray | None) -> np.ndarray:
     if open_pose is None:
         return np.zeros(POSE_DIM)
@@ -472,7 +458,7 @@ def build_stage(obj: ObjectMesh, grasps: Sequence[Grasp], hand_for: HandSource, 
     for index, grasp in enumerate(grasps):
         if grasp.side not in SIDE_PREFIX:
             raise CgenError(f"grasp {index}: side must be 'right' or 'left', got {grasp.side!r}")
-        _check_grasp(index, grasp, lookup(grasp.side))
+        lookup(grasp.side).check_fits(grasp, f"grasp {index}")
         by_side.setdefault(grasp.side, []).append(grasp)
 
     stage = Usd.Stage.CreateInMemory()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from cli_run import run_cli
+from cli_run import assert_one_line_error, run_cli
 
 from cgen_tool import evaluation
 from cgen_tool.grasp import Grasp, ObjectMesh
@@ -52,6 +52,24 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     assert 8.0 < summary["away"]["simulation_displacement"] < 12.0
     assert summary["overall"]["contact"] == 0.5
     assert torch.isfinite(torch.tensor(summary["overall"]["entropy_pooled"]))
+
+
+@pytest.mark.parametrize("change, needle", [
+    ({"hand": "mano"}, "grasp 1: posed for the mano hand, not the builtin one used here"),
+    ({"shape": np.zeros(10)}, "grasp 1: shape must have 6 values, got 10"),
+])
+def test_eval_refuses_grasps_of_another_hand(monkeypatch, capsys, tmp_path, change, needle):
+    """MANO's ten betas read as the built-in hand's six phenotypes would measure the wrong hand."""
+    box, touching, _ = box_under_the_palm()
+    folder = tmp_path / "results" / "box"
+    folder.mkdir(parents=True)
+    write_mesh(folder / "object.obj", box.vertices, box.faces)
+    other = Grasp(**{**vars(touching), **change})
+    write_params(folder / "grasps.json", [touching, other])
+    monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "cache"))
+    code, _, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path / "results"))
+    assert_one_line_error(code, err, needle)
+    assert not (tmp_path / "results" / "eval.json").exists()
 
 
 def test_evaluation_in_two_processes_and_from_the_cache_gives_the_same_figures(monkeypatch, tmp_path):

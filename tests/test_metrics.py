@@ -112,13 +112,18 @@ def test_contact_ratio_counts_grasps():
 # ------------------------------------------------------------------------- simulation
 
 
+# These scenes are z-up, so their gravity is passed along -z.
+Z_DOWN = (0.0, 0.0, -9.8)
+
+
 def test_box_resting_on_a_floor_stays():
     floor = box((1.0, 1.0, 0.1), centre=(0.0, 0.0, -0.05))  # the static "hand", top face at z = 0
     obj = cube(0.05, centre=(0.0, 0.0, 0.025))
     # Bullet keeps shapes about their collision margins apart (1 mm each) and V-HACD's hull
     # is ~0.4 mm larger, so a box placed exactly on the floor settles ~2.4 mm higher.
     for steps in (35, 240):
-        moved = metrics.simulation_displacement(floor.vertices, floor.faces, obj.vertices, obj.faces, steps=steps)
+        moved = metrics.simulation_displacement(floor.vertices, floor.faces, obj.vertices, obj.faces, steps=steps,
+                                                gravity=Z_DOWN)
         assert moved < 0.3
 
 
@@ -127,7 +132,7 @@ def test_friction_holds_a_box_on_a_slope():
     tilt = trimesh.transformations.rotation_matrix(math.radians(30.0), [1.0, 0.0, 0.0])
     slope = box((1.0, 1.0, 0.1), centre=(0.0, 0.0, -0.05)).apply_transform(tilt)
     obj = cube(0.05, centre=(0.0, 0.0, 0.025)).apply_transform(tilt)
-    assert metrics.simulation_displacement(slope.vertices, slope.faces, obj.vertices, obj.faces) < 0.5
+    assert metrics.simulation_displacement(slope.vertices, slope.faces, obj.vertices, obj.faces, gravity=Z_DOWN) < 0.5
 
 
 @pytest.mark.parametrize(("steps", "g"), [(35, 9.8), (240, 9.8), (35, 4.9)])
