@@ -7,7 +7,10 @@ failed object in ``manifest.json`` (rewritten atomically after each), so
 - a second run skips the objects already done and finishes the rest,
 - one failing object is recorded with its error while the others go on,
 - Ctrl-C stops cleanly: running jobs remove their partial folders, the manifest keeps
-  what finished, and the exit status says the run was interrupted.
+  what finished, and the exit status says the run was interrupted,
+- a worker process that dies (killed for memory, a crash in a native library) costs only
+  the objects it was running: they are retried in a fresh pool, one at a time, so a
+  second crash is the object's own and records it as failed.
 """
 
 from __future__ import annotations
@@ -15,7 +18,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -33,6 +38,7 @@ from .solver import ContactSolver
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
 MANIFEST_VERSION = 1
+MAX_CRASHES = 2   # an object that was running when this many pools broke is recorded as failed
 
 
 class GraspSource(Protocol):
@@ -238,18 +244,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
             for job in todo:
                 finish(job, run_job(job, out_dir, source, options, local))
         else:
-            threads = max(1, (os.cpu_count() or 1) // workers)
-            with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(threads,)) as pool:
-                pending: dict[Future, BatchJob] = {pool.submit(run_job, j, out_dir, source, options): j for j in todo}
-                try:
-                    while pending:
-                        finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                        for future in finished:
-                            finish(pending.pop(future), future.result())
-                except KeyboardInterrupt:
-                    for future in pending:
-                        future.cancel()
-                    raise
+            _run_pool(todo, workers, out_dir, source, options, finish)
     except KeyboardInterrupt:
         interrupted = True
         write_manifest(out_dir, manifest)
@@ -259,3 +254,44 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     statuses = [records[j.name]["status"] for j in jobs if j.name in records]
     return BatchSummary(done=statuses.count("done") - skipped, failed=statuses.count("failed"), skipped=skipped,
                         interrupted=interrupted, manifest=out_dir / MANIFEST)
+
+
+def _run_pool(todo: list[BatchJob], workers: int, out_dir: Path, source: GraspSource, options: ExportOptions,
+              finish: Callable[[BatchJob, ObjectRecord], None]) -> None:
+    """The jobs in a process pool, at most ``workers`` in flight, so that a pool that breaks
+    (a worker died) takes only the jobs that were running. Those go again in a fresh pool,
+    each alone: a job that breaks a pool when alone has killed its worker itself."""
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    queue, crashes = list(todo), Counter()
+
+    def may_start(job: BatchJob, running: dict[Future, BatchJob]) -> bool:
+        if crashes[job.name] or any(crashes[other.name] for other in running.values()):
+            return not running
+        return len(running) < workers
+
+    while queue:
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(threads,)) as pool:
+            running: dict[Future, BatchJob] = {}
+            broken = False
+            try:
+                while (queue and not broken) or running:
+                    while queue and not broken and may_start(queue[0], running):
+                        job = queue.pop(0)
+                        running[pool.submit(run_job, job, out_dir, source, options)] = job
+                    finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for future in finished:
+                        job = running.pop(future)
+                        try:
+                            finish(job, future.result())
+                        except BrokenProcessPool:
+                            broken = True
+                            crashes[job.name] += 1
+                            if crashes[job.name] < MAX_CRASHES:
+                                queue.insert(0, job)
+                            else:
+                                finish(job, ObjectRecord(input=str(job.path), status="failed",
+                                                         error="the worker process died while exporting this object"))
+            except KeyboardInterrupt:
+                for future in running:
+                    future.cancel()
+                raise

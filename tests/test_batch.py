@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,29 @@ def test_batch_writes_results_and_records_failures(tmp_path):
     again = run_batch(inputs, out, ParamsSource(params), ExportOptions(previews=False), workers=1)
     assert (again.done, again.failed, again.skipped) == (0, 1, 3)
     assert (folder / "stage.usda").stat().st_mtime_ns == mtime
+
+
+@dataclass(frozen=True)
+class CrashingSource(ParamsSource):
+    """Kills its worker process on one object, as an out-of-memory kill would."""
+
+    crash_on: str = "obj01"
+
+    def grasps(self, obj, name, worker):
+        if name == self.crash_on:
+            os._exit(1)
+        return super().grasps(obj, name, worker)
+
+
+def test_a_dying_worker_costs_only_its_object(tmp_path):
+    inputs, params = make_inputs(tmp_path, 5, corrupt=False)
+    out = tmp_path / "out"
+    summary = run_batch(inputs, out, CrashingSource(params), ExportOptions(previews=False), workers=2)
+    assert (summary.done, summary.failed) == (4, 1)
+    records = json.loads((out / "manifest.json").read_text())["objects"]
+    assert records["obj01"]["status"] == "failed" and "worker process died" in records["obj01"]["error"]
+    assert all(records[f"obj{k:02d}"]["status"] == "done" for k in (0, 2, 3, 4))
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "obj00", "obj02", "obj03", "obj04"]
 
 
 def test_name_clash_and_bad_options_fail_before_writing(tmp_path):
