@@ -15,7 +15,6 @@ failed object in ``manifest.json`` (rewritten atomically after each), so
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import Counter
@@ -27,11 +26,12 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from .atomic import atomic_write, ensure_writable_dir
+from .atomic import ensure_writable_dir
 from .errors import CgenError
 from .generation import GenerateRequest, default_model_path, generate_grasps, load_generator
 from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel
+from .manifest import read_manifest, write_manifest
 from .results import ExportOptions, check_options, write_object_results
 from .solver import ContactSolver
 
@@ -178,25 +178,6 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
 
 # -- main side ------------------------------------------------------------------------
 
-def read_manifest(out_dir: Path) -> dict[str, Any]:
-    path = out_dir / MANIFEST
-    if not path.exists():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CgenError(f"{path}: cannot read the batch manifest ({exc}); move it away to start afresh")
-    if data.get("format") != MANIFEST_FORMAT:
-        raise CgenError(f"{path}: not a cgen-tool batch manifest")
-    return data
-
-
-def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
-    manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    with atomic_write(out_dir / MANIFEST, "w") as handle:
-        json.dump(manifest, handle, indent=1)
-
-
 @dataclass
 class BatchSummary:
     done: int
@@ -212,7 +193,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     check_options(options)
     jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
-    manifest = read_manifest(out_dir) or {
+    manifest = read_manifest(out_dir / MANIFEST, MANIFEST_FORMAT, "batch") or {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "objects": {},
     }
@@ -226,14 +207,14 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
         else:
             todo.append(job)
     skipped = len(jobs) - len(todo)
-    write_manifest(out_dir, manifest)
+    write_manifest(out_dir / MANIFEST, manifest)
 
     bar = progress(total=len(jobs), initial=skipped) if progress else None
     interrupted = False
 
     def finish(job: BatchJob, record: ObjectRecord) -> None:
         records[job.name] = asdict(record)
-        write_manifest(out_dir, manifest)
+        write_manifest(out_dir / MANIFEST, manifest)
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"{job.name}: {record.status}")
@@ -247,7 +228,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
             _run_pool(todo, workers, out_dir, source, options, finish)
     except KeyboardInterrupt:
         interrupted = True
-        write_manifest(out_dir, manifest)
+        write_manifest(out_dir / MANIFEST, manifest)
     finally:
         if bar is not None:
             bar.close()

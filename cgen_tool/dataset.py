@@ -46,6 +46,7 @@ from typing import Any
 import click
 import numpy as np
 
+from . import manifest as manifest_file
 from .atomic import atomic_write, ensure_writable_dir
 from .errors import CgenError
 
@@ -239,20 +240,12 @@ def write_object(out_dir: Path, spec: dict[str, Any], mesh, own_seed: int, param
 # ------------------------------------------------------------------------------ manifest
 
 def read_manifest(out_dir: Path) -> dict[str, Any] | None:
-    path = Path(out_dir) / MANIFEST
-    if not path.exists():
-        return None
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CgenError(f"{path}: not a valid manifest ({exc}); move it away to start afresh")
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise CgenError(f"{path}: not a cgen-tool synthesis manifest")
-    return data
+    """A dataset folder's manifest, or None for a folder that has none yet."""
+    return manifest_file.read_manifest(Path(out_dir) / MANIFEST, FORMAT, "synthesis")
 
 
 def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
-    manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    """The manifest with its totals brought up to date, written atomically."""
     done = [o for o in manifest["objects"].values() if o.get("status") == "done"]
     manifest["totals"] = {
         "objects": len(manifest["objects"]),
@@ -261,9 +254,7 @@ def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
         "grasps": sum(o.get("grasps", 0) for o in done),
         "seconds": round(sum(o.get("seconds", 0.0) for o in manifest["objects"].values()), 1),
     }
-    with atomic_write(Path(out_dir) / MANIFEST, "w") as handle:
-        json.dump(manifest, handle, indent=1)
-        handle.write("\n")
+    manifest_file.write_manifest(Path(out_dir) / MANIFEST, manifest)
 
 
 def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[str, Any]) -> dict[str, Any]:

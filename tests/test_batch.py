@@ -95,6 +95,27 @@ def test_a_dying_worker_costs_only_its_object(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "obj00", "obj02", "obj03", "obj04"]
 
 
+@pytest.mark.parametrize("content, needle", [
+    ("[1, 2]", "batch manifest file must hold a JSON object"),
+    ('{"format": "cgen-tool.batch"}', "not a cgen-tool batch manifest"),
+    ("{not json", "batch manifest file is not valid JSON"),
+    (None, "cannot read the batch manifest file"),
+])
+def test_a_bad_manifest_stops_the_batch_and_is_left_alone(tmp_path, content, needle):
+    inputs, params = make_inputs(tmp_path, 1, corrupt=False)
+    out = tmp_path / "out"
+    out.mkdir()
+    if content is None:
+        (out / "manifest.json").mkdir()          # unreadable as a file
+    else:
+        (out / "manifest.json").write_text(content)
+    with pytest.raises(CgenError, match=needle):
+        run_batch(inputs, out, ParamsSource(params), ExportOptions(previews=False))
+    if content is not None:
+        assert (out / "manifest.json").read_text() == content
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+
+
 def test_name_clash_and_bad_options_fail_before_writing(tmp_path):
     inputs, params = make_inputs(tmp_path, 1, corrupt=False)
     out = tmp_path / "out"
