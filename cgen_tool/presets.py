@@ -53,31 +53,39 @@ def load_preset(kind: str, name: str) -> dict[str, Any]:
     return read_json(path, what)
 
 
+def _numbers(value: Any, where: str, size: int | None = None) -> np.ndarray:
+    """``value`` as a flat array of finite floats (of ``size`` values), or a one-line error."""
+    try:
+        values = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise CgenError(f"{where} must be numbers, got {json.dumps(value)[:60]}") from None
+    if size is not None and values.size != size:
+        raise CgenError(f"{where} must have {size} values, got {values.size}")
+    if not np.isfinite(values).all():
+        raise CgenError(f"{where} contains NaN or infinite values")
+    return values
+
+
 def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.Tensor:
     """A ``[1, 48]`` pose from a preset or pose-file dictionary (see module docstring)."""
     if "pose" in spec:
-        values = np.asarray(spec["pose"], dtype=np.float64).reshape(-1)
-        if values.size != POSE_DIM:
-            raise CgenError(f"{source}: pose must have {POSE_DIM} values (MANO layout), got {values.size}")
-        if not np.isfinite(values).all():
-            raise CgenError(f"{source}: pose contains NaN or infinite values")
+        values = _numbers(spec["pose"], f"{source}: pose (MANO layout)", POSE_DIM)
         return torch.as_tensor(values, dtype=hand.dtype)[None]
 
     joints = spec.get("joints", {})
+    if not isinstance(joints, dict):
+        raise CgenError(f"{source}: joints must map joint names to three angles in degrees")
     unknown = set(joints) - set(PART_NAMES[1:])
     if unknown:
         raise CgenError(f"{source}: unknown joint names {sorted(unknown)} (expected {', '.join(PART_NAMES[1:])})")
     angles = np.zeros((15, 3))
     for j, name in enumerate(PART_NAMES[1:]):
-        value = np.asarray(joints.get(name, [0.0, 0.0, 0.0]), dtype=np.float64)
-        if value.shape != (3,) or not np.isfinite(value).all():
-            raise CgenError(f"{source}: joint '{name}' needs three finite angles in degrees")
-        angles[j] = np.radians(value)
+        angles[j] = np.radians(_numbers(joints.get(name, [0.0, 0.0, 0.0]), f"{source}: joint '{name}' (degrees)", 3))
         if JOINT_KIND[j] != "thumb_cmc":
             angles[j, 0] -= hand.asset.rest_flexion[j + 1]
     if hand.side == "left":
         angles[:, 1:] *= -1  # mirrored frames flip abduction and twist
-    glob = np.radians(np.asarray(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), dtype=np.float64))
+    glob = np.radians(_numbers(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), f"{source}: global_rotation_deg", 3))
     t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
     return hand.pose_from_angles(t(glob), t(angles))
 
@@ -93,15 +101,19 @@ def load_pose(name_or_path: str, hand: HandModel) -> torch.Tensor:
 def load_hand_shape(name: str, hand: HandModel) -> torch.Tensor:
     """``[1, S]`` shape parameters of a hand-shape preset, for the built-in or a MANO hand."""
     spec = load_preset("hands", name)
+    source = f"hand preset '{name}'"
     names = hand.asset.shape_space.names
     if hand.asset.name == "mano":
-        betas = np.asarray(spec.get("mano_betas", np.zeros(len(names))), dtype=np.float64)
+        betas = _numbers(spec.get("mano_betas", [0.0] * len(names)), f"{source}: mano_betas", len(names))
         return torch.as_tensor(betas, dtype=hand.dtype)[None]
     pheno = spec.get("phenotype", {})
+    if not isinstance(pheno, dict):
+        raise CgenError(f"{source}: phenotype must map phenotype names to values in [0, 1]")
     unknown = set(pheno) - set(names)
     if unknown:
-        raise CgenError(f"hand preset '{name}': unknown phenotypes {sorted(unknown)} (expected {', '.join(names)})")
-    values = [float(pheno.get(n, d)) for n, d in zip(names, hand.asset.shape_space.default)]
+        raise CgenError(f"{source}: unknown phenotypes {sorted(unknown)} (expected {', '.join(names)})")
+    values = [float(_numbers(pheno.get(n, d), f"{source}: phenotype '{n}'", 1)[0])
+              for n, d in zip(names, hand.asset.shape_space.default)]
     if not all(0.0 <= v <= 1.0 for v in values):
-        raise CgenError(f"hand preset '{name}': phenotype values must lie in [0, 1]")
+        raise CgenError(f"{source}: phenotype values must lie in [0, 1]")
     return torch.as_tensor(values, dtype=hand.dtype)[None]
