@@ -8,6 +8,7 @@ on MANO's 16 joints, part labels, anatomical joint frames and a shape space. The
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -193,11 +194,18 @@ def load_builtin_asset(path: Path | None = None) -> HandAsset:
     """The shipped MakeHuman-derived right hand (see model/HAND.md)."""
     path = path or model_dir() / BUILTIN_ASSET
     try:
-        data = np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as data:
+            return _builtin_asset(data)
     except FileNotFoundError:
         raise CgenError(f"{path}: built-in hand asset is missing (rebuild it with scripts/build_hand_asset.py)")
+    except KeyError as exc:
+        raise CgenError(f"{path}: the hand asset is incomplete ({exc.args[0]}); "
+                        "rebuild it with scripts/build_hand_asset.py") from None
     except Exception as exc:  # corrupt zip or npy header
         raise CgenError(f"{path}: cannot read the hand asset ({exc.__class__.__name__})")
+
+
+def _builtin_asset(data: Mapping[str, np.ndarray]) -> HandAsset:
     shapes = PhenotypeShapes(
         names=tuple(str(n) for n in data["shape_names"]),
         default=data["shape_default"].astype(np.float64),

@@ -11,7 +11,8 @@ import torch
 import trimesh
 from scipy.sparse.csgraph import connected_components
 
-from cgen_tool.hand_asset import JOINT_PARENTS, MIRROR, load_builtin_asset
+from cgen_tool.errors import CgenError
+from cgen_tool.hand_asset import BUILTIN_ASSET, JOINT_PARENTS, MIRROR, load_builtin_asset
 from cgen_tool.hand_model import HandModel
 from cgen_tool.joint_limits import JOINT_KIND, RANGES_DEG
 from cgen_tool.paths import model_dir
@@ -193,3 +194,20 @@ def test_no_finger_bends_backwards(right, left):
 def test_bad_pose_shape_is_rejected(right):
     with pytest.raises(ValueError, match="48"):
         right.skin(torch.zeros(2, 45, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("missing", "built-in hand asset is missing"),
+    ("corrupt", "cannot read the hand asset"),
+    ("incomplete", "the hand asset is incomplete (rest_flexion"),
+])
+def test_a_broken_hand_asset_is_a_one_line_error(tmp_path, case, needle):
+    path = tmp_path / "hand.npz"
+    if case == "corrupt":
+        path.write_bytes(b"PK\x03\x04 not really a zip")
+    elif case == "incomplete":
+        with np.load(model_dir() / BUILTIN_ASSET) as data:
+            np.savez(path, **{k: data[k] for k in data.files if k != "rest_flexion"})
+    with pytest.raises(CgenError, match=rf"^{path}: .*") as caught:
+        load_builtin_asset(path)
+    assert needle in str(caught.value) and "\n" not in str(caught.value)
