@@ -12,24 +12,25 @@ bimanual request splits the samples between a right and a left hand.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .cvae import LOCKS, ContactGenCVAE
 from .errors import CgenError
 from .geometry import bounding_box_centre
 from .grasp import ContactMaps, Grasp, ObjectMesh
 from .hand_model import HandModel
 from .paths import model_dir
 from .selection import keep_holding
-from .solver import ContactSolver, SolverPreset
+from .solver import ContactSolver
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
 POINTS = 2048
 SIDES = ("right", "left", "both")
-LOCKS = (None, "contact", "contact+part")
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,7 @@ def default_model_path() -> Path:
     return model_dir() / DEFAULT_MODEL
 
 
-def load_generator(path: Path | None = None):
+def load_generator(path: Path | None = None) -> ContactGenCVAE:
     """The trained CVAE (default: the shipped model)."""
     from .training import load_model
 
@@ -65,7 +66,7 @@ def object_points(obj: ObjectMesh, seed: int, n: int = POINTS) -> tuple[np.ndarr
     return points, normals, centre
 
 
-def sample_maps(model, points: np.ndarray, normals: np.ndarray, n: int, seed: int,
+def sample_maps(model: ContactGenCVAE, points: np.ndarray, normals: np.ndarray, n: int, seed: int,
                 lock: str | None = None) -> list[ContactMaps]:
     """``n`` CVAE samples of the maps on object-centred points."""
     if lock not in LOCKS:
@@ -77,8 +78,8 @@ def sample_maps(model, points: np.ndarray, normals: np.ndarray, n: int, seed: in
                         direction=direction[k].numpy()) for k in range(n)]
 
 
-def generate_grasps(obj: ObjectMesh, model, solver: ContactSolver, request: GenerateRequest,
-                    preset: SolverPreset | str | None = None) -> list[Grasp]:
+def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver,
+                    request: GenerateRequest) -> list[Grasp]:
     """Sample maps, solve a hand for each, and return grasps in the object's frame."""
     if request.side not in SIDES:
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
@@ -93,21 +94,22 @@ def generate_grasps(obj: ObjectMesh, model, solver: ContactSolver, request: Gene
     alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
-    grasps: list[Grasp] = []
+    kept: dict[str, Iterator[Grasp]] = {}
     hand_for = hand_for_side(solver.hand)
     for side in ("right", "left"):
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
             continue
-        solved = solver.solve(chosen, side, preset or request.preset, request.seed)
+        solved = solver.solve(chosen, side, request.preset, request.seed)
         for g in solved:  # back to the object's own frame
             g.trans = g.trans + centre
             g.maps.points = g.maps.points + centre
-        grasps += keep_holding(obj, solved, wanted.count(side), hand_for)
-    return grasps
+        kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
+    in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
+    return [g for g in in_order if g is not None]
 
 
-def hand_for_side(right: HandModel):
+def hand_for_side(right: HandModel) -> Callable[[str], HandModel]:
     """``side -> HandModel`` from the right hand, the left one mirrored once when first asked for."""
     hands = {"right": right}
 

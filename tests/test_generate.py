@@ -36,7 +36,7 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
     assert code == 0, err
     folder = tmp_path / "out" / "can"
     grasps = read_params(folder / "grasps.json")
-    assert [g.side for g in grasps].count("left") == 1 and len(grasps) == 3
+    assert [g.side for g in grasps] == ["right", "left", "right"]   # 'both' alternates the hands
     for g in grasps:
         hand = HandModel.builtin("right")
         pose = torch.as_tensor(g.pose if g.side == "right" else g.pose * np.tile([-1.0, -1.0, 1.0], 16),
