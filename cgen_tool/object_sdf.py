@@ -90,11 +90,6 @@ class ObjectSDF:
         self.low, self.high = t(lo), t(hi)
         self._to_unit = 2.0 / (self.high - self.low)
 
-    @classmethod
-    def from_mesh(cls, mesh, **kwargs) -> "ObjectSDF":
-        """From anything with ``vertices`` and ``faces`` (an ObjectMesh, a trimesh)."""
-        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), **kwargs)
-
     # -- exact queries (numpy, not differentiable) ---------------------------------------
     def exact(self, points: np.ndarray) -> np.ndarray:
         """``[N, 3] -> [N]`` signed distance (metres) by exact queries on the mesh."""

@@ -329,7 +329,6 @@ FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
 # Every procedural family is closed by construction; file assets are only as closed as
 # their authors made them (build_object still closes what it cheaply can).
 WATERTIGHT_FAMILIES = frozenset(FAMILIES)
-FILE_FAMILIES = ("random_urdf", "pybullet")
 
 
 # -- building --------------------------------------------------------------------------

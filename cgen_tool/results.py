@@ -66,10 +66,10 @@ def check_options(options: ExportOptions) -> None:
     load_preset("export", options.export_preset)
 
 
-def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel, object_colors: np.ndarray | None = None) -> list[render.RenderMesh]:
+def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.RenderMesh]:
     posed = posed_hand(grasp, hand)
     return [
-        render.RenderMesh(obj.vertices, obj.faces, colors=object_colors, base_color=OBJECT_COLOR),
+        render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR),
         render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=SKIN_COLOR),
     ]
 

@@ -14,7 +14,6 @@ import hashlib
 import importlib.metadata
 import inspect
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import torch

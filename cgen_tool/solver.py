@@ -390,11 +390,3 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -
     fix = torch.diag(torch.tensor([1.0, 1.0, float(torch.sign(torch.linalg.det(u @ vt)))], dtype=source.dtype))
     rot = u @ fix @ vt
     return rot, mu_t - rot @ mu_s
-
-
-def solve_grasp(maps: list[ContactMaps], hand: HandModel, side: str = "right",
-                preset: SolverPreset | str = "balanced", seed: int = 0) -> list[Grasp]:
-    """Fit one hand per map (see :class:`ContactSolver`); ``hand`` may be either side's model."""
-    right = hand if hand.side == "right" else hand.mirrored()
-    return ContactSolver(right).solve(maps, side, preset, seed)
-

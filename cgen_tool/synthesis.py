@@ -60,7 +60,6 @@ from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 APPROACHES = ("palm", "side", "top")
 THUMB_PARTS = (13, 14, 15)
-FINGER_PARTS = tuple(tuple(range(1 + 3 * f, 4 + 3 * f)) for f in range(5))  # index, middle, pinky, ring, thumb
 SCORE_NAMES = (
     "max_depth_mm", "contact_parts", "touch_coverage", "palm_distance_mm", "self_depth_mm",
     "sim_displacement_cm", "sim_displacement_1s_cm", "sim_pull_cm", "penetration_volume_cm3", "quality",
@@ -748,20 +747,3 @@ class Synthesiser:
     def _self_depths(self, posed) -> torch.Tensor:
         """``[B]`` deepest (most negative) signed distance of a finger vertex inside a non-adjacent part."""
         return self._self_depths_per_vertex(posed).amin(1)
-
-
-def synthesise_object(obj: ObjectMesh, n_grasps: int, seed: int = 0, templates: Sequence[str] | None = None,
-                      config: SynthesisConfig | None = None, synthesiser: Synthesiser | None = None,
-                      stats: SynthesisStats | None = None) -> list[SynthResult]:
-    """Synthesise up to ``n_grasps`` filtered grasps on ``obj``; deterministic in ``seed``.
-
-    Returns ``(Grasp, template name, scores)`` triples; the scores are also in
-    ``grasp.scores``. Pass a ``synthesiser`` to reuse its precomputed hand data across
-    objects (building one takes a few seconds).
-    """
-    if synthesiser is None:
-        hand = HandModel.builtin("right")
-        synthesiser = Synthesiser(hand, load_templates(templates, hand) if templates else None, config)
-    elif config is not None:
-        synthesiser.config = config
-    return synthesiser.synthesise(obj, n_grasps, seed, stats=stats)

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write, ensure_writable_dir
-from .cvae import CODES, ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count
+from .cvae import ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count
 from .errors import CgenError
 
 KEYS = ("points", "normals", "contact", "part", "direction", "object_id", "split")

@@ -271,7 +271,7 @@ def main() -> None:
             "`--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. The checkpoint holds every finished object's",
             "grasps in committable shards, so a fresh clone restores them and goes on. Then",
             "`cgen-tool maps data/synth --out data/maps.npz` computes the training maps."]
-    doc += ["", f"## Contact sheet", "",
+    doc += ["", "## Contact sheet", "",
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
             f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
             "below the palm, each turned about the fingers where the object would hide the hand.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
