@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .errors import CgenError
+from .errors import CgenError, one_line
 from .grasp import ObjectMesh
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -173,7 +173,7 @@ def _read_trimesh(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
     try:
         loaded = trimesh.load(path, process=False)
     except Exception as exc:   # trimesh raises anything from ValueError to struct.error on bad bytes
-        raise CgenError(f"{path}: cannot read {path.suffix.lower()[1:].upper()} file ({_one_line(exc)})") from exc
+        raise CgenError(f"{path}: cannot read {path.suffix.lower()[1:].upper()} file ({one_line(exc)})") from exc
     if isinstance(loaded, trimesh.Scene):
         parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
     else:
@@ -194,7 +194,7 @@ def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float
     try:
         stage = Usd.Stage.Open(str(path))
     except Exception as exc:   # pxr raises Tf.ErrorException with a multi-line message
-        raise CgenError(f"{path}: cannot read USD stage ({_one_line(exc)})") from exc
+        raise CgenError(f"{path}: cannot read USD stage ({one_line(exc)})") from exc
     if stage is None:
         raise CgenError(f"{path}: cannot read USD stage")
     time = Usd.TimeCode.EarliestTime()
@@ -294,14 +294,3 @@ def _cleaned(path: Path, vertices: np.ndarray, faces: np.ndarray) -> trimesh.Tri
     return mesh
 
 
-def _one_line(exc: BaseException) -> str:
-    """The first line of an exception's message, shortened: user errors stay one line.
-
-    pxr's messages start ``Error in '<C++ function>' at line N in file F : '<text>'``;
-    only the text is of use to an artist.
-    """
-    text = str(exc).strip().splitlines()
-    first = text[0].strip() if text else type(exc).__name__
-    if first.startswith("Error in '") and " : '" in first:
-        first = first.split(" : '", 1)[1].rstrip("'")
-    return first if len(first) <= 160 else first[:157] + "..."

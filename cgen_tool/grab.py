@@ -80,7 +80,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .atomic import atomic_write, ensure_writable_dir
-from .errors import CgenError
+from .errors import CgenError, one_line
 from .hand_asset import HandAsset
 
 RIGHT_HAND_CONTACT_IDS = np.array([22, *range(41, 56)])
@@ -118,11 +118,6 @@ class _ArrayUnpickler(pickle.Unpickler):
         raise _Refused(f"{module}.{name}")
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{exc.__class__.__name__}: {text}" if text else exc.__class__.__name__
-
-
 def read_npz(path: Path) -> dict[str, Any]:
     """All entries of an ``.npz``, 0-d arrays unwrapped (``.item()``), object arrays unpickled safely."""
     out: dict[str, Any] = {}
@@ -151,9 +146,9 @@ def read_npz(path: Path) -> dict[str, Any]:
     except _Refused as exc:
         raise CgenError(f"{path}: refusing to unpickle {exc}: a GRAB sequence holds only numpy data") from None
     except OSError as exc:
-        raise CgenError(f"{path}: cannot read the file ({exc.strerror or _one_line(exc)})") from None
+        raise CgenError(f"{path}: cannot read the file ({exc.strerror or one_line(exc)})") from None
     except Exception as exc:  # not a zip, truncated, bad header, broken pickle
-        raise CgenError(f"{path}: not a readable .npz file ({_one_line(exc)})") from None
+        raise CgenError(f"{path}: not a readable .npz file ({one_line(exc)})") from None
     return out
 
 
@@ -294,7 +289,7 @@ def read_template(path: Path) -> np.ndarray:
         mesh = trimesh.load(path, process=False, force="mesh")
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
     except Exception as exc:
-        raise CgenError(f"{path}: cannot read the hand template ({_one_line(exc)})") from None
+        raise CgenError(f"{path}: cannot read the hand template ({one_line(exc)})") from None
     if vertices.ndim != 2 or vertices.shape[1] != 3 or not len(vertices) or not np.isfinite(vertices).all():
         raise CgenError(f"{path}: the hand template has no usable vertices")
     return vertices

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
-from .errors import CgenError
+from .errors import CgenError, one_line
 from .geometry import unit
 from .hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES, HandAsset, LinearShapes
 
@@ -132,11 +132,6 @@ class _MANOUnpickler(pickle.Unpickler):
         return found
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{exc.__class__.__name__}: {text}" if text else exc.__class__.__name__
-
-
 def _plain_array(value: Any) -> np.ndarray:
     if isinstance(value, _ChumpyValue):
         return value.value()
@@ -153,9 +148,9 @@ def _read_pickle(path: Path) -> dict:
         raise CgenError(f"{path}: refusing to unpickle {exc}: a MANO file holds only numpy, "
                         "scipy.sparse and chumpy data") from None
     except OSError as exc:
-        raise CgenError(f"{path}: cannot read the file ({exc.strerror or _one_line(exc)})") from None
+        raise CgenError(f"{path}: cannot read the file ({exc.strerror or one_line(exc)})") from None
     except Exception as exc:  # truncated or corrupt: any failure of the unpickler
-        raise CgenError(f"{path}: not a readable MANO pickle ({_one_line(exc)})") from None
+        raise CgenError(f"{path}: not a readable MANO pickle ({one_line(exc)})") from None
     if not isinstance(data, dict):
         raise CgenError(f"{path}: not a MANO model (the pickle holds a {type(data).__name__}, not a dict)")
     return data
@@ -186,7 +181,7 @@ def _read_mano(path: Path) -> dict[str, np.ndarray]:
         try:
             array = _plain_array(data[key])
         except Exception as exc:
-            raise CgenError(f"{path}: cannot read {key} ({_one_line(exc)})") from None
+            raise CgenError(f"{path}: cannot read {key} ({one_line(exc)})") from None
         if not np.issubdtype(array.dtype, np.number):
             raise CgenError(f"{path}: {key} is not numeric (dtype {array.dtype})")
         if not _shape_fits(array.shape, expected, sizes):

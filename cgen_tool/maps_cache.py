@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .contact_maps import compute_maps
-from .errors import CgenError
+from .errors import CgenError, one_line
 from .geometry import bounding_box_centre
 from .hand_model import POSE_DIM, HandModel
 from .hand_sdf import PiecewiseHandSDF
@@ -48,7 +48,7 @@ def _read_object_file(path: Path, keys: tuple[str, ...] = OBJECT_KEYS) -> dict[s
                 raise CgenError(f"{path}: not an object file of a grasp dataset (no {', '.join(missing)})")
             return {k: data[k] for k in keys if k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise CgenError(f"{path}: cannot read this object file ({exc})") from exc
+        raise CgenError(f"{path}: cannot read this object file ({one_line(exc)})") from exc
 
 
 def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:

@@ -60,7 +60,7 @@ import torch
 
 from .atomic import atomic_write, ensure_writable_dir
 from .cvae import ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count
-from .errors import CgenError
+from .errors import CgenError, one_line
 
 KEYS = ("points", "normals", "contact", "part", "direction", "object_id", "split")
 SPLITS = ("train", "val")
@@ -70,11 +70,6 @@ MODEL_FORMAT = "cgen-tool/cvae-model"
 FORMAT_VERSION = 1
 PRESETS = {"cpu": CVAEConfig, "paper": CVAEConfig.paper, "tiny": CVAEConfig.tiny}
 LOSS_TERMS = ("total", "rec", "contact", "part", "direction", "kl")
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
 # --------------------------------------------------------------------------- maps cache
@@ -149,11 +144,11 @@ class MapsCache:
             except CgenError:
                 raise
             except Exception as exc:  # zip/pickle/format errors: all mean "not readable"
-                raise CgenError(f"{shard}: unreadable maps cache ({_one_line(exc)})") from exc
+                raise CgenError(f"{shard}: unreadable maps cache ({one_line(exc)})") from exc
         try:
             arrays = {k: np.concatenate(v) for k, v in parts.items()}
         except ValueError as exc:
-            raise CgenError(f"{path}: shards do not fit together ({_one_line(exc)})") from exc
+            raise CgenError(f"{path}: shards do not fit together ({one_line(exc)})") from exc
         arrays["split"] = arrays["split"].astype(str)
         return cls(**arrays, source=str(path))
 
@@ -314,7 +309,7 @@ def _load_file(path: Path, what: str) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated zips, wrong formats, unpickling errors
-        raise CgenError(f"{path}: not a readable {what} ({_one_line(exc)})") from exc
+        raise CgenError(f"{path}: not a readable {what} ({one_line(exc)})") from exc
     if not isinstance(data, dict):
         raise CgenError(f"{path}: not a cgen-tool {what}")
     return data
@@ -339,11 +334,11 @@ def _build_model(config_dict, state_dict, where: Path) -> ContactGenCVAE:
         config = CVAEConfig.from_dict(dict(config_dict))
         model = ContactGenCVAE(config)
     except Exception as exc:
-        raise CgenError(f"{where}: invalid model config ({_one_line(exc)})") from exc
+        raise CgenError(f"{where}: invalid model config ({one_line(exc)})") from exc
     try:
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state_dict.items()})
     except Exception as exc:
-        raise CgenError(f"{where}: weights do not match the model config ({_one_line(exc)})") from exc
+        raise CgenError(f"{where}: weights do not match the model config ({one_line(exc)})") from exc
     return model
 
 
@@ -489,7 +484,7 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
         except Exception as exc:
-            raise CgenError(f"{last_path}: checkpoint does not fit its model ({_one_line(exc)})") from exc
+            raise CgenError(f"{last_path}: checkpoint does not fit its model ({one_line(exc)})") from exc
         for group in optimizer.param_groups:
             group["lr"] = lr
         start_epoch, step = int(ckpt["epoch"]), int(ckpt.get("step", 0))

@@ -24,9 +24,10 @@ from synthetic_mano import mano_forward
 
 from cgen_tool.contact_maps import contact_from_distance
 from cgen_tool.errors import CgenError
+from cgen_tool.geometry import bounding_box_centre
 from cgen_tool.grab import ImportSettings, import_grab, read_sequence, select_frames
 from cgen_tool.hand_model import HandModel
-from cgen_tool.maps_cache import build_maps_cache
+from cgen_tool.maps_cache import build_maps_cache, read_object_grasps
 from cgen_tool.mano import load_mano_asset
 
 SPHERE_OFFSET = np.array([0.012, -0.02, 0.007])   # the object's frame is not centred on it
@@ -241,11 +242,14 @@ def test_maps_cache_from_the_import(imported: dict, mano_dir: Path, tmp_path: Pa
     # are off by about 0.03 on average here, where SDFs at the mean shape are off by 0.07.
     hand, posed = _stored_hands(imported["out"], mano_dir)
     faces = hand.faces.numpy().astype(np.uint32)
+    objects = list(read_object_grasps(imported["out"]))   # in the object's frame, as imported
     errors = []
     for k in range(4):
+        points = objects[cache.object_id[k]][1]
+        np.testing.assert_allclose(cache.points[k], points - bounding_box_centre(points), atol=1e-6)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(posed.vertices[k].numpy().astype(np.float32)), o3d.core.Tensor(faces))
-        distance = scene.compute_signed_distance(o3d.core.Tensor(cache.points[k].astype(np.float32))).numpy()
+        distance = scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
         exact = contact_from_distance(torch.as_tensor(distance)).numpy()
         near = distance < 0.02
         assert exact.max() > 0.75 and near.sum() > 50, k             # each grasp touches the sphere
