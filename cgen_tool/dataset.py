@@ -53,7 +53,6 @@ from .errors import CgenError
 FORMAT = "cgen-synth/1"
 MANIFEST = "manifest.json"
 N_POINTS = 2048
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".usdz")
 # A worker that dies (not an exception: the process itself) takes the objects it was
 # running with it; each is retried this many times before it is recorded as failed.
 OBJECTS_PER_WORKER = 40
@@ -77,6 +76,7 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
     ``{"name", "kind": "library" | "file", ...}``.
     """
     from . import objects as library_module
+    from .assets import SUPPORTED_SUFFIXES
 
     specs: list[dict[str, Any]] = []
     for item in items:
@@ -88,16 +88,16 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
                     n = int(count)
                 except ValueError:
                     raise CgenError(f"--objects {item}: the count after ':' must be a whole number")
-                chosen = _spread(chosen, n)
+                chosen = library_module.spread_over_families(chosen, n)
             specs += [{"name": s.name, "kind": "library"} for s in chosen]
             continue
         path = Path(item)
         if path.is_dir():
-            files = sorted(p for p in path.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+            files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUPPORTED_SUFFIXES)
             if not files:
-                raise CgenError(f"{path}: no mesh files ({', '.join(MESH_SUFFIXES)}) in this folder")
+                raise CgenError(f"{path}: no mesh files ({', '.join(SUPPORTED_SUFFIXES)}) in this folder")
             specs += [{"name": p.stem, "kind": "file", "path": str(p.resolve())} for p in files]
-        elif path.suffix.lower() in MESH_SUFFIXES or path.exists():
+        elif path.suffix.lower() in SUPPORTED_SUFFIXES or path.exists():
             specs.append({"name": path.stem, "kind": "file", "path": str(path.resolve())})
         elif library_module.library_entry(item) is not None:
             specs.append({"name": item, "kind": "library"})
@@ -111,20 +111,6 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
         seen.add(spec["name"])
         unique.append(spec)
     return unique
-
-
-def _spread(specs: list, n: int) -> list:
-    """``n`` entries taken round-robin over the families, so a sample shows the variety."""
-    by_family: dict[str, list] = {}
-    for spec in specs:
-        by_family.setdefault(spec.family, []).append(spec)
-    queues = list(by_family.values())
-    out: list = []
-    depth = 0
-    while len(out) < n and any(depth < len(q) for q in queues):
-        out += [q[depth] for q in queues if depth < len(q)][: n - len(out)]
-        depth += 1
-    return out
 
 
 def build_mesh(spec: dict[str, Any]):

@@ -437,8 +437,8 @@ def family_counts(specs: list[ObjectSpec]) -> dict[str, int]:
     return dict(Counter(s.family for s in specs))
 
 
-def _spread(specs: list[ObjectSpec], n: int) -> list[ObjectSpec]:
-    """``n`` entries taken round-robin over families, so an export shows the variety."""
+def spread_over_families(specs: list[ObjectSpec], n: int) -> list[ObjectSpec]:
+    """``n`` entries taken round-robin over the families, so a sample shows the variety."""
     by_family: dict[str, list[ObjectSpec]] = {}
     for spec in specs:
         by_family.setdefault(spec.family, []).append(spec)
@@ -481,7 +481,7 @@ def _export(out_dir: Path, split: str, count: int) -> None:
     from exporters.mesh import write_mesh
 
     ensure_writable_dir(out_dir)
-    specs = _spread(library(split), count)
+    specs = spread_over_families(library(split), count)
     meshes = []
     for spec in specs:
         mesh = build_object(spec)

@@ -18,7 +18,6 @@ from .generation import default_model_path
 from .hand_model import HandModel, HandPose
 from .presets import load_hand_shape, load_pose
 
-SKIN_COLOR = (0.86, 0.66, 0.55)
 MESH_FORMATS = ("obj", "ply", "glb")
 # Orbit angles (azimuth, elevation) of the two preview views of a right hand, from its
 # thumb side: back of the hand, then the palm. A left hand's views are mirrored.
@@ -75,7 +74,7 @@ def export_posed_hand(hand: HandModel, posed: HandPose, out_dir: Path, stem: str
         write_mesh(path, vertices, faces)
         written.append(path)
     if preview:
-        mesh = render.RenderMesh(vertices, faces, base_color=SKIN_COLOR)
+        mesh = render.RenderMesh(vertices, faces, base_color=render.SKIN_COLOR)
         path = out_dir / f"{stem}.png"
         render.write_png(path, render.contact_sheet(preview_images([mesh], hand.side), columns=2))
         written.append(path)
@@ -97,7 +96,7 @@ def run_demo(out_dir: Path, progress=None) -> list[Path]:
         hand = hands[side]
         posed = pose_hand(hand, pose)
         written += export_posed_hand(hand, posed, out_dir, f"hand_{side}_{pose}")
-        mesh = render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=SKIN_COLOR)
+        mesh = render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=render.SKIN_COLOR)
         sheet.append(preview_images([mesh], side, 320, 240)[0])
         labels.append(f"{side} {pose}")
     path = out_dir / "hands.png"

@@ -26,6 +26,7 @@ from .atomic import atomic_write
 from .geometry import unit, vertex_normals
 
 RGB = tuple[float, float, float]
+SKIN_COLOR: RGB = (0.86, 0.66, 0.55)   # every preview's hands, in sRGB
 
 # Lighting, in linear light. The headlight keeps every visible surface lit whatever the
 # view; the key light from the camera's upper left gives the form; the specular term is

@@ -32,7 +32,6 @@ from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel
 
 OBJECT_COLOR = (0.62, 0.66, 0.72)
-SKIN_COLOR = (0.86, 0.66, 0.55)
 STAGE_FORMATS = ("usda", "usdc")
 PARTIAL_SUFFIX = ".partial"
 REPLACED_SUFFIX = ".replaced"
@@ -70,7 +69,7 @@ def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.
     posed = posed_hand(grasp, hand)
     return [
         render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR),
-        render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=SKIN_COLOR),
+        render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=render.SKIN_COLOR),
     ]
 
 
@@ -85,7 +84,7 @@ def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
 
 def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                   size: tuple[int, int] = (320, 240)) -> np.ndarray:
-    """Every grasp from two views, one row of two cells per grasp pair."""
+    """Every grasp from two views, side by side: two grasps to a row of four cells."""
     images, labels = [], []
     for k, grasp in enumerate(grasps):
         scene = render.Scene(scene_meshes(obj, grasp, hand_for(grasp.side)))
@@ -103,7 +102,7 @@ def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = 
     if contact is None:
         return None
     scene = render.Scene([render.RenderMesh(obj.vertices, obj.faces, colors=render.heat_colors(contact))])
-    views = [scene.render(render.framing_camera(scene, az, 25.0), *size) for az in (35.0, 215.0)]
+    views = [scene.render(render.framing_camera(scene, az, PREVIEW_ELEVATION), *size) for az in PREVIEW_AZIMUTHS]
     return render.contact_sheet(views, columns=2, labels=["contact map", "contact map (back)"])
 
 

@@ -57,7 +57,7 @@ from cgen_tool.geometry import vertex_normals
 from cgen_tool.grasp import Grasp, ObjectMesh
 from cgen_tool.hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
 from cgen_tool.hand_model import POSE_DIM, HandModel
-from cgen_tool.presets import load_preset, preset_names
+from cgen_tool.presets import load_preset
 from cgen_tool.rotations import axis_angle_to_matrix, matrix_to_quaternion
 
 SUFFIXES = (".usda", ".usdc")
@@ -115,9 +115,6 @@ def resolve_settings(preset: str | Mapping[str, Any], fps: float | None = None,
 
     Raises :class:`CgenError` for an unknown preset or a value no DCC could read.
     """
-    if isinstance(preset, str) and preset not in preset_names("export"):
-        # checked here because load_preset's own message misspells the kind ("expor preset")
-        raise CgenError(f"unknown export preset '{preset}' (known: {', '.join(preset_names('export'))})")
     spec = load_preset("export", preset) if isinstance(preset, str) else dict(preset)
     source = f"export preset '{preset}'" if isinstance(preset, str) else "export settings"
     try:

@@ -35,7 +35,6 @@ from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
 from cgen_tool.paths import cache_dir  # noqa: E402
 from cgen_tool.rotations import axis_angle_to_matrix  # noqa: E402
 
-SKIN = (0.86, 0.66, 0.55)
 OBJECT = (0.55, 0.65, 0.85)
 # Camera directions in the hand's canonical frame (x to the middle finger, palm facing -y,
 # thumb on -z): the thumb side from above the back, the little-finger side from below.
@@ -67,7 +66,7 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
     hp = posed(hand, params)
     verts = hp.vertices[0].numpy()
     rotation = hp.joint_rotations[0, 0].numpy()
-    scene = render.Scene([render.RenderMesh(verts, hand.faces.numpy(), base_color=SKIN),
+    scene = render.Scene([render.RenderMesh(verts, hand.faces.numpy(), base_color=render.SKIN_COLOR),
                           render.RenderMesh(mesh.vertices, mesh.faces, base_color=OBJECT)])
     # frame the hand and the part of the object near it
     near = mesh.vertices[np.linalg.norm(mesh.vertices - verts.mean(0), axis=1) < 0.12]
