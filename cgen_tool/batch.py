@@ -30,7 +30,7 @@ from .atomic import ensure_writable_dir
 from .errors import CgenError
 from .generation import GenerateRequest, default_model_path, generate_grasps, load_generator
 from .grasp import Grasp, ObjectMesh
-from .hand_model import HandModel
+from .hand_model import HandModel, hands_by_side
 from .manifest import read_manifest, write_manifest
 from .results import ExportOptions, check_options, write_object_results
 from .solver import ContactSolver
@@ -137,7 +137,7 @@ class Worker:
         return self._cache[key]
 
     def hand_for(self, side: str) -> HandModel:
-        return self.cached(("hand", side), lambda: HandModel.builtin(side))
+        return self.cached("hands", lambda: hands_by_side(HandModel.builtin("right")))(side)
 
 
 _worker: Worker | None = None  # one per worker process, set by _init_worker

@@ -26,14 +26,14 @@ from .atomic import atomic_write
 from .errors import CgenError
 from .grasp import Grasp, ObjectMesh
 from .hand_asset import BUILTIN_ASSET, MIRROR
-from .hand_model import HandModel
+from .hand_model import HandModel, HandPose, hands_by_side
 from .paths import model_dir
 
 OBJECT_FILE = "object.obj"
 GRASPS_FILE = "grasps.json"
 
 
-def posed_hand(grasp: Grasp, hand: HandModel):
+def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
     def t(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=hand.dtype)[None]
 
@@ -73,18 +73,6 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     entropy, size = metrics.diversity(result["keypoints"])
     result["entropy"], result["cluster_size"] = entropy, size
     return result
-
-
-def _builtin_hands() -> Callable[[str], HandModel]:
-    """A ``hand_for(side)`` that builds each side's built-in hand once."""
-    hands: dict[str, HandModel] = {}
-
-    def hand_for(side: str) -> HandModel:
-        if side not in hands:
-            hands[side] = HandModel.builtin(side)
-        return hands[side]
-
-    return hand_for
 
 
 # What the figures are computed by, besides each object's own mesh and grasps: a cached
@@ -130,7 +118,7 @@ def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | 
              hand_for: Callable[[str], HandModel] | None = None) -> dict[str, object]:
     """:func:`evaluate_grasps`, stored at ``path`` as soon as it is known (a cache that
     cannot be written is skipped). Run in the pool's workers, or here without one."""
-    result = evaluate_grasps(obj, grasps, hand_for or _builtin_hands(), simulate)
+    result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate)
     if path is not None:
         with contextlib.suppress(OSError, CgenError):
             with atomic_write(path) as handle:
@@ -144,7 +132,7 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
     without grasps): from ``cache`` where an earlier run stored it, else measured, by a
     pool of ``workers`` one-thread processes when there are several."""
     base = _measuring_digest() if cache is not None else b""
-    hand_for = _builtin_hands()
+    hand_for = hands_by_side(HandModel.builtin("right"))
     pool = None
     if workers > 1:
         pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
@@ -217,7 +205,7 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
     folders = sorted(p for p in results_dir.iterdir() if (p / GRASPS_FILE).exists()) if results_dir.is_dir() else []
     if not folders:
         raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
-    hand_for = _builtin_hands()
+    hand_for = hands_by_side(HandModel.builtin("right"))
     items = []
     for folder in folders:   # all read and checked first, so a bad file stops eval before any measuring
         grasps = read_params(folder / GRASPS_FILE)

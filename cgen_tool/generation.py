@@ -12,7 +12,7 @@ bimanual request splits the samples between a right and a left hand.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +23,7 @@ from .cvae import LOCKS, ContactGenCVAE
 from .errors import CgenError
 from .geometry import bounding_box_centre
 from .grasp import ContactMaps, Grasp, ObjectMesh
-from .hand_model import HandModel
+from .hand_model import hands_by_side
 from .paths import model_dir
 from .selection import keep_holding
 from .solver import ContactSolver
@@ -95,7 +95,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     kept: dict[str, Iterator[Grasp]] = {}
-    hand_for = hand_for_side(solver.hand)
+    hand_for = hands_by_side(solver.hand)
     for side in ("right", "left"):
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
@@ -107,15 +107,3 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
     return [g for g in in_order if g is not None]
-
-
-def hand_for_side(right: HandModel) -> Callable[[str], HandModel]:
-    """``side -> HandModel`` from the right hand, the left one mirrored once when first asked for."""
-    hands = {"right": right}
-
-    def hand_for(side: str) -> HandModel:
-        if side not in hands:
-            hands[side] = right.mirrored()
-        return hands[side]
-
-    return hand_for

@@ -8,6 +8,7 @@ its parent in world-aligned rest axes, exactly MANO's layout.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -168,3 +169,18 @@ class HandModel:
     def limit_violation(self, pose: torch.Tensor) -> torch.Tensor:
         """``[B]`` sum of squared radians outside the limits: a penalty for optimisers."""
         return self.limits.violation(self.angles(pose))
+
+
+def hands_by_side(right: HandModel) -> Callable[[str], HandModel]:
+    """``hand_for(side)``: ``right``, or its mirror image, made once when first asked for.
+
+    The one way a pipeline gets its hands, so that a run holds one left hand, not one per step.
+    """
+    hands = {"right": right}
+
+    def hand_for(side: str) -> HandModel:
+        if side not in hands:
+            hands[side] = right.mirrored()
+        return hands[side]
+
+    return hand_for

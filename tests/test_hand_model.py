@@ -13,7 +13,7 @@ from scipy.sparse.csgraph import connected_components
 
 from cgen_tool.errors import CgenError
 from cgen_tool.hand_asset import BUILTIN_ASSET, JOINT_PARENTS, MIRROR, load_builtin_asset
-from cgen_tool.hand_model import HandModel
+from cgen_tool.hand_model import HandModel, hands_by_side
 from cgen_tool.joint_limits import JOINT_KIND, RANGES_DEG
 from cgen_tool.paths import model_dir
 from cgen_tool.presets import load_pose, preset_names
@@ -211,3 +211,11 @@ def test_a_broken_hand_asset_is_a_one_line_error(tmp_path, case, needle):
     with pytest.raises(CgenError, match=rf"^{path}: .*") as caught:
         load_builtin_asset(path)
     assert needle in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_hands_by_side_mirrors_the_right_hand_once():
+    right = HandModel.builtin("right")
+    hand_for = hands_by_side(right)
+    left = hand_for("left")
+    assert hand_for("right") is right and hand_for("left") is left and left.side == "left"
+    torch.testing.assert_close(left.rest_vertices, HandModel.builtin("left").rest_vertices)
