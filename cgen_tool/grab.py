@@ -66,8 +66,8 @@ an unpickler that resolves only numpy's array classes, so a file can run no code
 
 from __future__ import annotations
 
+import collections
 import json
-import pickle
 import sys
 import time
 import zipfile
@@ -82,6 +82,7 @@ from scipy.spatial.transform import Rotation
 from .atomic import atomic_write, ensure_writable_dir
 from .errors import CgenError, one_line
 from .hand_asset import HandAsset
+from .safe_pickle import DATA_GLOBALS, RefusedGlobal, RestrictedUnpickler
 
 RIGHT_HAND_CONTACT_IDS = np.array([22, *range(41, 56)])
 SUMMARY = "grab_import.json"
@@ -96,26 +97,11 @@ _REQUIRED = {
 
 
 # -- reading sequence files without running code -------------------------------------------
-_NUMPY_GLOBALS = {
-    ("numpy", "ndarray"), ("numpy", "dtype"),
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-}
-_BUILTINS = {"builtins": {"set", "frozenset", "bytes", "bytearray", "complex", "slice"},
-             "collections": {"OrderedDict"}, "_codecs": {"encode"}}
-
-
-class _Refused(pickle.UnpicklingError):
-    pass
-
-
-class _ArrayUnpickler(pickle.Unpickler):
+class _ArrayUnpickler(RestrictedUnpickler):
     """Resolves numpy's array reconstruction and a few plain containers, nothing else."""
 
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _NUMPY_GLOBALS or name in _BUILTINS.get(module, ()):
-            return super().find_class(module, name)
-        raise _Refused(f"{module}.{name}")
+    allowed = {**DATA_GLOBALS, ("builtins", "bytearray"): bytearray, ("builtins", "complex"): complex,
+               ("builtins", "slice"): slice, ("collections", "OrderedDict"): collections.OrderedDict}
 
 
 def read_npz(path: Path) -> dict[str, Any]:
@@ -143,7 +129,7 @@ def read_npz(path: Path) -> dict[str, Any]:
                         array = np.lib.format.read_array(handle, allow_pickle=False)
                 array = np.asarray(array)
                 out[member[:-4]] = array.item() if array.ndim == 0 else array
-    except _Refused as exc:
+    except RefusedGlobal as exc:
         raise CgenError(f"{path}: refusing to unpickle {exc}: a GRAB sequence holds only numpy data") from None
     except OSError as exc:
         raise CgenError(f"{path}: cannot read the file ({exc.strerror or one_line(exc)})") from None

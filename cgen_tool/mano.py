@@ -19,11 +19,9 @@ about y) into that convention. A pose written for MANO's own left model converts
 
 from __future__ import annotations
 
-import codecs
 import copyreg
 import dataclasses
 import functools
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -33,11 +31,7 @@ import scipy.sparse
 from .errors import CgenError, one_line
 from .geometry import unit
 from .hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES, HandAsset, LinearShapes
-
-try:
-    from numpy._core import multiarray as _multiarray
-except ImportError:  # numpy < 2
-    from numpy.core import multiarray as _multiarray
+from .safe_pickle import DATA_GLOBALS, RefusedGlobal, RestrictedUnpickler
 
 MANO_FILES = {"right": "MANO_RIGHT.pkl", "left": "MANO_LEFT.pkl"}
 MANO_VERTEX_COUNT = 778
@@ -95,41 +89,21 @@ def _chumpy_stand_in(module: str, name: str) -> type:
 # Python 2 module names a py2 pickle (or a py3 pickle of protocol < 3) uses.
 _PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}
 _SPARSE_CLASSES = frozenset({"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"})
-_ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
-    ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
-    # Protocols 0 and 1 rebuild plain objects through copyreg; Python 3 writes bytes in
-    # protocols < 3 as codecs.encode(text, "latin1") or bytes(); chumpy's state may hold sets.
-    ("copyreg", "_reconstructor"): copyreg._reconstructor,
-    ("builtins", "object"): object,
-    ("builtins", "bytes"): bytes,
-    ("builtins", "set"): set,
-    ("builtins", "frozenset"): frozenset,
-    ("_codecs", "encode"): codecs.encode,
-}
 
 
-class _RefusedGlobal(pickle.UnpicklingError):
-    pass
-
-
-class _MANOUnpickler(pickle.Unpickler):
+class _MANOUnpickler(RestrictedUnpickler):
     """Resolves only the globals MANO's pickles use: numpy arrays, scipy.sparse and chumpy."""
 
-    def find_class(self, module: str, name: str) -> Any:
+    # Protocols 0 and 1 rebuild plain objects through copyreg; chumpy's state may hold sets.
+    allowed = {**DATA_GLOBALS, ("copyreg", "_reconstructor"): copyreg._reconstructor, ("builtins", "object"): object}
+
+    def resolve(self, module: str, name: str) -> Any | None:
         module = _PY2_MODULES.get(module, module)
         if module == "chumpy" or module.startswith("chumpy."):
             return _chumpy_stand_in(module, name)
         if (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and name in _SPARSE_CLASSES:
             return getattr(scipy.sparse, name)  # old files name private modules (scipy.sparse.csc)
-        found = _ALLOWED_GLOBALS.get((module, name))
-        if found is None:
-            raise _RefusedGlobal(f"{module}.{name}")
-        return found
+        return super().resolve(module, name)
 
 
 def _plain_array(value: Any) -> np.ndarray:
@@ -144,7 +118,7 @@ def _read_pickle(path: Path) -> dict:
     try:
         with open(path, "rb") as handle:
             data = _MANOUnpickler(handle, encoding="latin1").load()
-    except _RefusedGlobal as exc:
+    except RefusedGlobal as exc:
         raise CgenError(f"{path}: refusing to unpickle {exc}: a MANO file holds only numpy, "
                         "scipy.sparse and chumpy data") from None
     except OSError as exc:

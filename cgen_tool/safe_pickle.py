@@ -1,0 +1,56 @@
+"""Reading pickled data files (MANO's models, GRAB's object arrays) without running code.
+
+A pickle names the functions that rebuild its objects, and a plain ``pickle.load`` calls
+whatever it names. These unpicklers resolve only an allowlist of ``(module, name)``
+pairs, the ones numpy arrays and a few plain containers need; a file naming anything
+else is refused with :class:`RefusedGlobal`.
+"""
+
+from __future__ import annotations
+
+import codecs
+import pickle
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+try:
+    from numpy._core import multiarray as _multiarray
+except ImportError:  # numpy < 2
+    from numpy.core import multiarray as _multiarray
+
+# What every data pickle may use: numpy arrays (under numpy 1's and numpy 2's module
+# names), bytes as Python 3 writes them for protocols < 3 (codecs.encode), and sets.
+DATA_GLOBALS: Mapping[tuple[str, str], Any] = {
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
+    ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
+    ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
+    ("builtins", "bytes"): bytes,
+    ("builtins", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("_codecs", "encode"): codecs.encode,
+}
+
+
+class RefusedGlobal(pickle.UnpicklingError):
+    """The pickle names a global outside the allowlist; the message is ``module.name``."""
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Resolves only the ``(module, name)`` pairs in :attr:`allowed`; a subclass widens it
+    or overrides :meth:`resolve` for globals it maps to stand-ins."""
+
+    allowed: Mapping[tuple[str, str], Any] = DATA_GLOBALS
+
+    def resolve(self, module: str, name: str) -> Any | None:
+        return self.allowed.get((module, name))
+
+    def find_class(self, module: str, name: str) -> Any:
+        found = self.resolve(module, name)
+        if found is None:
+            raise RefusedGlobal(f"{module}.{name}")
+        return found
