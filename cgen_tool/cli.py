@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -89,7 +90,7 @@ def eval_command(results_dir: Path, simulate: bool, json_path: Path | None, work
     click.echo(f"wrote {json_path}")
 
 
-def generation_options(command):
+def generation_options(command: Callable) -> Callable:
     """The options `generate` and `batch` share."""
     options = [
         click.option("-n", "--samples", type=click.IntRange(1, 1000), default=20, show_default=True,

@@ -40,8 +40,9 @@ import traceback
 import zlib
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, fields
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 import numpy as np
@@ -49,6 +50,9 @@ import numpy as np
 from . import manifest as manifest_file
 from .atomic import atomic_write, ensure_writable_dir
 from .errors import CgenError
+
+if TYPE_CHECKING:
+    from .grasp import Grasp, ObjectMesh
 
 FORMAT = "cgen-synth/1"
 MANIFEST = "manifest.json"
@@ -113,7 +117,7 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
     return unique
 
 
-def build_mesh(spec: dict[str, Any]):
+def build_mesh(spec: dict[str, Any]) -> ObjectMesh:
     """The :class:`ObjectMesh` of a spec; :class:`CgenError` naming the object if it cannot be read."""
     if spec["kind"] == "library":
         from .objects import build_object, library_entry
@@ -204,7 +208,7 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) 
     return record
 
 
-def write_object(out_dir: Path, spec: dict[str, Any], mesh, own_seed: int, params: np.ndarray,
+def write_object(out_dir: Path, spec: dict[str, Any], mesh: ObjectMesh, own_seed: int, params: np.ndarray,
                  templates: list[str], scores: np.ndarray) -> Path:
     """One object file, atomically; its surface points are sampled here with the object's own
     seed, so a file rebuilt from a checkpoint has the points the synthesis run wrote."""
@@ -479,7 +483,7 @@ def read_object(path: Path) -> dict[str, Any]:
     return out
 
 
-def iter_objects(out_dir: Path):
+def iter_objects(out_dir: Path) -> Iterator[dict[str, Any]]:
     """The finished objects of a dataset folder, in manifest order."""
     manifest = read_manifest(out_dir)
     if manifest is None:
@@ -489,7 +493,7 @@ def iter_objects(out_dir: Path):
             yield read_object(Path(out_dir) / record["file"])
 
 
-def object_grasps(out_dir: Path, per_object: int | None = None):
+def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[Grasp]]]:
     """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation`:
     the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""
     from .grasp import Grasp

@@ -46,6 +46,6 @@ class Grasp:
     pose: np.ndarray                    # [48] global axis-angle + 15 joints × 3
     shape: np.ndarray                   # [S] shape parameters of the hand model
     trans: np.ndarray                   # [3] metres
-    hand: str = "builtin"               # "builtin" or "mano"
+    hand: str = "builtin"               # the hand model the values are for: "builtin" or "mano"
     maps: ContactMaps | None = None     # the maps it was solved from, if any
     scores: dict[str, float] = field(default_factory=dict)

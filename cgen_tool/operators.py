@@ -6,6 +6,7 @@ exit codes to its front end.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,7 @@ def export_posed_hand(hand: HandModel, posed: HandPose, out_dir: Path, stem: str
 DEMO_POSES = ("flat", "relaxed", "fist", "pinch")
 
 
-def run_demo(out_dir: Path, progress=None) -> list[Path]:
+def run_demo(out_dir: Path, progress: Callable[[list], Iterable] | None = None) -> list[Path]:
     """The pipeline on built-in inputs: both hands in each demo pose as meshes and
     previews with one contact sheet of them all, then, with the shipped model, grasps
     generated on the bundled mug (USD stage, meshes, parameters, previews)."""

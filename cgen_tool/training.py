@@ -50,6 +50,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -422,7 +423,7 @@ def evaluate(model: ContactGenCVAE, dataset: MapsDataset, batch_size: int, seed:
 def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, config: CVAEConfig | None = None,
           epochs: int = 50, batch_size: int = 32, lr: float = 1e-3, seed: int = 0, resume: bool = True, *,
           kl_warmup_epochs: float = 10.0, n_points: int | None = None, progress: bool = True,
-          threads: int | None = None, log=None) -> dict:
+          threads: int | None = None, log: Callable[[str], None] | None = None) -> dict:
     """Train (or continue training) a CVAE on a maps cache; checkpoints go to ``out_dir``.
 
     ``config``: the model; ``None`` means the default CPU config for a fresh run and the
