@@ -204,7 +204,7 @@ cli.add_command(maps_command, name="maps")
 def main() -> None:
     """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback."""
     try:
-        cli.main(standalone_mode=False)
+        cli.main(prog_name="cgen-tool", standalone_mode=False)
     except CgenError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)

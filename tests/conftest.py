@@ -9,6 +9,14 @@ import torch
 from synthetic_mano import mano_left, synthetic_right, write_mano
 
 
+@pytest.fixture(autouse=True, scope="session")
+def private_cache(tmp_path_factory: pytest.TempPathFactory):
+    """Every test run starts from an empty cache of its own, never the user's (nor an earlier run's)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("CGEN_TOOL_CACHE", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Small tensors run faster (and steadier on a shared machine) on one thread."""

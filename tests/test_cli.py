@@ -2,18 +2,25 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 from PIL import Image
+from pxr import Usd, UsdSkel
 
-from cgen_tool import __version__
+from cgen_tool import __version__, operators
+from cgen_tool.cli import cli
+from cgen_tool.hand_model import HandModel
+from cgen_tool.presets import load_pose
+from exporters.params import read_params
 
 
 def test_version(monkeypatch, capsys):
@@ -22,21 +29,46 @@ def test_version(monkeypatch, capsys):
 
 
 def test_every_command_has_help(monkeypatch, capsys):
-    for command in ("hand", "demo"):
-        code, out, _ = run_cli(monkeypatch, capsys, command, "--help")
-        assert code == 0 and "Usage:" in out and "--out" in out
+    assert len(cli.commands) >= 10
+    for name, command in cli.commands.items():
+        code, out, _ = run_cli(monkeypatch, capsys, name, "--help")
+        assert code == 0 and f"Usage: cgen-tool {name}" in out, name
+        for option in (o for p in command.params if isinstance(p, click.Option) for o in p.opts):
+            assert option in out, (name, option)            # every option is documented
 
 
 def test_hand_writes_meshes_and_preview(monkeypatch, capsys, tmp_path):
     code, out, err = run_cli(monkeypatch, capsys, "hand", "--pose", "fist", "--side", "left", "--out", str(tmp_path))
     assert code == 0, err
+    left = HandModel.builtin("left")
+    left_fist = left.skin(load_pose("fist", left)).vertices[0].numpy()
+    right = HandModel.builtin("right")
+    assert np.abs(right.skin(load_pose("fist", right)).vertices[0].numpy() - left_fist).max() > 0.02
     for suffix in ("obj", "ply", "glb"):
         mesh = trimesh.load(tmp_path / f"hand_left_fist.{suffix}", force="mesh", process=False)
-        assert len(mesh.vertices) == 1610
-        # a left hand: the thumb (on +z for the left hand) is beside the fingers, the fist is compact
-        assert np.ptp(mesh.vertices, axis=0).max() < 0.14
+        np.testing.assert_allclose(mesh.vertices, left_fist, atol=1e-5)   # the left hand, not a right one
     image = np.asarray(Image.open(tmp_path / "hand_left_fist.png").convert("RGB"))
     assert image.shape[0] == 480 and (image < 200).any(axis=-1).mean() > 0.05  # the hand is visible
+
+
+def test_demo_writes_hands_and_a_generated_mug(monkeypatch, capsys, tmp_path):
+    """What `make demo` runs on a fresh machine: the built-in hand, the shipped model, the mug
+    (two grasps instead of eight, to keep the test short)."""
+    monkeypatch.setattr(operators, "demo_generate", functools.partial(operators.demo_generate, samples=2))
+    code, out, err = run_cli(monkeypatch, capsys, "demo", "--out", str(tmp_path))
+    assert code == 0, err
+    right = HandModel.builtin("right")
+    fist = right.skin(load_pose("fist", right)).vertices[0].numpy()
+    np.testing.assert_allclose(trimesh.load(tmp_path / "hand_right_fist.obj", process=False).vertices, fist, atol=1e-5)
+    sheet = np.asarray(Image.open(tmp_path / "hands.png").convert("RGB"))
+    assert sheet.shape[1] == 4 * 320 and sheet.shape[0] > 2 * 240          # 4 poses x 2 sides
+    assert 0.05 < (sheet < 200).any(axis=-1).mean() < 0.9                  # hands drawn, not a blank
+    mug = tmp_path / "mug"
+    grasps = read_params(mug / "grasps.json")
+    assert [g.side for g in grasps] == ["right", "left"]
+    stage = Usd.Stage.Open(str(mug / "stage.usda"))
+    assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == 2
+    assert {"preview.png", "contact.png", "object.obj", "hand_001.obj"} <= {p.name for p in mug.iterdir()}
 
 
 def test_pose_file_in_mano_layout(monkeypatch, capsys, tmp_path):

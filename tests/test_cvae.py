@@ -149,7 +149,8 @@ def test_backbone_shapes_and_gradients(norm):
 
 
 def test_square_distance():
-    a, b = torch.randn(2, 5, 3), torch.randn(2, 7, 3)
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(2, 5, 3, generator=g), torch.randn(2, 7, 3, generator=g)
     assert torch.allclose(square_distance(a, b), torch.cdist(a, b) ** 2, atol=1e-5)
 
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
@@ -51,7 +51,11 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     # nothing holds the far box: it falls freely, about g t²/2 = 10.4 cm in 35 steps
     assert 8.0 < summary["away"]["simulation_displacement"] < 12.0
     assert summary["overall"]["contact"] == 0.5
-    assert torch.isfinite(torch.tensor(summary["overall"]["entropy_pooled"]))
+    # The four grasps differ only in where the hand is, which diversity leaves out: in its
+    # canonical frame they coincide to float32 rounding (~1e-6 cm), so every cluster has
+    # size ~0; K-means may still split the two placements' copies (entropy at most ln 2).
+    assert summary["overall"]["cluster_size_pooled"] < 1e-4
+    assert summary["overall"]["entropy_pooled"] <= math.log(2) + 1e-9
 
 
 @pytest.mark.parametrize("change, needle", [

@@ -15,6 +15,8 @@ from cli_run import assert_one_line_error, run_cli
 from pxr import Usd, UsdSkel
 
 from cgen_tool.cvae import CVAEConfig
+from cgen_tool.generation import load_generator, object_points, sample_maps
+from cgen_tool.grasp import ObjectMesh
 from cgen_tool.hand_model import HandModel
 from cgen_tool.training import export_model, synthetic_cache, train
 from exporters.params import read_params
@@ -26,6 +28,21 @@ def tiny_model(tmp_path_factory):
     result = train(synthetic_cache(32, 256), root / "run", CVAEConfig.tiny(), epochs=1, batch_size=8,
                    progress=False, log=lambda *_: None)
     return export_model(result["last"], root / "tiny.pt")
+
+
+def test_the_shipped_model_loads_and_samples_valid_maps():
+    """What `generate`, `batch` and `demo` use when no --model is given."""
+    model = load_generator()
+    assert model.metadata["epoch"] >= 1
+    can = trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48)
+    points, normals, centre = object_points(ObjectMesh("can", can.vertices, can.faces), seed=0)
+    maps = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32), n=3, seed=0)
+    assert len(maps) == 3
+    for m in maps:
+        assert m.contact.shape == (2048,) and 0.0 <= m.contact.min() and m.contact.max() <= 1.0
+        assert m.part.min() >= 0 and m.part.max() <= 15
+        np.testing.assert_allclose(np.linalg.norm(m.direction, axis=1), 1.0, atol=1e-4)
+    assert np.abs(maps[0].contact - maps[1].contact).max() > 1e-3      # samples differ
 
 
 def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path, tiny_model):

@@ -118,8 +118,9 @@ def mirror_pose(pose: torch.Tensor) -> torch.Tensor:
 
 def test_left_hand_is_the_mirrored_right(right, left):
     pose = random_poses(right, 6, 0.5, seed=4)
-    pose[:, :3] = torch.randn(6, 3, dtype=torch.float64)
-    trans = torch.randn(6, 3, dtype=torch.float64) * 0.1
+    g = torch.Generator().manual_seed(4)
+    pose[:, :3] = torch.randn(6, 3, dtype=torch.float64, generator=g)
+    trans = torch.randn(6, 3, dtype=torch.float64, generator=g) * 0.1
     r = right.skin(pose, trans=trans)
     m = torch.as_tensor(MIRROR)
     l = left.skin(mirror_pose(pose), trans=trans @ m)

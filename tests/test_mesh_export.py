@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import numpy as np
 import pytest
 import trimesh
@@ -110,10 +113,14 @@ def test_atomic_write_keeps_the_old_file_until_the_new_one_is_complete(tmp_path)
 
 def test_atomic_write_creates_missing_folders_with_normal_permissions(tmp_path):
     target = tmp_path / "a" / "b" / "mesh.bin"
-    with atomic_write(target) as handle:
-        handle.write(b"x")
+    before = os.umask(0o022)
+    try:
+        with atomic_write(target) as handle:
+            handle.write(b"x")
+    finally:
+        os.umask(before)
     assert target.read_bytes() == b"x"
-    assert target.stat().st_mode & 0o044            # readable by others under a usual umask, unlike a mkstemp file
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644   # as a plain open() gives, unlike mkstemp's 0o600
 
 
 def test_ensure_writable_dir_creates_and_returns_the_folder(tmp_path):

@@ -40,15 +40,16 @@ def test_a_corrupt_or_unwritable_cache_is_skipped(tmp_path, monkeypatch):
     entry.write_bytes(b"not a zip file")
     posed = hand.skin(load_pose("relaxed", hand))
     rebuilt = cached_hand_sdf(hand, resolution=12)
-    torch.testing.assert_close(rebuilt(posed.vertices, posed), PiecewiseHandSDF(hand, resolution=12)(posed.vertices, posed))
+    expected = PiecewiseHandSDF(hand, resolution=12)(posed.vertices, posed)
+    torch.testing.assert_close(rebuilt(posed.vertices, posed), expected)
     blocker = tmp_path / "file"
     blocker.write_text("x")
     monkeypatch.setenv("CGEN_TOOL_CACHE", str(blocker / "cache"))   # under a file: cannot be made
-    assert cached_hand_sdf(hand, resolution=12)(posed.vertices, posed).shape == (1, len(posed.vertices[0]))
+    torch.testing.assert_close(cached_hand_sdf(hand, resolution=12)(posed.vertices, posed), expected)
     # a folder that exists but may not be written (a shared or read-only cache; as root,
     # permission bits do not stop writes, so the permission check is what says no)
     monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "read_only"))
     (tmp_path / "read_only").mkdir()
     monkeypatch.setattr("cgen_tool.atomic.os.access", lambda *args, **kwargs: False)
-    assert cached_hand_sdf(hand, resolution=12)(posed.vertices, posed).shape == (1, len(posed.vertices[0]))
+    torch.testing.assert_close(cached_hand_sdf(hand, resolution=12)(posed.vertices, posed), expected)
     assert not list((tmp_path / "read_only").iterdir())

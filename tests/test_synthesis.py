@@ -11,6 +11,7 @@ import torch
 import trimesh
 
 from cgen_tool import dataset, metrics
+from cgen_tool.errors import CgenError
 from cgen_tool.grasp import ObjectMesh
 from cgen_tool.hand_model import HandModel
 from cgen_tool.object_sdf import ObjectSDF
@@ -39,8 +40,7 @@ def hand() -> HandModel:
 
 
 @pytest.fixture(scope="module")
-def synthesiser(hand) -> Synthesiser:
-    torch.set_num_threads(1)
+def synthesiser(hand, one_thread) -> Synthesiser:
     return Synthesiser(templates=load_templates(["medium_wrap", "tripod"], hand), config=FAST)   # its own built-in hand
 
 
@@ -217,7 +217,7 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
     ran.clear()
     dataset.synthesise_dataset(out, specs, **kwargs)
     assert ran == []
-    with pytest.raises(Exception, match="other settings"):
+    with pytest.raises(CgenError, match="other settings"):
         dataset.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
 
 
@@ -255,10 +255,10 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
     np.testing.assert_array_equal(dataset.read_object(pooled / "rod.npz")["points"],
                                   dataset.read_object(first / "rod.npz")["points"])
 
-    with pytest.raises(Exception, match="checkpoint.*other settings.*per_object"):
+    with pytest.raises(CgenError, match="checkpoint.*other settings.*per_object"):
         dataset.synthesise_dataset(tmp_path / "third", specs, checkpoint=shards, **{**kwargs, "per_object": 2})
     (shards / "part-0002.npz").write_bytes(b"not a zip")
-    with pytest.raises(Exception, match="part-0002.npz: not a readable synthesis checkpoint"):
+    with pytest.raises(CgenError, match="part-0002.npz: not a readable synthesis checkpoint"):
         read_checkpoint(shards)
 
 
