@@ -64,6 +64,22 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
     assert (folder / "preview.png").exists() and (folder / "contact.png").exists()
 
 
+def test_generate_writes_the_formats_asked_for(monkeypatch, capsys, tmp_path, tiny_model):
+    obj = tmp_path / "can.ply"
+    trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48).export(obj)
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "2",
+                           "--preset", "fast", "--candidates", "1", "--lock", "contact", "--no-previews",
+                           "--stage-format", "usdc", "--mesh-format", "glb", "--out", str(tmp_path / "out"))
+    assert code == 0, err
+    folder = tmp_path / "out" / "can"
+    assert (folder / "stage.usdc").read_bytes()[:8] == b"PXR-USDC" and not (folder / "stage.usda").exists()
+    for k in range(2):
+        hand = trimesh.load(folder / f"hand_{k:03d}.glb", force="mesh", process=False)
+        assert len(hand.vertices) == 1610
+    assert not list(folder.glob("hand_*.obj")) and not (folder / "preview.png").exists()
+    assert len(read_params(folder / "grasps.json")) == 2
+
+
 def test_generate_bad_inputs(monkeypatch, capsys, tmp_path, tiny_model):
     missing = tmp_path / "nope.obj"
     code, _, err = run_cli(monkeypatch, capsys, "generate", str(missing), "--model", str(tiny_model),

@@ -9,7 +9,9 @@ by the inverse object pose, computed independently of the importer.
 
 from __future__ import annotations
 
+import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -183,7 +185,9 @@ def test_the_scene_touches_in_grab_world(grab: dict):
 def test_import_writes_one_file_per_touched_object(imported: dict):
     out, summary = imported["out"], imported["summary"]
     assert sorted(p.name for p in out.glob("*.npz")) == ["sphere.npz"]
-    assert (out / "grab_import.json").is_file()
+    record = json.loads((out / "grab_import.json").read_text())
+    assert record["format"] == "cgen-grab-import/1" and record["summary"] == asdict(summary)
+    assert record["params_layout"].startswith("pose[48] (MANO axis-angle) | betas[10]")
     assert summary.sequences == 3 and summary.frames == 7
     assert summary.objects == {"sphere": 4} and summary.grasps == 4
     assert summary.skipped_sequences == ["s1/cube_lift"]
@@ -292,6 +296,8 @@ def test_cli(monkeypatch, capsys, grab: dict, mano_dir: Path, tmp_path: Path):
     assert code == 0, err
     assert "grab-import" in err and "3/3" in err          # the progress bar, on stderr
     assert "4 grasps on 1 objects from 3 sequences" in out
+    with np.load(tmp_path / "out" / "sphere.npz", allow_pickle=False) as data:
+        assert data["params"].shape == (4, 48 + 10 + 3)
     code, _, err = run_cli(monkeypatch, capsys, "grab-import", str(grab["root"]), "--mano", str(tmp_path / "nomano"),
                            "--out", str(tmp_path / "out2"), "--no-progress")
     assert_one_line_error(code, err, "MANO_RIGHT.pkl")

@@ -4,6 +4,7 @@ determinism, and the resumable dataset writer with its failure handling."""
 from __future__ import annotations
 
 import json
+import re
 import numpy as np
 import open3d as o3d
 import pytest
@@ -283,3 +284,20 @@ def test_a_checkpoint_keeps_an_object_that_failed_and_later_succeeded(tmp_path, 
     assert restore_checkpoint(shards, fresh, progress=False) == 1
     assert dataset.read_manifest(fresh)["objects"]["rod"]["status"] == "done"
     assert len(dataset.read_object(fresh / "rod.npz")["params"]) == record["grasps"]
+
+
+def test_objects_resolve_from_splits_counts_entries_and_files(tmp_path):
+    """The --objects items `make dataset` relies on (train:2199, val), in order, without duplicates."""
+    rod = tmp_path / "rod.obj"
+    trimesh.creation.cylinder(radius=0.01, height=0.1).export(rod)
+    specs = dataset.resolve_objects(["val:3", "pybullet/mug", str(rod), "box/100000"])
+    names = [s["name"] for s in specs]
+    assert names[:3] == ["pybullet/mug", "box/100000", "cylinder/100000"]   # one per family, in turn
+    assert names[3:] == ["rod"] and specs[3] == {"name": "rod", "kind": "file", "path": str(rod.resolve())}
+    train = dataset.resolve_objects(["train:2199"])
+    assert len(train) == 2199 and len({s["name"] for s in train}) == 2199
+    assert not {s["name"] for s in train} & {s["name"] for s in dataset.resolve_objects(["val"])}
+    for item, needle in (("train:x", "the count after ':' must be a whole number"),
+                         ("nonsense", "not a split (train, val), a library entry or a mesh file")):
+        with pytest.raises(CgenError, match=re.escape(f"--objects {item}: {needle}")):
+            dataset.resolve_objects([item])
