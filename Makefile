@@ -43,6 +43,8 @@ test-blender: $(STAMP) sysdeps
 
 bench: $(STAMP) sysdeps
 	$(PY) bench/hand.py
+	$(PY) bench/solver.py
+	$(PY) bench/render.py
 	$(PY) bench/generate.py
 
 # The training data and the shipped model, rebuilt from scratch: 15-25 h of synthesis

@@ -164,8 +164,9 @@ def main() -> None:
               f"{one.cpu[stage]:7.2f} s {big.peak_mib[stage]:6.0f} MiB")
     print(f"{'total':<12} {big.total:16.2f} s {big.total_cpu:7.2f} s {one.total:14.2f} s {one.total_cpu:7.2f} s")
     print(f"{args.samples} grasps / {TARGET_S:.0f} s target = {big.total / TARGET_S:.2f} "
-          f"(with imports {(big.total + imports) / TARGET_S:.2f}); "
-          f"{big.total / args.samples:.2f} s per grasp vs {one.total:.2f} s for one")
+          f"(with imports {(big.total + imports) / TARGET_S:.2f})")
+    print(f"per grasp {big.total / args.samples:.2f} s = {big.total / args.samples / one.total:.2f} x one grasp "
+          f"alone ({one.total:.2f} s, measured in this run after the first, so warm)")
     print(f"memory: {after_imports:.0f} MiB resident after imports, peak {peak_rss_mib():.0f} MiB (ru_maxrss)")
 
 if __name__ == "__main__":

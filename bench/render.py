@@ -2,7 +2,9 @@
 
 The target (DESIGN.md, Headless previews) is 200 ms per 640x480 frame on a 2-core CPU
 for the hand (~3k triangles) and a 10k-triangle object, scene construction included,
-since a batch run renders each grasp once.
+since a batch run renders each grasp once. The reference measured in the same run is
+Open3D casting the frame's rays at the same meshes and nothing else: the ratio to it is
+what shading, colour and the scene build add to the ray cast itself.
 
     .venv/bin/python bench/render.py [--frames 20]
 """
@@ -15,6 +17,7 @@ import statistics
 import time
 
 import numpy as np
+import open3d as o3d
 import torch
 import trimesh
 
@@ -58,12 +61,20 @@ def main() -> None:
     scene = R.Scene(meshes)
     triangles = sum(len(m.faces) for m in meshes)
     print(f"{triangles} triangles, 640x480, {os.cpu_count()} CPUs, median of {args.frames} frames")
+    raycaster = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        raycaster.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                                o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+    rays = o3d.core.Tensor(camera.rays(640, 480))
+    reference = median_ms(lambda: raycaster.cast_rays(rays), args.frames)
+    print(f"{'reference: bare ray cast':30s} {reference:7.1f} ms/frame")
     for name, fn in [
         ("render() incl. scene build", lambda: R.render(meshes, camera, 640, 480)),
         ("Scene.render() reused scene", lambda: scene.render(camera, 640, 480)),
     ]:
         ms = median_ms(fn, args.frames)
-        print(f"{name:30s} {ms:7.1f} ms/frame   target {TARGET_MS:.0f} ms   ratio {ms / TARGET_MS:.2f}")
+        print(f"{name:30s} {ms:7.1f} ms/frame   {ms / reference:5.2f} x the bare ray cast   "
+              f"target {TARGET_MS:.0f} ms: ratio {ms / TARGET_MS:.2f}")
 
 
 if __name__ == "__main__":
