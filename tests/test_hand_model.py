@@ -78,7 +78,7 @@ def test_joints_follow_the_fingers(asset):
 # -- agreement with anny --------------------------------------------------------------
 
 def test_skinning_matches_anny(right):
-    anny = pytest.importorskip("anny")
+    import anny   # a dev extra, installed by the README's set-up: missing, this fails rather than skips
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ref = anny.create_hand_model("R", triangulate_faces=True).double()
