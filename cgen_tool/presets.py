@@ -53,12 +53,13 @@ def load_preset(kind: str, name: str) -> dict[str, Any]:
     return read_json(path, what)
 
 
-def _numbers(value: Any, where: str, size: int | None = None) -> np.ndarray:
-    """``value`` as a flat array of finite floats (of ``size`` values), or a one-line error."""
+def finite_numbers(value: Any, where: str, size: int | None = None) -> np.ndarray:
+    """``value`` (read from a file) as a flat float64 array of finite numbers, of ``size``
+    values if given, or a one-line error starting ``where``."""
     try:
         values = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise CgenError(f"{where} must be numbers, got {json.dumps(value)[:60]}") from None
+        raise CgenError(f"{where} must be a list of numbers, got {json.dumps(value)[:60]}") from None
     if size is not None and values.size != size:
         raise CgenError(f"{where} must have {size} values, got {values.size}")
     if not np.isfinite(values).all():
@@ -69,7 +70,7 @@ def _numbers(value: Any, where: str, size: int | None = None) -> np.ndarray:
 def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.Tensor:
     """A ``[1, 48]`` pose from a preset or pose-file dictionary (see module docstring)."""
     if "pose" in spec:
-        values = _numbers(spec["pose"], f"{source}: pose (MANO layout)", POSE_DIM)
+        values = finite_numbers(spec["pose"], f"{source}: pose (MANO layout)", POSE_DIM)
         return torch.as_tensor(values, dtype=hand.dtype)[None]
 
     joints = spec.get("joints", {})
@@ -80,12 +81,12 @@ def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.
         raise CgenError(f"{source}: unknown joint names {sorted(unknown)} (expected {', '.join(PART_NAMES[1:])})")
     angles = np.zeros((15, 3))
     for j, name in enumerate(PART_NAMES[1:]):
-        angles[j] = np.radians(_numbers(joints.get(name, [0.0, 0.0, 0.0]), f"{source}: joint '{name}' (degrees)", 3))
+        angles[j] = np.radians(finite_numbers(joints.get(name, [0.0, 0.0, 0.0]), f"{source}: joint '{name}' (degrees)", 3))
         if JOINT_KIND[j] != "thumb_cmc":
             angles[j, 0] -= hand.asset.rest_flexion[j + 1]
     if hand.side == "left":
         angles[:, 1:] *= -1  # mirrored frames flip abduction and twist
-    glob = np.radians(_numbers(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), f"{source}: global_rotation_deg", 3))
+    glob = np.radians(finite_numbers(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), f"{source}: global_rotation_deg", 3))
     t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
     return hand.pose_from_angles(t(glob), t(angles))
 
@@ -104,7 +105,7 @@ def load_hand_shape(name: str, hand: HandModel) -> torch.Tensor:
     source = f"hand preset '{name}'"
     names = hand.asset.shape_space.names
     if hand.asset.name == "mano":
-        betas = _numbers(spec.get("mano_betas", [0.0] * len(names)), f"{source}: mano_betas", len(names))
+        betas = finite_numbers(spec.get("mano_betas", [0.0] * len(names)), f"{source}: mano_betas", len(names))
         return torch.as_tensor(betas, dtype=hand.dtype)[None]
     pheno = spec.get("phenotype", {})
     if not isinstance(pheno, dict):
@@ -112,7 +113,7 @@ def load_hand_shape(name: str, hand: HandModel) -> torch.Tensor:
     unknown = set(pheno) - set(names)
     if unknown:
         raise CgenError(f"{source}: unknown phenotypes {sorted(unknown)} (expected {', '.join(names)})")
-    values = [float(_numbers(pheno.get(n, d), f"{source}: phenotype '{n}'", 1)[0])
+    values = [float(finite_numbers(pheno.get(n, d), f"{source}: phenotype '{n}'", 1)[0])
               for n, d in zip(names, hand.asset.shape_space.default)]
     if not all(0.0 <= v <= 1.0 for v in values):
         raise CgenError(f"{source}: phenotype values must lie in [0, 1]")

@@ -24,31 +24,17 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from cgen_tool.atomic import atomic_write
 from cgen_tool.errors import CgenError
 from cgen_tool.grasp import Grasp
 from cgen_tool.hand_model import POSE_DIM
-from cgen_tool.presets import read_json
+from cgen_tool.presets import finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"
 VERSION = 1
 LAYOUT = "mano"
 SIDES = ("right", "left")
-
-
-def _finite_list(values: Any, name: str, where: str, size: int | None = None) -> list[float]:
-    """A flat list of finite floats, or a one-line error naming the field and the grasp."""
-    try:
-        array = np.asarray(values, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise CgenError(f"{where}: {name} must be a list of numbers") from None
-    if size is not None and array.size != size:
-        raise CgenError(f"{where}: {name} must have {size} values, got {array.size}")
-    if not np.isfinite(array).all():
-        raise CgenError(f"{where}: {name} contains NaN or infinite values")
-    return array.tolist()
 
 
 def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
@@ -58,9 +44,9 @@ def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
     return {
         "side": grasp.side,
         "hand": grasp.hand,
-        "pose": _finite_list(grasp.pose, "pose", where, POSE_DIM),
-        "shape": _finite_list(grasp.shape, "shape", where),
-        "trans": _finite_list(grasp.trans, "trans", where, 3),
+        "pose": finite_numbers(grasp.pose, f"{where}: pose", POSE_DIM).tolist(),
+        "shape": finite_numbers(grasp.shape, f"{where}: shape").tolist(),
+        "trans": finite_numbers(grasp.trans, f"{where}: trans", 3).tolist(),
         "scores": {str(k): (float(v) if math.isfinite(float(v)) else None) for k, v in grasp.scores.items()},
     }
 
@@ -122,9 +108,9 @@ def _grasp_from_record(record: Any, where: str) -> Grasp:
         raise CgenError(f"{where}: hand must be a name such as 'builtin' or 'mano'")
     return Grasp(
         side=record["side"],
-        pose=np.array(_finite_list(record["pose"], "pose", where, POSE_DIM)),
-        shape=np.array(_finite_list(record["shape"], "shape", where)),
-        trans=np.array(_finite_list(record["trans"], "trans", where, 3)),
+        pose=finite_numbers(record["pose"], f"{where}: pose", POSE_DIM),
+        shape=finite_numbers(record["shape"], f"{where}: shape"),
+        trans=finite_numbers(record["trans"], f"{where}: trans", 3),
         hand=hand,
         scores=_scores(record.get("scores", {}), where),
     )

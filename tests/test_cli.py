@@ -84,9 +84,9 @@ def test_pose_file_in_mano_layout(monkeypatch, capsys, tmp_path):
     ({"pose": [0.0] * 45}, "48 values"),
     ({"pose": [float("nan")] * 48}, "NaN"),
     ({"joints": {"index7": [0, 0, 0]}}, "unknown joint"),
-    ({"pose": ["a"] * 48}, "pose (MANO layout) must be numbers"),
+    ({"pose": ["a"] * 48}, "pose (MANO layout) must be a list of numbers"),
     ({"joints": [1, 2]}, "joints must map joint names"),
-    ({"joints": {"index1": "bent"}}, "joint 'index1' (degrees) must be numbers"),
+    ({"joints": {"index1": "bent"}}, "joint 'index1' (degrees) must be a list of numbers"),
     ({"joints": {"index1": [10, 0]}}, "joint 'index1' (degrees) must have 3 values, got 2"),
     ({"joints": {}, "global_rotation_deg": [0, 0]}, "global_rotation_deg must have 3 values, got 2"),
 ])
