@@ -24,7 +24,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-
 from cgen_tool.atomic import atomic_write
 from cgen_tool.errors import CgenError
 from cgen_tool.grasp import Grasp
