@@ -16,6 +16,7 @@ failed object in ``manifest.json`` (rewritten atomically after each), so
 from __future__ import annotations
 
 import os
+import signal
 import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -31,6 +32,7 @@ from .errors import CgenError
 from .generation import GenerateRequest, default_model_path, generate_grasps, load_generator
 from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel, hands_by_side
+from .interrupts import StopRequest
 from .manifest import read_manifest, write_manifest
 from .results import ExportOptions, check_options, write_object_results
 from .solver import ContactSolver
@@ -220,12 +222,14 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
             bar.set_postfix_str(f"{job.name}: {record.status}")
 
     try:
-        if workers <= 1:
-            local = Worker()
-            for job in todo:
-                finish(job, run_job(job, out_dir, source, options, local))
-        else:
-            _run_pool(todo, workers, out_dir, source, options, finish)
+        with StopRequest(signal.SIGINT) as stop:
+            if workers <= 1:
+                local = Worker()
+                for job in todo:
+                    stop.raise_if_requested()
+                    finish(job, run_job(job, out_dir, source, options, local))
+            else:
+                _run_pool(todo, workers, out_dir, source, options, finish, stop)
     except KeyboardInterrupt:
         interrupted = True
         write_manifest(out_dir / MANIFEST, manifest)
@@ -238,7 +242,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
 
 
 def _run_pool(todo: list[BatchJob], workers: int, out_dir: Path, source: GraspSource, options: ExportOptions,
-              finish: Callable[[BatchJob, ObjectRecord], None]) -> None:
+              finish: Callable[[BatchJob, ObjectRecord], None], stop: StopRequest) -> None:
     """The jobs in a process pool, at most ``workers`` in flight, so that a pool that breaks
     (a worker died) takes only the jobs that were running. Those go again in a fresh pool,
     each alone: a job that breaks a pool when alone has killed its worker itself."""
@@ -272,6 +276,7 @@ def _run_pool(todo: list[BatchJob], workers: int, out_dir: Path, source: GraspSo
                             else:
                                 finish(job, ObjectRecord(input=str(job.path), status="failed",
                                                          error="the worker process died while exporting this object"))
+                    stop.raise_if_requested()
             except KeyboardInterrupt:
                 for future in running:
                     future.cancel()

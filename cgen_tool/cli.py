@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -203,6 +204,8 @@ cli.add_command(maps_command, name="maps")
 
 def main() -> None:
     """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback."""
+    # trimesh reports the fallbacks it recovers from as warnings with a traceback attached.
+    logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:
         cli.main(prog_name="cgen-tool", standalone_mode=False)
     except CgenError as exc:

@@ -34,7 +34,6 @@ import json
 import multiprocessing
 import signal
 import sys
-import threading
 import time
 import traceback
 import zlib
@@ -50,6 +49,7 @@ import numpy as np
 from . import manifest as manifest_file
 from .atomic import atomic_write, ensure_writable_dir
 from .errors import CgenError
+from .interrupts import StopRequest
 
 if TYPE_CHECKING:
     from .grasp import Grasp, ObjectMesh
@@ -382,39 +382,32 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
             save()
 
     # `kill PID` stops a background run as cleanly as Ctrl-C: workers stopped, manifest intact.
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        if not todo:
-            pass
-        elif workers <= 1:
-            import torch
+    with StopRequest(signal.SIGTERM) as stop:
+        try:
+            if not todo:
+                pass
+            elif workers <= 1:
+                import torch
 
-            threads = torch.get_num_threads()
-            try:
-                _worker_init(full_config, names, threads=1)
-                for spec in todo:
-                    finish(_run_object(str(out_dir), spec, per_object, seed))
-            finally:
-                torch.set_num_threads(threads)
-        else:
-            _run_pool(out_dir, todo, per_object, seed, workers, full_config, names, manifest, finish)
-    finally:
-        if bar is not None:
-            bar.close()
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-        account()
-        run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        write_manifest(out_dir, manifest)
-        if checkpoint is not None:
-            save()
+                threads = torch.get_num_threads()
+                try:
+                    _worker_init(full_config, names, threads=1)
+                    for spec in todo:
+                        stop.raise_if_requested()
+                        finish(_run_object(str(out_dir), spec, per_object, seed))
+                finally:
+                    torch.set_num_threads(threads)
+            else:
+                _run_pool(out_dir, todo, per_object, seed, workers, full_config, names, manifest, finish)
+        finally:
+            if bar is not None:
+                bar.close()
+            account()
+            run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+            write_manifest(out_dir, manifest)
+            if checkpoint is not None:
+                save()
     return manifest
-
-
-def _terminate(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _run_pool(out_dir: Path, todo: list[dict[str, Any]], per_object: int, seed: int, workers: int,

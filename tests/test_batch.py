@@ -20,6 +20,7 @@ from cgen_tool.batch import ParamsSource, run_batch
 from cgen_tool.errors import CgenError
 from cgen_tool.grasp import Grasp
 from cgen_tool.hand_model import HandModel
+from cgen_tool.interrupts import StopRequest
 from cgen_tool.presets import load_pose
 from cgen_tool.results import ExportOptions
 from exporters.params import write_params
@@ -163,16 +164,65 @@ def test_killed_batch_resumes_without_redoing(tmp_path):
     assert all(not p.name.endswith(".partial") for p in out.iterdir())
 
 
-def test_ctrl_c_stops_cleanly(tmp_path):
-    inputs, params = make_inputs(tmp_path, 6, corrupt=False)
+def test_ctrl_c_stops_cleanly_and_the_rerun_finishes(tmp_path):
+    inputs, params = make_inputs(tmp_path, 24, corrupt=False)  # enough that the run cannot end before the signal
     out = tmp_path / "out"
-    proc = start_console_script("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1",
-                                "--no-previews")
+    args = ("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1", "--no-previews")
+    proc = start_console_script(*args)
     manifest = out / "manifest.json"
     deadline = time.time() + 240
     while time.time() < deadline and not (manifest.exists() and json.loads(manifest.read_text())["objects"]):
         time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "Traceback" not in err
+    assert proc.returncode == 130 and "Traceback" not in err, err
     assert all(not p.name.endswith(".partial") for p in out.iterdir())
+    first = json.loads(manifest.read_text())["objects"]
+    assert 1 <= len(first) < 24 and all(r["status"] == "done" for r in first.values())
+
+    proc = start_console_script(*args)
+    report, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err
+    final = json.loads(manifest.read_text())["objects"]
+    assert len(final) == 24 and all(r["status"] == "done" for r in final.values())
+    assert f"{24 - len(first)} done, {len(first)} already done, 0 failed" in report
+
+
+@dataclass(frozen=True)
+class SwallowsCtrlC(ParamsSource):
+    """A grasp source inside which Ctrl-C lands and is lost, as in a library that catches
+    BaseException around a fallback (trimesh's vertex normals do)."""
+
+    at: str = "obj01"
+
+    def grasps(self, obj, name, worker):
+        if name == self.at:
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except BaseException:
+                pass
+        return super().grasps(obj, name, worker)
+
+
+def test_a_swallowed_ctrl_c_still_stops_the_batch_after_that_object(tmp_path):
+    inputs, params = make_inputs(tmp_path, 4, corrupt=False)
+    before = signal.getsignal(signal.SIGINT)
+    summary = run_batch(inputs, tmp_path / "out", SwallowsCtrlC(params), ExportOptions(previews=False), workers=1)
+    assert summary.interrupted and summary.done == 2
+    records = json.loads((tmp_path / "out" / "manifest.json").read_text())["objects"]
+    assert sorted(records) == ["obj00", "obj01"]
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_stop_request_remembers_a_signal_and_restores_the_handler():
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequest(signal.SIGTERM) as stop:
+        stop.raise_if_requested()  # nothing requested yet
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except KeyboardInterrupt:
+            pass
+        assert stop.requested == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            stop.raise_if_requested()
+    assert signal.getsignal(signal.SIGTERM) is before

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import numpy as np
 import open3d as o3d
 import pytest
@@ -220,6 +221,30 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
     assert ran == []
     with pytest.raises(CgenError, match="other settings"):
         dataset.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
+
+
+def test_kill_stops_the_run_after_the_object_even_if_the_signal_is_swallowed(tmp_path, small_objects, monkeypatch):
+    specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] != "corrupt"]
+    out = tmp_path / "data"
+    real = dataset._run_object
+
+    def swallowing(out_dir, spec, per_object, seed):
+        try:
+            signal.raise_signal(signal.SIGTERM)   # `kill PID` landing inside a library that catches it
+        except BaseException:
+            pass
+        return real(out_dir, spec, per_object, seed)
+
+    monkeypatch.setattr(dataset, "_run_object", swallowing)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
+                                   config=fast_config(), progress=False)
+    on_disk = json.loads((out / "manifest.json").read_text())
+    statuses = {name: record["status"] for name, record in on_disk["objects"].items()}
+    assert statuses[specs[0]["name"]] in ("done", "failed") and statuses[specs[1]["name"]] == "pending"
+    assert on_disk["runs"][-1]["objects"] == 1 and "finished" in on_disk["runs"][-1]
+    assert signal.getsignal(signal.SIGTERM) is before
 
 
 def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects, monkeypatch):
