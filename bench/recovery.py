@@ -17,9 +17,10 @@ It also checks what every solved hand must satisfy: joint angles inside the anat
 limits, and no finger deeper than 2 mm inside another part of the hand.
 
 With ``--physics`` the solved hands and their ground truth are also measured as grasps
-(penetration volume, contact ratio, simulation displacement; :mod:`cgen_tool.evaluation`):
-whether maps that are exactly right give a hand that holds the object, which separates
-the solver's share of a generated grasp's instability from the model's.
+(penetration volume, contact ratio, simulation displacement, pooled entropy and cluster
+size; :mod:`cgen_tool.evaluation`): whether maps that are exactly right give a hand that
+holds the object and keeps the ground truth's variety of finger poses, which separates
+the solver's share of a generated grasp's instability or sameness from the model's.
 """
 
 from __future__ import annotations
@@ -92,7 +93,8 @@ def main() -> None:
             o = evaluation.evaluate_objects(items)["overall"]
             print(f"{label:13s}: penetration {o['penetration_volume']:.2f} cm3, contact {o['contact']:.2f}, "
                   f"simulation displacement {o['simulation_displacement']:.2f} +- "
-                  f"{o['simulation_displacement_std']:.2f} cm")
+                  f"{o['simulation_displacement_std']:.2f} cm, entropy {o['entropy_pooled']:.2f}, "
+                  f"cluster size {o['cluster_size_pooled']:.2f} cm (pooled)")
 
 
 if __name__ == "__main__":
