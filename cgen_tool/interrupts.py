@@ -22,7 +22,7 @@ class StopRequest:
     thread) the context does nothing and the process keeps its own signal handling."""
 
     def __init__(self, *signals: signal.Signals) -> None:
-        self.signals = signals or (signal.SIGINT,)
+        self.signals = signals
         self.requested: int | None = None
         self._previous: dict[int, object] = {}
 
