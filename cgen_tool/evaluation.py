@@ -44,7 +44,8 @@ def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                     simulate: bool = True) -> dict[str, object]:
     """Per-grasp penetration (cm³), contact (strict and 2 mm), simulation displacement (cm,
-    0.15 s and 1 s) and the object's diversity (entropy, cluster size in cm)."""
+    0.15 s and 1 s) and, for an object with more grasps than :data:`metrics.DIVERSITY_CLUSTERS`,
+    its diversity (entropy, cluster size in cm); the keypoints are kept for pooled diversity."""
     out: dict[str, list[float]] = {k: [] for k in ("penetration_volume", "contact", "contact_2mm")}
     if simulate:
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
@@ -70,8 +71,8 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
             keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)  # diversity compares right hands
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
-    entropy, size = metrics.diversity(result["keypoints"])
-    result["entropy"], result["cluster_size"] = entropy, size
+    if len(grasps) > metrics.DIVERSITY_CLUSTERS:
+        result["entropy"], result["cluster_size"] = metrics.diversity(result["keypoints"])
     return result
 
 
@@ -224,7 +225,7 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     width = max(12, *(len(name) for name in summary))
     lines = [f"{'object':<{width}} " + " ".join(f"{label:>9}" for _, label in columns)]
     for name, row in summary.items():
-        cells = " ".join(f"{row.get(k, float('nan')):>9.3f}" for k, _ in columns)
+        cells = " ".join(f"{row[k]:>9.3f}" if k in row else f"{'-':>9}" for k, _ in columns)
         lines.append(f"{name:<{width}} {cells}")
     return "\n".join(lines)
 
@@ -258,9 +259,9 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
     short = {"penetration_volume": "pen. cm³", "contact": "contact", "contact_2mm": "contact 2 mm",
              "simulation_displacement": "sim. cm", "simulation_displacement_1s": "sim. 1 s cm",
              "entropy": "entropy", "cluster_size": "cluster cm"}
-    keys = [k for _, k in rows[:5] if k in o] + ["entropy", "cluster_size"]
+    keys = [k for k in short if any(k in row for name, row in summary.items() if name != "overall")]
     lines += ["", "| object | " + " | ".join(short[k] for k in keys) + " |", "|---|" + "---:|" * len(keys)]
     for name, row in summary.items():
         if name != "overall":
-            lines.append(f"| {name} | " + " | ".join(f"{row.get(k, float('nan')):.2f}" for k in keys) + " |")
+            lines.append(f"| {name} | " + " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in keys) + " |")
     return lines

@@ -427,7 +427,12 @@ def kmeans(
     return best[1], best[2]
 
 
-def diversity(keypoints: np.ndarray, n_clusters: int = 20, seed: int = 0) -> tuple[float, float]:
+# HALO clusters a test set's grasps into 20 groups; with no more grasps than that, each is
+# its own cluster, and the entropy (ln N) and cluster size (0) describe the count, not the grasps.
+DIVERSITY_CLUSTERS = 20
+
+
+def diversity(keypoints: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS, seed: int = 0) -> tuple[float, float]:
     """HALO's cluster evaluation of a set of grasps: (entropy, mean cluster size in cm).
 
     ``keypoints`` ``[N, 21, 3]`` in metres (hand_asset.KEYPOINT_NAMES order: 16 joints in

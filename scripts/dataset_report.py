@@ -256,8 +256,8 @@ def main() -> None:
         vlines, _ = evaluate(args.validation, workers=args.workers)
         doc += ["", "## Quality on validation objects", ""] + vlines + [
             "",
-            "Notes: per-object entropy is ln 20 whenever an object's 20 grasps are distinct (20 clusters for",
-            "20 grasps), so the pooled figure is the informative one. The 1 s horizon is large because the",
+            "Notes: diversity is measured on all grasps pooled; an object's 20 grasps alone would fill the",
+            "20 clusters one each, so the per-object table leaves it out. The 1 s horizon is large because the",
             "hand is static: pybullet resolves the small interpenetration in a few steps and leaves no grip",
             "force, so over a second most objects slide out unless caged or resting on the hand. It is",
             "reported, not filtered on (`cgen-tool synth --long-sim` stores it per grasp).",

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
-from cgen_tool import evaluation
+from cgen_tool import evaluation, metrics
 from cgen_tool.grasp import Grasp, ObjectMesh
 from cgen_tool.hand_model import HandModel
 from cgen_tool.presets import load_pose
@@ -116,3 +116,27 @@ def test_a_corrupt_or_unwritable_evaluation_cache_is_passed_over(monkeypatch, tm
     blocker.write_text("")
     beside = evaluation.evaluate_objects(items, simulate=False, cache=blocker / "cache")
     assert beside["overall"] == pytest.approx(fresh["overall"])
+
+
+def test_an_object_gets_its_own_diversity_only_with_more_grasps_than_clusters():
+    """With 20 grasps or fewer every grasp fills a cluster of its own, so an object's entropy
+    would be ln N and its cluster size 0 whatever the grasps: the tables show '-' instead."""
+    box, touching, _ = box_under_the_palm()
+    rng = np.random.default_rng(0)
+
+    def varied(n: int) -> list[Grasp]:
+        return [Grasp("right", touching.pose + rng.normal(0, 0.15, touching.pose.shape), touching.shape,
+                      touching.trans) for _ in range(n)]
+
+    hand_for = evaluation.hands_by_side(HandModel.builtin("right"))
+    few = evaluation.evaluate_grasps(box, varied(metrics.DIVERSITY_CLUSTERS), hand_for, simulate=False)
+    many = evaluation.evaluate_grasps(box, varied(metrics.DIVERSITY_CLUSTERS + 10), hand_for, simulate=False)
+    assert "entropy" not in few and "cluster_size" not in few
+    assert 0.0 < many["entropy"] < math.log(metrics.DIVERSITY_CLUSTERS) and many["cluster_size"] > 0.1
+
+    summary = metrics.summarise({"few": {k: v for k, v in few.items() if k != "keypoints"},
+                                 "many": {k: v for k, v in many.items() if k != "keypoints"}})
+    assert summary["overall"]["entropy"] == pytest.approx(many["entropy"])   # the mean of those that have one
+    few_row = next(line for line in evaluation.markdown_table(summary) if line.startswith("| few |"))
+    assert few_row.endswith("| - | - |")
+    assert evaluation.format_table(summary).splitlines()[1].split()[-2:] == ["-", "-"]
