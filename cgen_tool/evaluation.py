@@ -216,8 +216,12 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
     return evaluate_objects(items, simulate, workers, cache, progress)
 
 
+# The entropy's ceiling, as the tables print it beside the pooled figure.
+MAX_ENTROPY = f"max ln {metrics.DIVERSITY_CLUSTERS} = {np.log(metrics.DIVERSITY_CLUSTERS):.2f}"
+
+
 def format_table(summary: dict[str, dict[str, float]]) -> str:
-    """A fixed-width table, one row per object and the overall row last."""
+    """A fixed-width table, one row per object and the overall row last, then the pooled diversity."""
     columns = [("penetration_volume", "pen cm³"), ("contact", "contact"), ("contact_2mm", "c@2mm"),
                ("simulation_displacement", "sim cm"), ("simulation_displacement_1s", "sim1s cm"),
                ("entropy", "entropy"), ("cluster_size", "clus cm")]
@@ -227,6 +231,10 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     for name, row in summary.items():
         cells = " ".join(f"{row[k]:>9.3f}" if k in row else f"{'-':>9}" for k, _ in columns)
         lines.append(f"{name:<{width}} {cells}")
+    overall = summary.get("overall", {})
+    if "entropy_pooled" in overall:
+        lines.append(f"all grasps pooled: entropy {overall['entropy_pooled']:.3f} ({MAX_ENTROPY}), "
+                     f"cluster size {overall['cluster_size_pooled']:.3f} cm")
     return "\n".join(lines)
 
 
@@ -244,7 +252,7 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
             ("contact ratio within 2 mm", "contact_2mm"),
             ("simulation displacement 0.15 s (cm, mean)", "simulation_displacement"),
             ("simulation displacement 1 s (cm, mean)", "simulation_displacement_1s"),
-            ("entropy, all grasps pooled (max ln 20 = 3.00)", "entropy_pooled"),
+            (f"entropy, all grasps pooled ({MAX_ENTROPY})", "entropy_pooled"),
             ("cluster size, all grasps pooled (cm)", "cluster_size_pooled")]
     head = "| metric | value |" + (f" {reference_name} |" if reference else "") + " ContactGen paper |"
     lines = [head, "|---|---:|" + ("---:|" if reference else "") + "---:|"]

@@ -44,6 +44,7 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     code, out, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path))
     assert code == 0, err
     assert "touching" in out and "overall" in out
+    assert "all grasps pooled: entropy 0." in out     # four grasps that agree (see below)
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["touching"]["contact"] == 1.0 and summary["away"]["contact"] == 0.0
     assert 0.0 < summary["touching"]["penetration_volume"] < 3.0
