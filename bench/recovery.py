@@ -91,10 +91,11 @@ def main() -> None:
                      "solved": [(name, mesh, solved_by_object[name]) for name, mesh, _ in truth]}
         for label, items in as_grasps.items():
             o = evaluation.evaluate_objects(items)["overall"]
+            diversity = (f", entropy {o['entropy_pooled']:.2f}, cluster size {o['cluster_size_pooled']:.2f} cm (pooled)"
+                         if "entropy_pooled" in o else "")
             print(f"{label:13s}: penetration {o['penetration_volume']:.2f} cm3, contact {o['contact']:.2f}, "
                   f"simulation displacement {o['simulation_displacement']:.2f} +- "
-                  f"{o['simulation_displacement_std']:.2f} cm, entropy {o['entropy_pooled']:.2f}, "
-                  f"cluster size {o['cluster_size_pooled']:.2f} cm (pooled)")
+                  f"{o['simulation_displacement_std']:.2f} cm{diversity}")
 
 
 if __name__ == "__main__":

@@ -44,8 +44,8 @@ def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                     simulate: bool = True) -> dict[str, object]:
     """Per-grasp penetration (cm³), contact (strict and 2 mm), simulation displacement (cm,
-    0.15 s and 1 s) and, for an object with more grasps than :data:`metrics.DIVERSITY_CLUSTERS`,
-    its diversity (entropy, cluster size in cm); the keypoints are kept for pooled diversity."""
+    0.15 s and 1 s) and the object's diversity (entropy, cluster size in cm) where
+    :func:`metrics.informative_diversity` gives one; the keypoints are kept for pooling."""
     out: dict[str, list[float]] = {k: [] for k in ("penetration_volume", "contact", "contact_2mm")}
     if simulate:
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
@@ -71,8 +71,9 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
             keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)  # diversity compares right hands
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
-    if len(grasps) > metrics.DIVERSITY_CLUSTERS:
-        result["entropy"], result["cluster_size"] = metrics.diversity(result["keypoints"])
+    diverse = metrics.informative_diversity(result["keypoints"])
+    if diverse is not None:
+        result["entropy"], result["cluster_size"] = diverse
     return result
 
 
@@ -169,7 +170,8 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
                      ) -> dict[str, dict[str, float]]:
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
-    ``cluster_size_pooled``: the papers' figures, measured over a whole test set).
+    ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
+    where :func:`metrics.informative_diversity` gives none).
 
     ``workers`` > 1 measures objects in that many processes. With a ``cache`` folder each
     object's measurements are stored there, keyed by its mesh, its grasps and the code
@@ -190,8 +192,9 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     if not per_object:
         raise CgenError("no grasps to evaluate")
     summary = metrics.summarise(per_object)
-    entropy, size = metrics.diversity(np.concatenate(pooled))
-    summary["overall"]["entropy_pooled"], summary["overall"]["cluster_size_pooled"] = entropy, size
+    diverse = metrics.informative_diversity(np.concatenate(pooled))
+    if diverse is not None:
+        summary["overall"]["entropy_pooled"], summary["overall"]["cluster_size_pooled"] = diverse
     return summary
 
 

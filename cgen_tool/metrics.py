@@ -427,9 +427,7 @@ def kmeans(
     return best[1], best[2]
 
 
-# HALO clusters a test set's grasps into 20 groups; with no more grasps than that, each is
-# its own cluster, and the entropy (ln N) and cluster size (0) describe the count, not the grasps.
-DIVERSITY_CLUSTERS = 20
+DIVERSITY_CLUSTERS = 20   # HALO's cluster count for a test set's grasps
 
 
 def diversity(keypoints: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS, seed: int = 0) -> tuple[float, float]:
@@ -455,6 +453,13 @@ def diversity(keypoints: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS, seed:
     size = float(np.linalg.norm(features - centroids[labels], axis=1).mean())
     return entropy, size
 
+
+
+def informative_diversity(keypoints: np.ndarray) -> tuple[float, float] | None:
+    """:func:`diversity` where it says something about the grasps, else None: with no more
+    than :data:`DIVERSITY_CLUSTERS` grasps each fills a cluster alone, and the entropy
+    (ln N) and cluster size (0) describe how many there are, not how they differ."""
+    return diversity(keypoints) if len(keypoints) > DIVERSITY_CLUSTERS else None
 
 # -------------------------------------------------------------------------------- recovery
 

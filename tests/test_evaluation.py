@@ -44,7 +44,6 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     code, out, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path))
     assert code == 0, err
     assert "touching" in out and "overall" in out
-    assert "all grasps pooled: entropy 0." in out     # four grasps that agree (see below)
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["touching"]["contact"] == 1.0 and summary["away"]["contact"] == 0.0
     assert 0.0 < summary["touching"]["penetration_volume"] < 3.0
@@ -52,11 +51,9 @@ def test_eval_reports_contact_and_falling(monkeypatch, capsys, tmp_path):
     # nothing holds the far box: it falls freely, about g t²/2 = 10.4 cm in 35 steps
     assert 8.0 < summary["away"]["simulation_displacement"] < 12.0
     assert summary["overall"]["contact"] == 0.5
-    # The four grasps differ only in where the hand is, which diversity leaves out: in its
-    # canonical frame they coincide to float32 rounding (~1e-6 cm), so every cluster has
-    # size ~0; K-means may still split the two placements' copies (entropy at most ln 2).
-    assert summary["overall"]["cluster_size_pooled"] < 1e-4
-    assert summary["overall"]["entropy_pooled"] <= math.log(2) + 1e-9
+    # four grasps in all, too few to fill HALO's 20 clusters: no diversity figure, pooled or not
+    assert "entropy_pooled" not in summary["overall"] and "entropy" not in summary["touching"]
+    assert "all grasps pooled" not in out
 
 
 @pytest.mark.parametrize("change, needle", [
@@ -119,9 +116,10 @@ def test_a_corrupt_or_unwritable_evaluation_cache_is_passed_over(monkeypatch, tm
     assert beside["overall"] == pytest.approx(fresh["overall"])
 
 
-def test_an_object_gets_its_own_diversity_only_with_more_grasps_than_clusters():
-    """With 20 grasps or fewer every grasp fills a cluster of its own, so an object's entropy
-    would be ln N and its cluster size 0 whatever the grasps: the tables show '-' instead."""
+def test_diversity_is_given_only_for_more_grasps_than_clusters():
+    """With 20 grasps or fewer every grasp fills a cluster of its own, so the entropy would be
+    ln N and the cluster size 0 whatever the grasps: such an object shows '-', and the pooled
+    figures come from all 50 grasps."""
     box, touching, _ = box_under_the_palm()
     rng = np.random.default_rng(0)
 
@@ -129,15 +127,17 @@ def test_an_object_gets_its_own_diversity_only_with_more_grasps_than_clusters():
         return [Grasp("right", touching.pose + rng.normal(0, 0.15, touching.pose.shape), touching.shape,
                       touching.trans) for _ in range(n)]
 
-    hand_for = evaluation.hands_by_side(HandModel.builtin("right"))
-    few = evaluation.evaluate_grasps(box, varied(metrics.DIVERSITY_CLUSTERS), hand_for, simulate=False)
-    many = evaluation.evaluate_grasps(box, varied(metrics.DIVERSITY_CLUSTERS + 10), hand_for, simulate=False)
+    summary = evaluation.evaluate_objects([("few", box, varied(metrics.DIVERSITY_CLUSTERS)),
+                                           ("many", box, varied(metrics.DIVERSITY_CLUSTERS + 10))], simulate=False)
+    few, many, overall = summary["few"], summary["many"], summary["overall"]
     assert "entropy" not in few and "cluster_size" not in few
     assert 0.0 < many["entropy"] < math.log(metrics.DIVERSITY_CLUSTERS) and many["cluster_size"] > 0.1
+    assert overall["entropy"] == pytest.approx(many["entropy"])   # the mean of the objects that have one
+    assert 0.0 < overall["entropy_pooled"] < math.log(metrics.DIVERSITY_CLUSTERS)
+    assert overall["cluster_size_pooled"] > 0.1
 
-    summary = metrics.summarise({"few": {k: v for k, v in few.items() if k != "keypoints"},
-                                 "many": {k: v for k, v in many.items() if k != "keypoints"}})
-    assert summary["overall"]["entropy"] == pytest.approx(many["entropy"])   # the mean of those that have one
     few_row = next(line for line in evaluation.markdown_table(summary) if line.startswith("| few |"))
     assert few_row.endswith("| - | - |")
-    assert evaluation.format_table(summary).splitlines()[1].split()[-2:] == ["-", "-"]
+    table = evaluation.format_table(summary).splitlines()
+    assert table[1].split()[-2:] == ["-", "-"]
+    assert table[-1].startswith(f"all grasps pooled: entropy {overall['entropy_pooled']:.3f}")

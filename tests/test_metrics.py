@@ -169,6 +169,16 @@ def test_identical_grasps_have_zero_entropy_and_size(rest_keypoints: np.ndarray)
     assert size == pytest.approx(0.0, abs=1e-9)
 
 
+
+def test_diversity_leaves_out_where_the_hand_is(rest_keypoints: np.ndarray):
+    """One hand pose placed 30 ways around an object is one grasp shape, not 30."""
+    rng = np.random.default_rng(3)
+    turns = Rotation.random(30, random_state=rng).as_matrix()
+    placed = np.einsum("nij,kj->nki", turns, rest_keypoints) + rng.normal(scale=0.1, size=(30, 1, 3))
+    _, size = metrics.diversity(placed)
+    assert size < 1e-4
+
+
 def _separated_groups(rest_keypoints: np.ndarray, groups: int, spread_cm: float) -> np.ndarray:
     """``groups`` well-separated grasps, each as a pair ±``spread_cm`` apart on the pinky tip."""
     rng = np.random.default_rng(7)
