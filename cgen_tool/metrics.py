@@ -454,12 +454,12 @@ def diversity(keypoints: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS, seed:
     return entropy, size
 
 
-
 def informative_diversity(keypoints: np.ndarray) -> tuple[float, float] | None:
     """:func:`diversity` where it says something about the grasps, else None: with no more
     than :data:`DIVERSITY_CLUSTERS` grasps each fills a cluster alone, and the entropy
     (ln N) and cluster size (0) describe how many there are, not how they differ."""
     return diversity(keypoints) if len(keypoints) > DIVERSITY_CLUSTERS else None
+
 
 # -------------------------------------------------------------------------------- recovery
 

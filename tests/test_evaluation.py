@@ -134,6 +134,7 @@ def test_diversity_is_given_only_for_more_grasps_than_clusters():
     assert 0.0 < many["entropy"] < math.log(metrics.DIVERSITY_CLUSTERS) and many["cluster_size"] > 0.1
     assert overall["entropy"] == pytest.approx(many["entropy"])   # the mean of the objects that have one
     assert 0.0 < overall["entropy_pooled"] < math.log(metrics.DIVERSITY_CLUSTERS)
+    assert overall["entropy_pooled"] != pytest.approx(many["entropy"])   # the few are pooled too
     assert overall["cluster_size_pooled"] > 0.1
 
     few_row = next(line for line in evaluation.markdown_table(summary) if line.startswith("| few |"))

@@ -169,7 +169,6 @@ def test_identical_grasps_have_zero_entropy_and_size(rest_keypoints: np.ndarray)
     assert size == pytest.approx(0.0, abs=1e-9)
 
 
-
 def test_diversity_leaves_out_where_the_hand_is(rest_keypoints: np.ndarray):
     """One hand pose placed 30 ways around an object is one grasp shape, not 30."""
     rng = np.random.default_rng(3)
