@@ -47,8 +47,8 @@ bench: $(STAMP) sysdeps
 	$(PY) bench/render.py
 	$(PY) bench/generate.py
 
-# The training data and the shipped model, rebuilt from scratch: 15-25 h of synthesis
-# and 4 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
+# The training data and the shipped model, rebuilt from scratch: 23 h of synthesis
+# and about 6 h of training on 2 cores. Every step resumes where it stopped; rerun to continue.
 # The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
 # and training writes its last.pt / best.pt there (~5 MB), so a fresh checkout continues
 # a run instead of starting it again.
