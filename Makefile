@@ -48,9 +48,9 @@ bench: $(STAMP) sysdeps
 	$(PY) bench/generate.py
 
 # The training data and the shipped model, rebuilt from scratch: 23 h of synthesis
-# and about 4.5 h of training on 2 cores (13 min an epoch). Every step resumes where it stopped; rerun to continue.
+# and about 4 h of training on 2 cores (690-774 s an epoch). Every step resumes where it stopped; rerun to continue.
 # The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
-# and training writes its last.pt / best.pt there (~5 MB), so a fresh checkout continues
+# and training writes its last.pt / best.pt there (3.6 MB each), so a fresh checkout continues
 # a run instead of starting it again.
 DATA ?= data
 dataset: $(STAMP) sysdeps
