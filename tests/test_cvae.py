@@ -283,25 +283,27 @@ def test_locking_the_contact_code(trained):
     g = torch.Generator().manual_seed(1)
     free_c, free_p, free_d, _ = model.sample(obj, 8, generator=g)
     c, p, d, latents = model.sample(obj, 8, generator=g, lock="contact")
-    # the contact decoder sees only the object and z_c: one shared code, one contact map
-    assert torch.equal(c, c[:1].expand_as(c))
+    # the contact decoder sees only the object and z_c: one shared code, one contact map.
+    # Equal up to rounding, not bit for bit: CPU matmul kernels may round rows of a batch,
+    # or batches of different sizes, differently.
+    assert torch.allclose(c, c[:1].expand_as(c), atol=1e-6)
     assert torch.equal(latents["contact"], latents["contact"][:1].expand(8, 16))
     assert float(free_c.std(0).mean()) > 0.02                     # the free contact maps do vary
-    assert float(c.std(0).mean()) == 0.0
+    assert float(c.std(0).mean()) < 1e-6
     # the later maps still vary with their own codes
     assert not torch.equal(p, p[:1].expand_as(p))
     assert not torch.equal(d, d[:1].expand_as(d))
     assert not torch.equal(latents["part"], latents["part"][:1].expand(8, 16))
     # reusing a code reproduces its contact map
     again, *_ = model.sample(obj, 3, generator=g, lock="contact", locked_latents={"contact": latents["contact"][0]})
-    assert torch.equal(again, c[:3])
+    assert torch.allclose(again, c[:3], atol=1e-6)
 
 
 def test_locking_contact_and_part_codes(trained):
     model, _, obj = trained
     g = torch.Generator().manual_seed(2)
     c, p, d, latents = model.sample(obj, 8, generator=g, lock="contact+part")
-    assert torch.equal(c, c[:1].expand_as(c)) and torch.equal(p, p[:1].expand_as(p))
+    assert torch.allclose(c, c[:1].expand_as(c), atol=1e-6) and torch.equal(p, p[:1].expand_as(p))
     assert not torch.equal(d, d[:1].expand_as(d))                 # only the direction code is fresh
     free = model.sample(obj, 8, generator=g, lock="contact", locked_latents=latents)[2]
     spread_free = float((free - free.mean(0)).norm(dim=-1).mean())
