@@ -49,7 +49,7 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
     monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
     far = 0.5   # metres along z: no overlap with the box
     grasps = [hand_centred_at(hands, [0.0, y, far]) for y in (0.10, 0.01, 0.05, 0.02)]   # 10, 1, 5, 2 cm
-    kept = selection.keep_holding(box(), grasps, 2, hands.get)
+    kept = selection.keep_holding(box(), grasps, 2, hands.get, spread_weight=0.0)
     assert kept == [grasps[1], grasps[3]]
     np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [10, 1, 5, 2], atol=1e-4)
     # the volume is measured only while it can change the choice: not for the 5 and 10 cm ones
@@ -61,7 +61,36 @@ def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
     monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
     through = hand_centred_at(hands, [0.0, 0.0, 0.0])       # "holds" perfectly, through the box
     beside = hand_centred_at(hands, [0.0, 0.01, 0.5])       # moves 1 cm, touches nothing
-    kept = selection.keep_holding(box(), [through, beside], 1, hands.get)
+    kept = selection.keep_holding(box(), [through, beside], 1, hands.get, spread_weight=0.0)
     volume = through.scores["penetration_volume_cm3"]
     assert 1.0 / selection.PENETRATION_WEIGHT_CM < volume < 64.0     # more than 1 cm's worth, less than the box
     assert kept == [beside]
+
+
+def flexed(grasp: Grasp, degrees: float) -> Grasp:
+    """``grasp`` with every finger joint bent by ``degrees`` about its local z axis."""
+    pose = grasp.pose.copy()
+    pose[3:].reshape(15, 3)[:, 2] = np.radians(degrees)
+    return Grasp(grasp.side, pose, grasp.shape, grasp.trans)
+
+
+def test_a_different_hand_beats_a_near_copy_of_a_kept_one(monkeypatch, hands):
+    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
+    far = 0.5
+    best, copy = (hand_centred_at(hands, [0.0, y, far]) for y in (0.010, 0.011))    # 1.0 and 1.1 cm
+    other = flexed(hand_centred_at(hands, [0.0, 0.015, far]), 40.0)                  # about 1.5 cm
+    features = selection.pose_features([best, copy, other], hands.get)
+    apart = float(np.linalg.norm(features[2] - features[0]))
+    assert float(np.linalg.norm(features[1] - features[0])) < 1e-6 < 2.0 < apart  # same pose; a bent one, cm apart
+    assert selection.keep_holding(box(), [best, copy, other], 2, hands.get, spread_weight=0.0) == [best, copy]
+    assert selection.keep_holding(box(), [best, copy, other], 2, hands.get, spread_weight=0.3) == [best, other]
+    # a small weight does not buy a much worse hold
+    assert selection.keep_holding(box(), [best, copy, other], 2, hands.get, spread_weight=0.01) == [best, copy]
+
+
+def test_the_spread_choice_is_greedy_on_score_less_distance():
+    scores = np.array([1.0, 1.0, 2.0, 0.5])
+    features = np.array([[0.0], [0.1], [10.0], [0.0]])
+    assert list(selection.spread_choice(scores, features, 2, 0.0)) == [3, 0]
+    assert list(selection.spread_choice(scores, features, 2, 0.5)) == [3, 2]       # 2 - 5 beats 1 - 0.05
+    assert list(selection.spread_choice(scores, features, 3, 0.5)) == [3, 2, 1]

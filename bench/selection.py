@@ -1,0 +1,91 @@
+"""Benchmark: which 20 of 40 solved candidates should generation keep?
+
+    python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10] \
+        [--weights 0.1 0.3 1.0] [--work data/selection_bench]
+
+VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
+val``). For each of its first ``--objects`` objects, 40 candidates are sampled and
+solved once (``cgen-tool generate``'s pipeline with every candidate kept; stored under
+``--work``, so a rerun only re-selects). Then 20 are chosen in several ways and each
+choice is measured with :mod:`cgen_tool.evaluation`:
+
+- ``first 20``: the model's raw samples, no choice;
+- ``hold``: the best holding (``spread_weight`` 0);
+- ``spread w``: the greedy hold-and-spread choice with ``spread_weight`` w
+  (:data:`cgen_tool.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
+- ``synthesised``: the same objects' training-engine grasps, the reference.
+
+It prints one row per choice: penetration volume, contact ratio, simulation
+displacement and the pooled entropy and cluster size, the figures the issue's targets
+are set in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cgen_tool import dataset, evaluation, selection
+from cgen_tool.generation import GenerateRequest, default_model_path, generate_grasps, load_generator
+from cgen_tool.grasp import Grasp
+from cgen_tool.hand_model import HandModel, hands_by_side
+from cgen_tool.paths import cache_dir
+from cgen_tool.solver import ContactSolver
+
+KEEP, CANDIDATES = 20, 40
+
+
+def solved_candidates(mesh, work: Path, name: str, model, solver) -> list[Grasp]:
+    path = work / dataset.file_name(name)
+    if path.exists():
+        with np.load(path) as data:
+            return [Grasp("right", p, s, t) for p, s, t in zip(data["pose"], data["shape"], data["trans"])]
+    started = time.perf_counter()
+    grasps = generate_grasps(mesh, model, solver, GenerateRequest(samples=CANDIDATES, candidates=1.0, seed=0))
+    np.savez(path, pose=np.stack([g.pose for g in grasps]), shape=np.stack([g.shape for g in grasps]),
+             trans=np.stack([g.trans for g in grasps]))
+    print(f"{name}: {len(grasps)} candidates solved in {time.perf_counter() - started:.1f} s", flush=True)
+    return grasps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("validation", type=Path)
+    parser.add_argument("--model", type=Path, default=default_model_path())
+    parser.add_argument("--objects", type=int, default=10)
+    parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
+    parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.work.mkdir(parents=True, exist_ok=True)
+
+    model, hand = load_generator(args.model), HandModel.builtin("right")
+    solver, hand_for = ContactSolver(hand), hands_by_side(hand)
+    pools = []
+    for name, mesh, reference in itertools.islice(dataset.object_grasps(args.validation, KEEP), args.objects):
+        grasps = solved_candidates(mesh, args.work, name, model, solver)
+        scores = selection.hold_scores(mesh, grasps, hand_for)
+        pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, hand_for), reference))
+
+    choices = {"first 20": lambda scores, features: np.arange(KEEP),
+               "hold": lambda scores, features: selection.spread_choice(scores, features, KEEP, 0.0)}
+    for w in args.weights:
+        choices[f"spread {w:g}"] = lambda scores, features, w=w: selection.spread_choice(scores, features, KEEP, w)
+    rows = {label: [(name, mesh, [grasps[i] for i in np.sort(pick(scores, features))])
+                    for name, mesh, grasps, scores, features, _ in pools] for label, pick in choices.items()}
+    rows["synthesised"] = [(name, mesh, reference) for name, mesh, _, _, _, reference in pools]
+
+    print(f"{'choice':>12} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'cluster cm':>11}")
+    for label, items in rows.items():
+        o = evaluation.evaluate_objects(items, cache=cache_dir() / "evaluation")["overall"]
+        print(f"{label:>12} {o['penetration_volume']:8.2f} {o['contact']:8.2f} {o['simulation_displacement']:7.2f} "
+              f"{o['entropy_pooled']:8.3f} {o['cluster_size_pooled']:11.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
