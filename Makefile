@@ -48,10 +48,10 @@ bench: $(STAMP) sysdeps
 	$(PY) bench/generate.py
 
 # The training data and the shipped model, rebuilt from scratch: 23 h of synthesis
-# and about 4 h of training on 2 cores (690-774 s an epoch). Every step resumes where it stopped; rerun to continue.
+# and about 3 h of training on 2 cores (14 epochs, 690-774 s each on free cores). Every step resumes where it stopped; rerun to continue.
 # The synthesised grasps are also saved to checkpoints/ (committable, ~3 kB an object),
-# and training writes its last.pt / best.pt there (3.6 MB each), so a fresh checkout continues
-# a run instead of starting it again.
+# training writes its last.pt / best.pt there (3.6 MB each) and the model report its generated
+# grasps, so a fresh checkout continues a run instead of starting it again.
 DATA ?= data
 dataset: $(STAMP) sysdeps
 	$(VENV)/bin/cgen-tool synth --out $(DATA)/synth --objects train:2199 --per-object 12 --workers 2 \
@@ -62,9 +62,9 @@ dataset: $(STAMP) sysdeps
 
 model: dataset
 	$(VENV)/bin/cgen-tool maps $(DATA)/synth --out $(DATA)/maps.npz
-	$(VENV)/bin/cgen-tool train --data $(DATA)/maps.npz --out checkpoints/train --epochs 20 --points 1024 \
+	$(VENV)/bin/cgen-tool train --data $(DATA)/maps.npz --out checkpoints/train --epochs 14 --points 1024 \
 	  --threads 2 --export model/contactgen_cpu.pt
-	$(PY) scripts/model_report.py $(DATA)/synth_val --work $(DATA)/model_eval
+	$(PY) scripts/model_report.py $(DATA)/synth_val --work checkpoints/model_eval
 
 # Rebuild the shipped hand asset from anny (installed by the dev extras).
 hand-asset: $(STAMP)

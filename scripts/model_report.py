@@ -10,8 +10,9 @@ compares with (the cluster size of generated grasps should be at least theirs). 
 each object ``--per-object`` grasps are generated (sampled maps, solved) and both sets
 are measured with :mod:`cgen_tool.evaluation`, beside the ContactGen paper's figures.
 Objects are generated and measured ``--workers`` at a time. Generated grasps are kept
-under ``--work`` and the measurements in the evaluation cache, so an interrupted run
-resumes, and the synthesised grasps already measured by ``dataset_report.py`` are not
+under ``--work`` (in a subfolder named by what made them: the model file, the request,
+the package's code and presets, the hand asset) and the measurements in the evaluation
+cache, so an interrupted run resumes, a changed model or code starts afresh, and the synthesised grasps already measured by ``dataset_report.py`` are not
 measured again. The contact sheet shows 16 generated grasps drawn at random, two views each.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import hashlib
 import multiprocessing
 import sys
 import time
@@ -33,13 +35,27 @@ sys.path.insert(0, str(ROOT))
 
 from dataset_report import grasp_views, positive_int, progress_bar  # noqa: E402
 
+import cgen_tool  # noqa: E402
 from cgen_tool import dataset, evaluation, render  # noqa: E402
 from cgen_tool.atomic import atomic_write  # noqa: E402
 from cgen_tool.generation import GenerateRequest, default_model_path, generate_grasps, load_generator  # noqa: E402
 from cgen_tool.grasp import Grasp  # noqa: E402
+from cgen_tool.hand_asset import BUILTIN_ASSET  # noqa: E402
 from cgen_tool.hand_model import HandModel  # noqa: E402
-from cgen_tool.paths import cache_dir  # noqa: E402
+from cgen_tool.paths import cache_dir, model_dir, presets_dir  # noqa: E402
 from cgen_tool.solver import ContactSolver  # noqa: E402
+
+
+def generation_key(model: Path, request: GenerateRequest) -> str:
+    """A digest of everything generated grasps depend on besides the object, so that grasps
+    stored by an earlier run are reused only when the same model, request and code made them."""
+    digest = hashlib.sha256(Path(model).read_bytes())
+    digest.update(repr(request).encode())
+    package = Path(cgen_tool.__file__).parent
+    for path in sorted(package.glob("*.py")) + sorted(presets_dir().rglob("*.json")) + [model_dir() / BUILTIN_ASSET]:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def read_generated(path: Path) -> tuple[list[Grasp], float] | None:
@@ -109,10 +125,11 @@ def main() -> None:
     parser.add_argument("--workers", type=positive_int, default=2, help="objects generated and measured at once")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    args.work.mkdir(parents=True, exist_ok=True)
 
     request = GenerateRequest(samples=args.per_object, seed=args.seed, preset=args.preset, candidates=args.candidates)
-    results = generate_all(args.validation, args.work, args.model, request, args.workers)
+    work = args.work / generation_key(args.model, request)
+    work.mkdir(parents=True, exist_ok=True)
+    results = generate_all(args.validation, work, args.model, request, args.workers)
     objects = [(name, mesh, grasps) for name, mesh, grasps, _, _ in results]
     references = [(name, mesh, reference) for name, mesh, _, _, reference in results]
     seconds = [spent for _, _, _, spent, _ in results]
