@@ -1,7 +1,7 @@
 """Benchmark: which 20 of 40 solved candidates should generation keep?
 
     python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10] \
-        [--weights 0.1 0.3 1.0] [--work data/selection_bench]
+        [--weights 0.1 0.3 1.0] [--work data/selection_bench] [--workers 1]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
 val``). For each of its first ``--objects`` objects, 40 candidates are sampled and
@@ -60,6 +60,7 @@ def main() -> None:
     parser.add_argument("--objects", type=int, default=10)
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
     parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))
+    parser.add_argument("--workers", type=int, default=1, help="objects measured at once")
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -82,7 +83,7 @@ def main() -> None:
 
     print(f"{'choice':>12} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'cluster cm':>11}")
     for label, items in rows.items():
-        o = evaluation.evaluate_objects(items, cache=cache_dir() / "evaluation")["overall"]
+        o = evaluation.evaluate_objects(items, workers=args.workers, cache=cache_dir() / "evaluation")["overall"]
         print(f"{label:>12} {o['penetration_volume']:8.2f} {o['contact']:8.2f} {o['simulation_displacement']:7.2f} "
               f"{o['entropy_pooled']:8.3f} {o['cluster_size_pooled']:11.2f}", flush=True)
 
