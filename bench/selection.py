@@ -42,13 +42,12 @@ KEEP, CANDIDATES = 20, 40
 
 def solved_candidates(mesh, work: Path, name: str, model, solver) -> list[Grasp]:
     path = work / dataset.file_name(name)
-    if path.exists():
-        with np.load(path) as data:
-            return [Grasp("right", p, s, t) for p, s, t in zip(data["pose"], data["shape"], data["trans"])]
+    stored = dataset.read_grasp_arrays(path)
+    if stored is not None:
+        return stored[0]
     started = time.perf_counter()
     grasps = generate_grasps(mesh, model, solver, GenerateRequest(samples=CANDIDATES, candidates=1.0, seed=0))
-    np.savez(path, pose=np.stack([g.pose for g in grasps]), shape=np.stack([g.shape for g in grasps]),
-             trans=np.stack([g.trans for g in grasps]))
+    dataset.write_grasp_arrays(path, grasps)
     print(f"{name}: {len(grasps)} candidates solved in {time.perf_counter() - started:.1f} s", flush=True)
     return grasps
 

@@ -486,6 +486,26 @@ def iter_objects(out_dir: Path) -> Iterator[dict[str, Any]]:
             yield read_object(Path(out_dir) / record["file"])
 
 
+def write_grasp_arrays(path: Path, grasps: list["Grasp"], **extra: float) -> None:
+    """Right-hand grasps as ``pose``, ``shape`` and ``trans`` arrays (and ``extra`` values)
+    in one ``.npz``, whole or not at all: how generated grasps are kept between runs."""
+    with atomic_write(path) as handle:
+        np.savez(handle, pose=np.stack([g.pose for g in grasps]), shape=np.stack([g.shape for g in grasps]),
+                 trans=np.stack([g.trans for g in grasps]), **extra)
+
+
+def read_grasp_arrays(path: Path) -> tuple[list["Grasp"], dict[str, np.ndarray]] | None:
+    """The grasps :func:`write_grasp_arrays` stored at ``path`` and its extra values, or
+    None when nothing is stored there."""
+    from .grasp import Grasp
+
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        grasps = [Grasp("right", p, s, t) for p, s, t in zip(data["pose"], data["shape"], data["trans"])]
+        return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans")}
+
+
 def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[Grasp]]]:
     """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation`:
     the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""

@@ -58,21 +58,6 @@ def generation_key(model: Path, request: GenerateRequest) -> str:
     return digest.hexdigest()[:16]
 
 
-def read_generated(path: Path) -> tuple[list[Grasp], float] | None:
-    """An object's generated grasps and the seconds they took, if an earlier run stored them."""
-    if not path.exists():
-        return None
-    with np.load(path) as data:
-        grasps = [Grasp("right", p, s, t) for p, s, t in zip(data["pose"], data["shape"], data["trans"])]
-        return grasps, float(data["seconds"])
-
-
-def write_generated(path: Path, grasps: list[Grasp], seconds: float) -> None:
-    with atomic_write(path) as handle:
-        np.savez(handle, pose=np.stack([g.pose for g in grasps]), shape=np.stack([g.shape for g in grasps]),
-                 trans=np.stack([g.trans for g in grasps]), seconds=seconds)
-
-
 _WORKER: dict[str, object] = {}   # per worker process: the model and solver it generates with
 
 
@@ -94,7 +79,8 @@ def generate_all(validation: Path, work: Path, model: Path, request: GenerateReq
     soon as they are made, so an interrupted run resumes."""
     objects = list(dataset.object_grasps(validation, request.samples))
     path = {name: work / dataset.file_name(name) for name, _, _ in objects}
-    made = {name: read_generated(path[name]) for name in path}
+    stored = {name: dataset.read_grasp_arrays(path[name]) for name in path}
+    made = {name: None if got is None else (got[0], float(got[1]["seconds"])) for name, got in stored.items()}
     todo = [(name, mesh) for name, mesh, _ in objects if made[name] is None]
     if todo:
         pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
@@ -104,7 +90,8 @@ def generate_all(validation: Path, work: Path, model: Path, request: GenerateReq
             for future in tqdm(cf.as_completed(futures), total=len(futures), desc="generate", unit="object"):
                 name = futures[future]
                 made[name] = future.result()
-                write_generated(path[name], *made[name])
+                grasps, seconds = made[name]
+                dataset.write_grasp_arrays(path[name], grasps, seconds=seconds)
         finally:       # on an error or Ctrl-C, do not wait for the objects still queued
             pool.shutdown(cancel_futures=True)
     return [(name, mesh, *made[name], reference) for name, mesh, reference in objects]

@@ -185,3 +185,19 @@ def test_console_script_prints_only_the_error_line(tmp_path):
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: cannot read PLY file"), result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp_path, monkeypatch, tiny_model):
+    from cgen_tool.generation import GenerateRequest
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    from model_report import generation_key
+
+    request = GenerateRequest(samples=20, seed=0)
+    key = generation_key(tiny_model, request)
+    assert len(key) == 16 and generation_key(tiny_model, GenerateRequest(samples=20, seed=0)) == key
+    assert generation_key(tiny_model, GenerateRequest(samples=20, seed=1)) != key
+    assert generation_key(tiny_model, GenerateRequest(samples=20, seed=0, candidates=1.5)) != key
+    other = tmp_path / "other.pt"
+    other.write_bytes(Path(tiny_model).read_bytes() + b"\0")
+    assert generation_key(other, request) != key

@@ -326,3 +326,21 @@ def test_objects_resolve_from_splits_counts_entries_and_files(tmp_path):
                          ("nonsense", "not a split (train, val), a library entry or a mesh file")):
         with pytest.raises(CgenError, match=re.escape(f"--objects {item}: {needle}")):
             dataset.resolve_objects([item])
+
+
+def test_grasp_arrays_read_back_what_was_written_and_nothing_when_absent(tmp_path):
+    from cgen_tool.grasp import Grasp
+
+    rng = np.random.default_rng(3)
+    grasps = [Grasp("right", rng.normal(size=48), rng.normal(size=10), rng.normal(size=3)) for _ in range(4)]
+    path = tmp_path / "mug.npz"
+    assert dataset.read_grasp_arrays(path) is None
+    dataset.write_grasp_arrays(path, grasps, seconds=2.5)
+    back, extra = dataset.read_grasp_arrays(path)
+    assert [g.side for g in back] == ["right"] * 4
+    for a, b in zip(grasps, back):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.shape, b.shape)
+        np.testing.assert_array_equal(a.trans, b.trans)
+    assert float(extra["seconds"]) == 2.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mug.npz"]   # no temporary file left behind
