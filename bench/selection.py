@@ -1,7 +1,7 @@
 """Benchmark: which 20 of 40 solved candidates should generation keep?
 
     python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10] \
-        [--weights 0.1 0.3 1.0] [--work data/selection_bench] [--workers 1]
+        [--weights 0.1 0.3 1.0] [--pools 40] [--work data/selection_bench] [--workers 1]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
 val``). For each of its first ``--objects`` objects, 40 candidates are sampled and
@@ -13,6 +13,8 @@ choice is measured with :mod:`cgen_tool.evaluation`:
 - ``hold``: the best holding (``spread_weight`` 0);
 - ``spread w``: the greedy hold-and-spread choice with ``spread_weight`` w
   (:data:`cgen_tool.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
+- ``spread w of n``: the same from the first n candidates only, for each n in
+  ``--pools`` below 40: what solving fewer candidates (``--candidates n/20``) would keep;
 - ``synthesised``: the same objects' training-engine grasps, the reference.
 
 It prints one row per choice: penetration volume, contact ratio, simulation
@@ -58,6 +60,8 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=default_model_path())
     parser.add_argument("--objects", type=int, default=10)
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
+    parser.add_argument("--pools", type=int, nargs="*", default=[CANDIDATES],
+                        help="candidates chosen from (the first n of the 40 solved)")
     parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))
     parser.add_argument("--workers", type=int, default=1, help="objects measured at once")
     args = parser.parse_args()
@@ -74,8 +78,9 @@ def main() -> None:
 
     choices = {"first 20": lambda scores, features: np.arange(KEEP),
                "hold": lambda scores, features: selection.spread_choice(scores, features, KEEP, 0.0)}
-    for w in args.weights:
-        choices[f"spread {w:g}"] = lambda scores, features, w=w: selection.spread_choice(scores, features, KEEP, w)
+    for n, w in itertools.product(sorted(args.pools, reverse=True), args.weights):
+        label = f"spread {w:g}" + (f" of {n}" if n < CANDIDATES else "")
+        choices[label] = lambda scores, features, w=w, n=n: selection.spread_choice(scores[:n], features[:n], KEEP, w)
     rows = {label: [(name, mesh, [grasps[i] for i in np.sort(pick(scores, features))])
                     for name, mesh, grasps, scores, features, _ in pools] for label, pick in choices.items()}
     rows["synthesised"] = [(name, mesh, reference) for name, mesh, _, _, _, reference in pools]

@@ -17,6 +17,7 @@ metric clusters (:func:`cgen_tool.metrics.canonical_keypoints`).
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Callable
 
 import numpy as np
@@ -42,32 +43,48 @@ SPREAD_WEIGHT_PER_CM = 0.3
 
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
-                keep: int | None = None) -> np.ndarray:
+                processes: int | None = None) -> np.ndarray:
     """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
-    lower is better; each grasp gets a ``sim_displacement_cm`` score, and a
-    ``penetration_volume_cm3`` one where it was measured. With ``keep``, the volume (the
-    costly part) is measured only while it can still decide which ``keep`` grasps are
-    best, and the others read +inf. An open mesh has no inside: the drop test alone ranks."""
+    lower is better; each grasp gets ``sim_displacement_cm`` and ``penetration_volume_cm3``
+    scores. An open mesh has no inside: the drop test alone ranks. The drop tests run in
+    ``processes`` forked workers (default: as many as torch has threads), since pybullet
+    holds the interpreter while it steps."""
     faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
-    vertices = []
-    with torch.no_grad():
-        for grasp in grasps:
-            vertices.append(posed_hand(grasp, hand_for(grasp.side)).vertices[0].numpy().astype(np.float64))
+    vertices = [posed_hand(g, hand_for(g.side)).vertices[0].numpy().astype(np.float64) for g in grasps]
+    hands = [(v, faces[g.side]) for g, v in zip(grasps, vertices)]
     with metrics.DropTest(obj.vertices, obj.faces) as drop:
-        moved = np.array([drop.displacement(v, faces[g.side], (35,), metrics.GRAVITY)[0] for g, v in zip(grasps, vertices)])
-    scores = np.full(len(grasps), np.inf)
-    for i in np.argsort(moved, kind="stable"):
-        grasps[i].scores["sim_displacement_cm"] = float(moved[i])
-        if keep is not None and np.sum(scores <= moved[i]) >= keep:
-            continue    # penetration only adds: this one cannot beat the best `keep` any more
+        moved = _drop_distances(drop, hands, torch.get_num_threads() if processes is None else processes)
+    scores = np.empty(len(grasps))
+    for i, (grasp, (v, f)) in enumerate(zip(grasps, hands)):
         try:
-            volume = metrics.penetration_volume(vertices[i], faces[grasps[i].side], obj.vertices, obj.faces,
-                                                voxel=RANKING_VOXEL_M)
+            volume = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
         except ValueError:
             volume = 0.0
-        grasps[i].scores["penetration_volume_cm3"] = float(volume)
+        grasp.scores["sim_displacement_cm"] = float(moved[i])
+        grasp.scores["penetration_volume_cm3"] = float(volume)
         scores[i] = moved[i] + PENETRATION_WEIGHT_CM * volume
     return scores
+
+
+_DROPPING: dict[str, metrics.DropTest] = {}   # in each forked worker of _drop_distances: its object
+
+
+def _start_dropping(drop: metrics.DropTest) -> None:
+    _DROPPING["drop"] = drop
+
+
+def _dropped(hand: tuple[np.ndarray, np.ndarray]) -> float:
+    return _DROPPING["drop"].displacement(*hand, (35,), metrics.GRAVITY)[0]
+
+
+def _drop_distances(drop: metrics.DropTest, hands: list[tuple[np.ndarray, np.ndarray]], processes: int) -> np.ndarray:
+    """``[K]`` displacement (cm) of the object dropped into each ``(vertices, faces)`` hand.
+    Forked workers inherit ``drop`` (its decomposed object) instead of decomposing again;
+    a daemonic process (a pool's worker) may not fork, and tests serially."""
+    if processes < 2 or len(hands) < 2 or multiprocessing.current_process().daemon:
+        return np.array([drop.displacement(*hand, (35,), metrics.GRAVITY)[0] for hand in hands])
+    with multiprocessing.get_context("fork").Pool(min(processes, len(hands)), _start_dropping, (drop,)) as pool:
+        return np.array(pool.map(_dropped, hands, chunksize=1))
 
 
 def pose_features(grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> np.ndarray:
@@ -100,9 +117,5 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     in their original order; all of them when there are no more than ``keep``."""
     if keep >= len(grasps):
         return list(grasps)
-    if spread_weight == 0:
-        scores = hold_scores(obj, grasps, hand_for, keep)
-        return [grasps[i] for i in np.sort(np.argsort(scores, kind="stable")[:keep])]
-    scores = hold_scores(obj, grasps, hand_for)
-    chosen = spread_choice(scores, pose_features(grasps, hand_for), keep, spread_weight)
+    chosen = spread_choice(hold_scores(obj, grasps, hand_for), pose_features(grasps, hand_for), keep, spread_weight)
     return [grasps[i] for i in np.sort(chosen)]

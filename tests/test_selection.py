@@ -52,9 +52,16 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
     kept = selection.keep_holding(box(), grasps, 2, hands.get, spread_weight=0.0)
     assert kept == [grasps[1], grasps[3]]
     np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [10, 1, 5, 2], atol=1e-4)
-    # the volume is measured only while it can change the choice: not for the 5 and 10 cm ones
-    assert [g.scores.get("penetration_volume_cm3") for g in grasps] == [None, 0.0, None, 0.0]
+    assert [g.scores["penetration_volume_cm3"] for g in grasps] == [0.0] * 4   # far from the box
     assert selection.keep_holding(box(), grasps, 5, hands.get) == grasps              # nothing to choose
+
+
+def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypatch, hands):
+    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)   # forked workers inherit the stand-in
+    grasps = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.10, 0.01, 0.05, 0.02, 0.03)]
+    serial = selection.hold_scores(box(), grasps, hands.get, processes=1)
+    np.testing.assert_allclose(serial, [10, 1, 5, 2, 3], atol=1e-4)
+    np.testing.assert_array_equal(selection.hold_scores(box(), grasps, hands.get, processes=2), serial)
 
 
 def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
