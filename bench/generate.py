@@ -54,9 +54,11 @@ def current_rss_mib() -> float:
 
 
 def clock() -> tuple[float, float]:
-    """(wall, CPU) seconds now. CPU time (all threads) says what a stage costs even when
-    other jobs share the cores and stretch the wall time."""
-    return time.perf_counter(), time.process_time()
+    """(wall, CPU) seconds now. CPU time (all threads, and the worker processes that have
+    finished: the selection's drop tests) says what a stage costs even when other jobs
+    share the cores and stretch the wall time."""
+    t = os.times()
+    return time.perf_counter(), t.user + t.system + t.children_user + t.children_system
 
 
 @dataclass

@@ -29,17 +29,18 @@ from .grasp import Grasp, ObjectMesh
 from .hand_asset import MIRROR
 from .hand_model import HandModel
 
-# cm of drop-test displacement one cm³ of penetration costs. Measured with the first
-# model on 10 validation objects, 10 kept of 20: 0.1 keeps the most holding grasps
-# (2.19 cm, 2.72 cm³), 0.5 the least penetrating (2.44 cm, 1.77 cm³); 0.3 balances them.
-PENETRATION_WEIGHT_CM = 0.3
+# cm of drop-test displacement one cm³ of penetration costs. Measured with the shipped
+# model and solver preset on 10 validation objects, 20 kept of 40 (spread weight 0.5):
+# 0.3 gives 2.58 cm³ and 1.15 cm, 0.6 gives 1.95 cm³ and 1.43 cm. Displacement has the
+# larger margin to its target (2.2 cm against 2.7 cm³), so penetration weighs more.
+PENETRATION_WEIGHT_CM = 0.6
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
-# canonical keypoints). Measured with the epoch-10 model on 10 validation objects, 20 kept
-# of 40: 0 (hold alone) gives entropy 2.78, cluster size 4.26 cm, 2.02 cm³, 1.11 cm;
-# 0.3 gives 2.86, 4.38 cm, 1.99 cm³, 1.14 cm; 1.0 gives 2.81, 4.56 cm, 2.36 cm³, 1.19 cm.
-SPREAD_WEIGHT_PER_CM = 0.3
+# canonical keypoints). Measured as above: 0 (hold alone) gives entropy 2.83 and cluster
+# size 4.16 cm, 0.5 gives 2.85 and 4.37 cm, 1.0 gives 2.80 and 4.39 cm at more penetration
+# (1.86, 1.95, 1.96 cm³); the synthesised grasps on those objects: 2.87 and 4.27 cm.
+SPREAD_WEIGHT_PER_CM = 0.5
 
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
