@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from trimesh.exchange.gltf import export_glb
-from trimesh.exchange.obj import export_obj
 from trimesh.exchange.ply import export_ply
 
 from cgen_tool.atomic import atomic_write
@@ -33,7 +32,17 @@ MeshArrays = tuple[np.ndarray, np.ndarray, np.ndarray | None]   # (vertices [V, 
 
 
 def _obj_bytes(mesh: trimesh.Trimesh) -> bytes:
-    return export_obj(mesh, include_normals=True, include_color=True, include_texture=False, header="cgen-tool").encode("utf-8")
+    """What trimesh's OBJ exporter writes for a coloured mesh with normals, formatted in
+    one pass (about half its time: a batch writes two meshes a grasp)."""
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    table = vertices
+    if mesh.visual.kind == "vertex":
+        table = np.hstack([vertices, np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0])
+    text = ["# cgen-tool\n",
+            ("v" + " %.8f" * table.shape[1] + "\n") * len(table) % tuple(table.ravel()),
+            "vn %.8f %.8f %.8f\n" * len(vertices) % tuple(np.asarray(mesh.vertex_normals).ravel()),
+            "f %d//%d %d//%d %d//%d\n" * len(faces) % tuple(np.repeat(faces + 1, 2, axis=1).ravel())]
+    return "".join(text).encode("utf-8")
 
 
 def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:

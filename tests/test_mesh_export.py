@@ -40,6 +40,10 @@ def test_write_mesh_round_trips_positions_and_colours(tmp_path, mesh, suffix):
     assert back.visual.kind == "vertex"
     rgb = back.visual.vertex_colors[:, :3].astype(int)
     assert np.abs(rgb - np.round(colors * 255)).max() <= 1
+    if suffix == ".obj":     # normals are in the file, one per vertex, so viewers shade smooth
+        written = [line.split()[1:] for line in path.read_text().splitlines() if line.startswith("vn ")]
+        smooth = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+        assert np.abs(np.array(written, float) - smooth).max() < 1e-7
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]   # no temp file left behind
 
 
