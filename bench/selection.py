@@ -1,10 +1,12 @@
 """Benchmark: which 20 of 40 solved candidates should generation keep?
 
-    python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10] \
+    python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10 | --per-family 2] \
         [--weights 0.1 0.3 1.0] [--pools 40] [--work data/selection_bench] [--workers 1]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
-val``). For each of its first ``--objects`` objects, 40 candidates are sampled and
+val``). For each of its first ``--objects`` objects (or the first ``--per-family`` of
+each family, the name before ``/``: the first ten alone are easier than the rest,
+so a choice tuned on them does worse on the whole set), 40 candidates are sampled and
 solved once (``cgen-tool generate``'s pipeline with every candidate kept; stored under
 ``--work``, so a rerun only re-selects). Then 20 are chosen in several ways and each
 choice is measured with :mod:`cgen_tool.evaluation`:
@@ -25,9 +27,12 @@ are set in.
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,11 +59,25 @@ def solved_candidates(mesh, work: Path, name: str, model, solver) -> list[Grasp]
     return grasps
 
 
+def chosen_objects(items: Iterable[tuple[str, Any, Any]], objects: int, per_family: int | None) -> Iterator:
+    """The first ``objects`` items, or the first ``per_family`` of every family."""
+    if per_family is None:
+        yield from itertools.islice(items, objects)
+        return
+    taken: collections.Counter[str] = collections.Counter()
+    for item in items:
+        family = item[0].split("/")[0]
+        if taken[family] < per_family:
+            taken[family] += 1
+            yield item
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("validation", type=Path)
     parser.add_argument("--model", type=Path, default=default_model_path())
     parser.add_argument("--objects", type=int, default=10)
+    parser.add_argument("--per-family", type=int, help="the first N objects of every family instead")
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
     parser.add_argument("--pools", type=int, nargs="*", default=[CANDIDATES],
                         help="candidates chosen from (the first n of the 40 solved)")
@@ -71,7 +90,8 @@ def main() -> None:
     model, hand = load_generator(args.model), HandModel.builtin("right")
     solver, hand_for = ContactSolver(hand), hands_by_side(hand)
     pools = []
-    for name, mesh, reference in itertools.islice(dataset.object_grasps(args.validation, KEEP), args.objects):
+    for name, mesh, reference in chosen_objects(dataset.object_grasps(args.validation, KEEP), args.objects,
+                                                args.per_family):
         grasps = solved_candidates(mesh, args.work, name, model, solver)
         scores = selection.hold_scores(mesh, grasps, hand_for)
         pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, hand_for), reference))
