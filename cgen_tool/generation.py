@@ -24,6 +24,7 @@ from .errors import CgenError
 from .geometry import bounding_box_centre
 from .grasp import ContactMaps, Grasp, ObjectMesh
 from .hand_model import hands_by_side
+from .object_sdf import ObjectSDF
 from .paths import model_dir
 from .selection import keep_holding
 from .solver import ContactSolver
@@ -94,13 +95,14 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
+    object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
     kept: dict[str, Iterator[Grasp]] = {}
     hand_for = hands_by_side(solver.hand)
     for side in ("right", "left"):
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
             continue
-        solved = solver.solve(chosen, side, request.preset, request.seed)
+        solved = solver.solve(chosen, side, request.preset, request.seed, object_sdf)
         for g in solved:  # back to the object's own frame
             g.trans = g.trans + centre
             g.maps.points = g.maps.points + centre

@@ -7,6 +7,7 @@ Loss (ContactGen, Sec. 3.3), per hand:
   + λr |θ|²                                     stay near rest
 and beyond the paper
   + λs Σ max(-SDF_b(v), 0) over hand vertices v of non-adjacent parts b   (no finger-finger clipping)
+  + λo Σ max(-SDF_object(v), 0) over hand vertices v, given the object      (no hand inside it)
 
 Two stages as in the paper: global rotation and translation from several starts derived
 from the maps (each sample keeps its best start once they have settled), then the finger
@@ -17,6 +18,7 @@ Left hands: the object is mirrored, a right hand solved, and the result mirrored
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -29,6 +31,7 @@ from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
 from .pointnet2 import farthest_point_sample
 from .hand_sdf import PiecewiseHandSDF, pair_cutoffs
+from .object_sdf import ObjectSDF
 from .sdf_cache import cached_hand_sdf
 from .presets import load_preset, pose_from_spec
 from .rotations import matrix_to_axis_angle
@@ -36,6 +39,9 @@ from .rotations import matrix_to_axis_angle
 
 # Parts further than this from a point enter the losses through their bounding sphere only.
 SDF_CUTOFF = 0.02
+# Hand vertices may sink this far (metres) into the object before the object term pulls
+# them out: skin presses into what it holds, and a hand kept wholly outside hovers.
+OBJECT_DEPTH_ALLOWED = 0.002
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,7 @@ class SolverPreset:
     w_penetration: float = 3.0
     w_regular: float = 0.01
     w_self: float = 3.0
+    w_object: float = 3.0
 
     def __post_init__(self):
         if not 0 <= self.start_steps <= self.global_steps:
@@ -139,8 +146,10 @@ class ContactSolver:
 
     # -- public -----------------------------------------------------------------------
     def solve(self, maps: list[ContactMaps], side: str = "right", preset: SolverPreset | str = "balanced",
-              seed: int = 0) -> list[Grasp]:
-        """One grasp per map, each with its own scores."""
+              seed: int = 0, object_sdf: ObjectSDF | None = None) -> list[Grasp]:
+        """One grasp per map, each with its own scores. With the object's ``object_sdf`` (in the
+        maps' frame), hand vertices inside the object are penalised too: the maps' points
+        alone are about a centimetre apart on a large object, and fingers slip between them."""
         if side not in ("right", "left"):
             raise CgenError(f"side must be 'right' or 'left', got '{side}'")
         preset = load_solver_preset(preset) if isinstance(preset, str) else preset
@@ -149,7 +158,10 @@ class ContactSolver:
             maps = [_mirror_maps(m) for m in maps]
         data = _to_input(maps, self.hand.dtype)
         generator = torch.Generator().manual_seed(seed)
-        rot, trans, angles, terms = self._optimise(data, preset, generator)
+        inside = None
+        if object_sdf is not None:   # a left hand is solved on the mirrored object
+            inside = object_sdf if side == "right" else (lambda v: object_sdf(v @ torch.as_tensor(MIRROR, dtype=v.dtype)))
+        rot, trans, angles, terms = self._optimise(data, preset, generator, inside)
         with torch.no_grad():
             pose_t = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose_t, self.shape, trans)
@@ -242,7 +254,8 @@ class ContactSolver:
         return starts
 
     # -- optimisation -----------------------------------------------------------------
-    def _optimise(self, data: SolverInput, preset: SolverPreset, generator: torch.Generator):
+    def _optimise(self, data: SolverInput, preset: SolverPreset, generator: torch.Generator,
+                  object_sdf: Callable[[torch.Tensor], torch.Tensor] | None = None):
         b, n = data.contact.shape
         k = preset.starts
         targets = _Targets.pick(data, preset, generator).repeat(k)
@@ -276,11 +289,13 @@ class ContactSolver:
             if use_self:
                 # skipped pairs hold the sphere bound, which may be negative: count looked-up ones only
                 terms["self"] = (torch.relu(-sdf[:, m + p:]) * (self_cut == 0)).sum((1, 2))
+            if object_sdf is not None:
+                terms["object"] = torch.relu(-object_sdf(posed.vertices[:, self_idx]) - OBJECT_DEPTH_ALLOWED).sum(1)
             return terms
 
         def total(terms: dict[str, torch.Tensor]) -> torch.Tensor:
             w = {"contact": preset.w_contact, "direction": preset.w_direction, "penetration": preset.w_penetration,
-                 "regular": preset.w_regular, "self": preset.w_self}
+                 "regular": preset.w_regular, "self": preset.w_self, "object": preset.w_object}
             return sum(w[name] * value for name, value in terms.items())
 
         def descend(rotations: list[torch.Tensor], steps: int, lr: float, fingers: bool) -> None:

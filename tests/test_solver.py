@@ -132,3 +132,27 @@ def test_bad_maps_are_rejected(hand, solver):
         load_solver_preset("ultra")
     with pytest.raises(CgenError, match="start_steps"):
         dataclasses.replace(load_solver_preset("fast"), start_steps=1000)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
+    from cgen_tool.generation import load_generator, object_points, sample_maps
+    from cgen_tool.grasp import ObjectMesh
+    from cgen_tool.hand_model import hands_by_side
+    from cgen_tool.object_sdf import ObjectSDF
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.067)     # 13 cm: sparse map points
+    obj = ObjectMesh("sphere", np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    points, normals, _ = object_points(obj, 0)
+    maps = sample_maps(load_generator(), points.astype(np.float32), normals.astype(np.float32), 4, 0)
+    sdf = ObjectSDF(obj.vertices, obj.faces)
+    posed_hand = hands_by_side(hand)(side)
+
+    def deepest_mm(grasps) -> float:
+        t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)  # noqa: E731
+        vertices = posed_hand.skin(t([g.pose for g in grasps]), t([g.shape for g in grasps]), t([g.trans for g in grasps])).vertices
+        return float(-sdf(vertices).min()) * 1000.0
+
+    without = deepest_mm(solver.solve(maps, side, "fast", 0))
+    given = deepest_mm(solver.solve(maps, side, "fast", 0, object_sdf=sdf))
+    assert without > 20.0 and given < 5.0   # without it a hand sinks centimetres in (45-62 mm measured)
