@@ -1,7 +1,8 @@
 """Benchmark: which 20 of 40 solved candidates should generation keep?
 
     python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10 | --per-family 2] \
-        [--weights 0.1 0.3 1.0] [--pools 40] [--work data/selection_bench] [--workers 1]
+        [--weights 0.1 0.3 1.0] [--penetration-weights 0.6] [--pools 40] [--work data/selection_bench] \
+        [--workers 1]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
 val``). For each of its first ``--objects`` objects (or the first ``--per-family`` of
@@ -17,6 +18,8 @@ choice is measured with :mod:`cgen_tool.evaluation`:
   (:data:`cgen_tool.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
 - ``spread w of n``: the same from the first n candidates only, for each n in
   ``--pools`` below 40: what solving fewer candidates (``--candidates n/20``) would keep;
+- ``spread w pen p``: the same with each ``--penetration-weights`` p in place of
+  :data:`cgen_tool.selection.PENETRATION_WEIGHT_CM`, when more than one is given;
 - ``synthesised``: the same objects' training-engine grasps, the reference.
 
 It prints one row per choice: penetration volume, contact ratio, simulation
@@ -79,6 +82,8 @@ def main() -> None:
     parser.add_argument("--objects", type=int, default=10)
     parser.add_argument("--per-family", type=int, help="the first N objects of every family instead")
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
+    parser.add_argument("--penetration-weights", type=float, nargs="*", default=[selection.PENETRATION_WEIGHT_CM],
+                        help="cm of displacement a cm³ of penetration costs in the hold score")
     parser.add_argument("--pools", type=int, nargs="*", default=[CANDIDATES],
                         help="candidates chosen from (the first n of the 40 solved)")
     parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))
@@ -93,22 +98,29 @@ def main() -> None:
     for name, mesh, reference in chosen_objects(dataset.object_grasps(args.validation, KEEP), args.objects,
                                                 args.per_family):
         grasps = solved_candidates(mesh, args.work, name, model, solver)
-        scores = selection.hold_scores(mesh, grasps, hand_for)
-        pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, hand_for), reference))
+        posed = [evaluation.posed_hand(g, hand_for(g.side)) for g in grasps]
+        selection.hold_scores(mesh, grasps, posed, hand_for)
+        moved, volume = (np.array([g.scores[key] for g in grasps]) for key in ("sim_displacement_cm",
+                                                                              "penetration_volume_cm3"))
+        scores = {p: moved + p * volume for p in args.penetration_weights}
+        pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, posed), reference))
 
+    first_p = args.penetration_weights[0]
     choices = {"first 20": lambda scores, features: np.arange(KEEP),
-               "hold": lambda scores, features: selection.spread_choice(scores, features, KEEP, 0.0)}
-    for n, w in itertools.product(sorted(args.pools, reverse=True), args.weights):
-        label = f"spread {w:g}" + (f" of {n}" if n < CANDIDATES else "")
-        choices[label] = lambda scores, features, w=w, n=n: selection.spread_choice(scores[:n], features[:n], KEEP, w)
+               "hold": lambda scores, features: selection.spread_choice(scores[first_p], features, KEEP, 0.0)}
+    for p, n, w in itertools.product(args.penetration_weights, sorted(args.pools, reverse=True), args.weights):
+        label = (f"spread {w:g}" + (f" of {n}" if n < CANDIDATES else "")
+                 + (f" pen {p:g}" if len(args.penetration_weights) > 1 else ""))
+        choices[label] = lambda scores, features, w=w, n=n, p=p: selection.spread_choice(scores[p][:n], features[:n],
+                                                                                          KEEP, w)
     rows = {label: [(name, mesh, [grasps[i] for i in np.sort(pick(scores, features))])
                     for name, mesh, grasps, scores, features, _ in pools] for label, pick in choices.items()}
     rows["synthesised"] = [(name, mesh, reference) for name, mesh, _, _, _, reference in pools]
 
-    print(f"{'choice':>12} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'cluster cm':>11}")
+    print(f"{'choice':>18} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'cluster cm':>11}")
     for label, items in rows.items():
         o = evaluation.evaluate_objects(items, workers=args.workers, cache=cache_dir() / "evaluation")["overall"]
-        print(f"{label:>12} {o['penetration_volume']:8.2f} {o['contact']:8.2f} {o['simulation_displacement']:7.2f} "
+        print(f"{label:>18} {o['penetration_volume']:8.2f} {o['contact']:8.2f} {o['simulation_displacement']:7.2f} "
               f"{o['entropy_pooled']:8.3f} {o['cluster_size_pooled']:11.2f}", flush=True)
 
 

@@ -41,6 +41,13 @@ def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
         return hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans))
 
 
+def right_hand_keypoints(posed: HandPose, side: str) -> np.ndarray:
+    """``[21, 3]`` keypoints of a one-hand ``posed``, a left hand mirrored: the diversity
+    metric compares hand poses as right hands, whichever hand made them."""
+    keypoints = posed.keypoints[0].numpy().astype(np.float64)
+    return keypoints @ MIRROR if side == "left" else keypoints
+
+
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                     simulate: bool = True) -> dict[str, object]:
     """Per-grasp penetration (cm³), contact (strict and 2 mm), simulation displacement (cm,
@@ -67,8 +74,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
                 short, long = drop.displacement(verts, faces, (35, 240), metrics.GRAVITY)
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
-            kp = posed.keypoints[0].numpy()
-            keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)  # diversity compares right hands
+            keypoints.append(right_hand_keypoints(posed, grasp.side))
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
     diverse = metrics.informative_diversity(result["keypoints"])

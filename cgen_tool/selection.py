@@ -24,10 +24,9 @@ import numpy as np
 import torch
 
 from . import metrics
-from .evaluation import posed_hand
+from .evaluation import posed_hand, right_hand_keypoints
 from .grasp import Grasp, ObjectMesh
-from .hand_asset import MIRROR
-from .hand_model import HandModel
+from .hand_model import HandModel, HandPose
 
 # cm of drop-test displacement one cm³ of penetration costs. Measured with the shipped
 # model and solver preset on 10 validation objects, 20 kept of 40 (spread weight 0.5):
@@ -43,16 +42,16 @@ RANKING_VOXEL_M = 0.003
 SPREAD_WEIGHT_PER_CM = 0.5
 
 
-def hold_scores(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                 processes: int | None = None) -> np.ndarray:
     """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
-    lower is better; each grasp gets ``sim_displacement_cm`` and ``penetration_volume_cm3``
-    scores. An open mesh has no inside: the drop test alone ranks. The drop tests run in
-    ``processes`` forked workers (default: as many as torch has threads), since pybullet
-    holds the interpreter while it steps."""
+    given each one ``posed`` (:func:`evaluation.posed_hand`), lower is better; each grasp
+    gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
+    inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
+    (default: as many as torch has threads), since pybullet holds the interpreter while it
+    steps."""
     faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
-    vertices = [posed_hand(g, hand_for(g.side)).vertices[0].numpy().astype(np.float64) for g in grasps]
-    hands = [(v, faces[g.side]) for g, v in zip(grasps, vertices)]
+    hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
     with metrics.DropTest(obj.vertices, obj.faces) as drop:
         moved = _drop_distances(drop, hands, torch.get_num_threads() if processes is None else processes)
     scores = np.empty(len(grasps))
@@ -88,14 +87,11 @@ def _drop_distances(drop: metrics.DropTest, hands: list[tuple[np.ndarray, np.nda
         return np.array(pool.map(_dropped, hands, chunksize=1))
 
 
-def pose_features(grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> np.ndarray:
-    """``[K, 63]`` canonical keypoints in cm, left hands mirrored: how the diversity metric
-    tells hand poses apart, wherever the hand is on the object."""
-    keypoints = []
-    for grasp in grasps:
-        kp = posed_hand(grasp, hand_for(grasp.side)).keypoints[0].numpy().astype(np.float64)
-        keypoints.append(kp @ MIRROR if grasp.side == "left" else kp)
-    return (metrics.canonical_keypoints(np.stack(keypoints)) * metrics.M_TO_CM).reshape(len(grasps), -1)
+def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:
+    """``[K, 63]`` canonical keypoints in cm of the ``posed`` grasps, left hands mirrored:
+    how the diversity metric tells hand poses apart, wherever the hand is on the object."""
+    keypoints = np.stack([right_hand_keypoints(p, g.side) for g, p in zip(grasps, posed)])
+    return (metrics.canonical_keypoints(keypoints) * metrics.M_TO_CM).reshape(len(grasps), -1)
 
 
 def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: float) -> np.ndarray:
@@ -118,5 +114,6 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     in their original order; all of them when there are no more than ``keep``."""
     if keep >= len(grasps):
         return list(grasps)
-    chosen = spread_choice(hold_scores(obj, grasps, hand_for), pose_features(grasps, hand_for), keep, spread_weight)
+    posed = [posed_hand(g, hand_for(g.side)) for g in grasps]
+    chosen = spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep, spread_weight)
     return [grasps[i] for i in np.sort(chosen)]

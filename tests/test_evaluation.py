@@ -142,3 +142,20 @@ def test_diversity_is_given_only_for_more_grasps_than_clusters():
     table = evaluation.format_table(summary).splitlines()
     assert table[1].split()[-2:] == ["-", "-"]
     assert table[-1].startswith(f"all grasps pooled: entropy {overall['entropy_pooled']:.3f}")
+
+
+def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
+    from cgen_tool.hand_asset import MIRROR
+
+    right = HandModel.builtin("right")
+    rng = np.random.default_rng(0)
+    pose = np.concatenate([rng.normal(0, 0.5, 3), rng.uniform(0, 0.6, 45)])
+    trans = np.array([0.03, -0.02, 0.05])
+    as_right = Grasp("right", pose, right.default_shape()[0].numpy().astype(np.float64), trans)
+    as_left = Grasp("left", pose * np.tile([-1.0, -1.0, 1.0], 16), as_right.shape, trans @ MIRROR)
+    left = right.mirrored()
+    kept = evaluation.right_hand_keypoints(evaluation.posed_hand(as_right, right), "right")
+    mirrored = evaluation.right_hand_keypoints(evaluation.posed_hand(as_left, left), "left")
+    raw_left = evaluation.posed_hand(as_left, left).keypoints[0].numpy()
+    np.testing.assert_allclose(mirrored, kept, atol=1e-5)
+    assert np.abs(raw_left - kept).max() > 0.01     # unmirrored, the two differ by centimetres
