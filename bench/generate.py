@@ -84,7 +84,7 @@ class Run:
 
 
 def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: float) -> Run:
-    """One `generate` run, timed per stage; the solver and the selection are wrapped so that
+    """One `generate` run, timed per stage; the solve and the selection are wrapped so that
     sampling, solving and selecting, all inside :func:`generate_grasps`, are told apart
     without copying it."""
     run = Run()
@@ -96,7 +96,7 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
     loaded_at = clock()
     run.add("load", t, loaded_at)
 
-    solve = solver.solve
+    solve_split, keep_holding = generation.solve_split, generation.keep_holding
 
     def timed_solve(*args, **kwargs):
         """Everything before the first solve is sampling; solves of left and right add up."""
@@ -104,11 +104,9 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
         if "sample maps" not in run.wall:
             run.add("sample maps", loaded_at, begin)
         try:
-            return solve(*args, **kwargs)
+            return solve_split(*args, **kwargs)
         finally:
             run.add("solve", begin, clock())
-
-    keep_holding = generation.keep_holding
 
     def timed_select(*args, **kwargs):
         begin = clock()
@@ -117,13 +115,12 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
         finally:
             run.add("select", begin, clock())
 
-    solver.solve = timed_solve   # instance attribute: generate_grasps calls it
-    generation.keep_holding = timed_select
+    generation.solve_split, generation.keep_holding = timed_solve, timed_select
     request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
     try:
         grasps = generate_grasps(loaded.mesh, model, solver, request)
     finally:
-        generation.keep_holding = keep_holding
+        generation.solve_split, generation.keep_holding = solve_split, keep_holding
     t = clock()
     write_object_results(out_dir, asset.stem, loaded.mesh, grasps, worker.hand_for, ExportOptions())
     run.add("write", t, clock())

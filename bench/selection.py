@@ -1,15 +1,15 @@
-"""Benchmark: which 20 of 40 solved candidates should generation keep?
+"""Benchmark: which 20 of the solved candidates (40 by default) should generation keep?
 
     python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10 | --per-family 2] \
-        [--weights 0.1 0.3 1.0] [--penetration-weights 0.6] [--pools 40] [--work data/selection_bench] \
-        [--workers 1]
+        [--weights 0.1 0.3 1.0] [--penetration-weights 0.6] [--solved 40] [--pools 30] [--work data/selection_bench] \
+        [--workers 1] [--per-object]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
 val``). For each of its first ``--objects`` objects (or the first ``--per-family`` of
 each family, the name before ``/``: the first ten alone are easier than the rest,
-so a choice tuned on them does worse on the whole set), 40 candidates are sampled and
-solved once (``cgen-tool generate``'s pipeline with every candidate kept; stored under
-``--work``, so a rerun only re-selects). Then 20 are chosen in several ways and each
+so a choice tuned on them does worse on the whole set), ``--solved`` candidates are
+sampled and solved once (``cgen-tool generate``'s pipeline with every candidate kept;
+stored under ``--work``, so a rerun only re-selects). Then 20 are chosen in several ways and each
 choice is measured with :mod:`cgen_tool.evaluation`:
 
 - ``first 20``: the model's raw samples, no choice;
@@ -17,7 +17,8 @@ choice is measured with :mod:`cgen_tool.evaluation`:
 - ``spread w``: the greedy hold-and-spread choice with ``spread_weight`` w
   (:data:`cgen_tool.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
 - ``spread w of n``: the same from the first n candidates only, for each n in
-  ``--pools`` below 40: what solving fewer candidates (``--candidates n/20``) would keep;
+  ``--pools`` below ``--solved``: what solving fewer candidates (``--candidates n/20``)
+  would keep;
 - ``spread w pen p``: the same with each ``--penetration-weights`` p in place of
   :data:`cgen_tool.selection.PENETRATION_WEIGHT_CM`, when more than one is given;
 - ``synthesised``: the same objects' training-engine grasps, the reference.
@@ -50,13 +51,13 @@ from cgen_tool.solver import ContactSolver
 KEEP, CANDIDATES = 20, 40
 
 
-def solved_candidates(mesh, work: Path, name: str, model, solver) -> list[Grasp]:
+def solved_candidates(mesh, work: Path, name: str, model, solver, count: int) -> list[Grasp]:
     path = work / dataset.file_name(name)
     stored = dataset.read_grasp_arrays(path)
-    if stored is not None:
+    if stored is not None and len(stored[0]) == count:
         return stored[0]
     started = time.perf_counter()
-    grasps = generate_grasps(mesh, model, solver, GenerateRequest(samples=CANDIDATES, candidates=1.0, seed=0))
+    grasps = generate_grasps(mesh, model, solver, GenerateRequest(samples=count, candidates=1.0, seed=0))
     dataset.write_grasp_arrays(path, grasps)
     print(f"{name}: {len(grasps)} candidates solved in {time.perf_counter() - started:.1f} s", flush=True)
     return grasps
@@ -84,10 +85,12 @@ def main() -> None:
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
     parser.add_argument("--penetration-weights", type=float, nargs="*", default=[selection.PENETRATION_WEIGHT_CM],
                         help="cm of displacement a cm³ of penetration costs in the hold score")
-    parser.add_argument("--pools", type=int, nargs="*", default=[CANDIDATES],
-                        help="candidates chosen from (the first n of the 40 solved)")
+    parser.add_argument("--solved", type=int, default=CANDIDATES, help="candidates solved per object")
+    parser.add_argument("--pools", type=int, nargs="*",
+                        help="candidates chosen from (the first n of those solved) [default: all]")
     parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))
     parser.add_argument("--workers", type=int, default=1, help="objects measured at once")
+    parser.add_argument("--per-object", action="store_true", help="also each object's displacement per choice")
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -97,7 +100,7 @@ def main() -> None:
     pools = []
     for name, mesh, reference in chosen_objects(dataset.object_grasps(args.validation, KEEP), args.objects,
                                                 args.per_family):
-        grasps = solved_candidates(mesh, args.work, name, model, solver)
+        grasps = solved_candidates(mesh, args.work, name, model, solver, args.solved)
         posed = [evaluation.posed_hand(g, hand_for(g.side)) for g in grasps]
         selection.hold_scores(mesh, grasps, posed, hand_for)
         moved, volume = (np.array([g.scores[key] for g in grasps]) for key in ("sim_displacement_cm",
@@ -108,8 +111,9 @@ def main() -> None:
     first_p = args.penetration_weights[0]
     choices = {"first 20": lambda scores, features: np.arange(KEEP),
                "hold": lambda scores, features: selection.spread_choice(scores[first_p], features, KEEP, 0.0)}
-    for p, n, w in itertools.product(args.penetration_weights, sorted(args.pools, reverse=True), args.weights):
-        label = (f"spread {w:g}" + (f" of {n}" if n < CANDIDATES else "")
+    for p, n, w in itertools.product(args.penetration_weights, sorted(args.pools or [args.solved], reverse=True),
+                                     args.weights):
+        label = (f"spread {w:g}" + (f" of {n}" if n < args.solved else "")
                  + (f" pen {p:g}" if len(args.penetration_weights) > 1 else ""))
         choices[label] = lambda scores, features, w=w, n=n, p=p: selection.spread_choice(scores[p][:n], features[:n],
                                                                                           KEEP, w)
@@ -118,10 +122,19 @@ def main() -> None:
     rows["synthesised"] = [(name, mesh, reference) for name, mesh, _, _, _, reference in pools]
 
     print(f"{'choice':>18} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'cluster cm':>11}")
+    displacements = {}
     for label, items in rows.items():
-        o = evaluation.evaluate_objects(items, workers=args.workers, cache=cache_dir() / "evaluation")["overall"]
+        summary = evaluation.evaluate_objects(items, workers=args.workers, cache=cache_dir() / "evaluation")
+        o = summary["overall"]
         print(f"{label:>18} {o['penetration_volume']:8.2f} {o['contact']:8.2f} {o['simulation_displacement']:7.2f} "
               f"{o['entropy_pooled']:8.3f} {o['cluster_size_pooled']:11.2f}", flush=True)
+        displacements[label] = {name: summary.get(name, {}).get("simulation_displacement", np.nan)
+                                for name, _, _ in items}     # an object with no grasps has no figure
+    if args.per_object:
+        print("\nsimulation displacement (cm) per object")
+        print(f"{'object':>22} " + " ".join(f"{label:>18}" for label in displacements))
+        for name, *_ in pools:
+            print(f"{name:>22} " + " ".join(f"{d[name]:18.2f}" for d in displacements.values()))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from .cvae import LOCKS, ContactGenCVAE
 from .errors import CgenError
 from .geometry import bounding_box_centre
 from .grasp import ContactMaps, Grasp, ObjectMesh
+from .forking import default_processes, forked_map
 from .hand_model import hands_by_side
 from .object_sdf import ObjectSDF
 from .paths import model_dir
@@ -79,6 +80,23 @@ def sample_maps(model: ContactGenCVAE, points: np.ndarray, normals: np.ndarray, 
                         direction=direction[k].numpy()) for k in range(n)]
 
 
+def _solve_share(task: tuple[ContactSolver, tuple], maps: list[ContactMaps]) -> list[Grasp]:
+    solver, arguments = task
+    return solver.solve(maps, *arguments)
+
+
+def solve_split(solver: ContactSolver, maps: list[ContactMaps], arguments: tuple,
+                processes: int | None = None) -> list[Grasp]:
+    """``solver.solve(maps, *arguments)`` with the maps shared out over forked workers
+    (:func:`forking.forked_map`): each hand is solved on its own, so the split changes
+    nothing but the last bits of rounding, and two processes solve twice as fast as one
+    process's two threads do on tensors this small."""
+    processes = default_processes() if processes is None else processes
+    shares = [list(share) for share in np.array_split(np.arange(len(maps)), max(1, min(processes, len(maps))))]
+    solved = forked_map(_solve_share, [[maps[i] for i in share] for share in shares], (solver, arguments), processes)
+    return [grasp for share in solved for grasp in share]
+
+
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver,
                     request: GenerateRequest) -> list[Grasp]:
     """Sample maps, solve a hand for each, and return grasps in the object's frame."""
@@ -102,7 +120,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
             continue
-        solved = solver.solve(chosen, side, request.preset, request.seed, object_sdf)
+        solved = solve_split(solver, chosen, (side, request.preset, request.seed, object_sdf))
         for g in solved:  # back to the object's own frame
             g.trans = g.trans + centre
             g.maps.points = g.maps.points + centre

@@ -17,14 +17,13 @@ metric clusters (:func:`cgen_tool.metrics.canonical_keypoints`).
 
 from __future__ import annotations
 
-import multiprocessing
 from collections.abc import Callable
 
 import numpy as np
-import torch
 
 from . import metrics
 from .evaluation import posed_hand, right_hand_keypoints
+from .forking import forked_map
 from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel, HandPose
 
@@ -49,11 +48,11 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
     gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
     inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
     (default: as many as torch has threads), since pybullet holds the interpreter while it
-    steps."""
+    steps (:func:`forking.forked_map`)."""
     faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
     hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
     with metrics.DropTest(obj.vertices, obj.faces) as drop:
-        moved = _drop_distances(drop, hands, torch.get_num_threads() if processes is None else processes)
+        moved = forked_map(_dropped, hands, drop, processes)   # workers inherit the decomposed object
     scores = np.empty(len(grasps))
     for i, (grasp, (v, f)) in enumerate(zip(grasps, hands)):
         try:
@@ -66,25 +65,9 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
     return scores
 
 
-_DROPPING: dict[str, metrics.DropTest] = {}   # in each forked worker of _drop_distances: its object
-
-
-def _start_dropping(drop: metrics.DropTest) -> None:
-    _DROPPING["drop"] = drop
-
-
-def _dropped(hand: tuple[np.ndarray, np.ndarray]) -> float:
-    return _DROPPING["drop"].displacement(*hand, (35,), metrics.GRAVITY)[0]
-
-
-def _drop_distances(drop: metrics.DropTest, hands: list[tuple[np.ndarray, np.ndarray]], processes: int) -> np.ndarray:
-    """``[K]`` displacement (cm) of the object dropped into each ``(vertices, faces)`` hand.
-    Forked workers inherit ``drop`` (its decomposed object) instead of decomposing again;
-    a daemonic process (a pool's worker) may not fork, and tests serially."""
-    if processes < 2 or len(hands) < 2 or multiprocessing.current_process().daemon:
-        return np.array([drop.displacement(*hand, (35,), metrics.GRAVITY)[0] for hand in hands])
-    with multiprocessing.get_context("fork").Pool(min(processes, len(hands)), _start_dropping, (drop,)) as pool:
-        return np.array(pool.map(_dropped, hands, chunksize=1))
+def _dropped(drop: metrics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
+    """Displacement (cm) of the object dropped into one ``(vertices, faces)`` hand."""
+    return drop.displacement(*hand, (35,), metrics.GRAVITY)[0]
 
 
 def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:

@@ -1,0 +1,50 @@
+"""Many small CPU-bound jobs, split over forked processes.
+
+Generation's two slow steps are dozens of independent jobs that neither threads nor
+torch's own parallelism speed up: the contact solver's tensors are too small for two
+threads to share an operation, and pybullet holds the interpreter while it steps. Forked
+workers inherit what the jobs share (a solver, an object's convex decomposition) without
+pickling it, and each runs one torch thread.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import torch
+
+Item = TypeVar("Item")
+Result = TypeVar("Result")
+
+_SHARED: dict[str, Any] = {}   # in each forked worker: what its jobs share
+
+
+def _start(shared: Any) -> None:
+    _SHARED["shared"] = shared
+    torch.set_num_threads(1)
+
+
+def _call(job: tuple[Callable[[Any, Any], Any], Any]) -> Any:
+    function, item = job
+    return function(_SHARED["shared"], item)
+
+
+def default_processes() -> int:
+    """As many workers as torch has threads: the cores a caller left to this process."""
+    return torch.get_num_threads()
+
+
+def forked_map(function: Callable[[Any, Item], Result], items: Sequence[Item], shared: Any,
+               processes: int | None = None) -> list[Result]:
+    """``[function(shared, item) for item in items]``, in order, over up to ``processes``
+    forked workers (default :func:`default_processes`). ``function`` is pickled by name, so it
+    must be a module-level function; ``shared`` is inherited, never pickled. With fewer than
+    two workers or items, or inside a daemonic process (a pool's worker may not fork), the
+    jobs run here, one after another."""
+    processes = default_processes() if processes is None else processes
+    if processes < 2 or len(items) < 2 or multiprocessing.current_process().daemon:
+        return [function(shared, item) for item in items]
+    with multiprocessing.get_context("fork").Pool(min(processes, len(items)), _start, (shared,)) as pool:
+        return pool.map(_call, [(function, item) for item in items], chunksize=1)
