@@ -103,7 +103,7 @@ def generation_options(command: Callable) -> Callable:
                      help="Keep the first sample's contact (and part) code and vary the rest."),
         click.option("--preset", type=click.Choice(preset_names("solver")), default="balanced", show_default=True,
                      help="Solver quality."),
-        click.option("--candidates", type=click.FloatRange(min=1.0), default=2.0, show_default=True,
+        click.option("--candidates", type=click.FloatRange(min=1.0), default=3.0, show_default=True,
                      help="Solve this many times the samples and keep the grasps that hold the object best "
                           "in a drop test (1: keep every solved sample)."),
         click.option("--model", "model_path", type=click.Path(path_type=Path),

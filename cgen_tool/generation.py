@@ -33,6 +33,9 @@ from .solver import ContactSolver
 DEFAULT_MODEL = "contactgen_cpu.pt"
 POINTS = 2048
 SIDES = ("right", "left", "both")
+# Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
+# the solver's fixed cost (starts, per-step overhead) again, 3-4 s on one thread.
+MAPS_A_WORKER = 8
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,7 @@ class GenerateRequest:
     seed: int = 0
     lock: str | None = None
     preset: str = "balanced"
-    candidates: float = 2.0     # solve this many times ``samples``, keep those that hold best (1: all)
+    candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
 
 
 def default_model_path() -> Path:
@@ -88,11 +91,13 @@ def _solve_share(task: tuple[ContactSolver, tuple], maps: list[ContactMaps]) -> 
 def solve_split(solver: ContactSolver, maps: list[ContactMaps], arguments: tuple,
                 processes: int | None = None) -> list[Grasp]:
     """``solver.solve(maps, *arguments)`` with the maps shared out over forked workers
-    (:func:`forking.forked_map`): each hand is solved on its own, so the split changes
-    nothing but the last bits of rounding, and two processes solve twice as fast as one
-    process's two threads do on tensors this small."""
+    (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
+    on its own, so the split changes nothing but the last bits of rounding; on tensors this
+    small two processes of one thread beat one process of two (40 maps: 10.6-11.2 s
+    against 14.9-17.5 s on 2 cores)."""
     processes = default_processes() if processes is None else processes
-    shares = [list(share) for share in np.array_split(np.arange(len(maps)), max(1, min(processes, len(maps))))]
+    workers = max(1, min(processes, len(maps) // MAPS_A_WORKER))
+    shares = [list(share) for share in np.array_split(np.arange(len(maps)), workers)]
     solved = forked_map(_solve_share, [[maps[i] for i in share] for share in shares], (solver, arguments), processes)
     return [grasp for share in solved for grasp in share]
 

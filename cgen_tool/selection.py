@@ -27,11 +27,11 @@ from .forking import forked_map
 from .grasp import Grasp, ObjectMesh
 from .hand_model import HandModel, HandPose
 
-# cm of drop-test displacement one cm³ of penetration costs. Measured with the shipped
-# model and solver preset on 10 validation objects, 20 kept of 40 (spread weight 0.5):
-# 0.3 gives 2.58 cm³ and 1.15 cm, 0.6 gives 1.95 cm³ and 1.43 cm. Displacement has the
-# larger margin to its target (2.2 cm against 2.7 cm³), so penetration weighs more.
-PENETRATION_WEIGHT_CM = 0.6
+# cm of drop-test displacement one cm³ of penetration costs. Since the solver keeps hands
+# out of the object (its object term), the weight hardly matters: on one object of each
+# validation family, 20 kept of 40 (spread weight 0.5), 0.6 gives 0.47 cm³ and 2.14 cm,
+# 0.3 gives 0.53 cm³ and 2.12 cm, 0.1 gives 0.56 cm³ and 2.11 cm.
+PENETRATION_WEIGHT_CM = 0.3
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d

@@ -40,8 +40,11 @@ from .rotations import matrix_to_axis_angle
 # Parts further than this from a point enter the losses through their bounding sphere only.
 SDF_CUTOFF = 0.02
 # Hand vertices may sink this far (metres) into the object before the object term pulls
-# them out: skin presses into what it holds, and a hand kept wholly outside hovers.
-OBJECT_DEPTH_ALLOWED = 0.002
+# them out: skin presses into what it holds, and a hand kept wholly outside hovers. 3 mm is
+# the synthesised training grasps' depth limit. On one object of each validation family
+# (20 kept of 40, bench/selection.py): 0 mm gives contact 0.92 and displacement 2.64 cm,
+# 2 mm 0.98 and 2.23 cm, 3 mm 0.99 and 2.12 cm, 6 mm 0.98 and 2.09 cm.
+OBJECT_DEPTH_ALLOWED = 0.003
 
 
 @dataclass(frozen=True)

@@ -203,8 +203,8 @@ def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp
     assert generation_key(other, request) != key
 
 
-def test_solving_in_two_forked_processes_gives_the_grasps_of_one():
-    from cgen_tool.generation import solve_split
+def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
+    from cgen_tool import generation
     from cgen_tool.solver import ContactSolver
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
@@ -212,12 +212,14 @@ def test_solving_in_two_forked_processes_gives_the_grasps_of_one():
     points, normals, _ = object_points(obj, 0)
     maps = sample_maps(load_generator(), points.astype(np.float32), normals.astype(np.float32), 5, 0)
     solver = ContactSolver(HandModel.builtin("right"))
-    here = solve_split(solver, maps, ("left", "fast", 0), processes=1)
-    forked = solve_split(solver, maps, ("left", "fast", 0), processes=2)
+    here = generation.solve_split(solver, maps, ("left", "fast", 0), processes=2)   # too few maps to split
+    assert all(g.maps.contact is m.contact for g, m in zip(here, maps))
+    monkeypatch.setattr(generation, "MAPS_A_WORKER", 2)
+    forked = generation.solve_split(solver, maps, ("left", "fast", 0), processes=2)
     assert [g.side for g in forked] == ["left"] * 5
-    for a, b in zip(here, forked):          # the same hands, in the same order
+    for a, b, m in zip(here, forked, maps):          # the same hands, in the same order
         np.testing.assert_allclose(b.pose, a.pose, atol=1e-4)
         np.testing.assert_allclose(b.trans, a.trans, atol=1e-5)
-        assert b.maps.contact is not a.maps.contact     # came back from a worker, pickled
-        np.testing.assert_array_equal(b.maps.contact, a.maps.contact)
+        assert b.maps.contact is not m.contact     # came back from a worker, pickled
+        np.testing.assert_array_equal(b.maps.contact, m.contact)
     assert np.abs(here[0].pose - here[1].pose).max() > 0.05        # and the hands differ from each other
