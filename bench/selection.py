@@ -1,7 +1,7 @@
-"""Benchmark: which 20 of the solved candidates (40 by default) should generation keep?
+"""Benchmark: which 20 of the solved candidates (60, as the tool solves) should generation keep?
 
     python bench/selection.py VAL_DATASET [--model model/contactgen_cpu.pt] [--objects 10 | --per-family 2] \
-        [--weights 0.1 0.3 1.0] [--penetration-weights 0.6] [--solved 40] [--pools 30] [--work data/selection_bench] \
+        [--weights 0.1 0.3 1.0] [--penetration-weights 0.6] [--solved 60] [--pools 40] [--work data/selection_bench] \
         [--workers 1] [--per-object]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects
@@ -48,7 +48,8 @@ from cgen_tool.hand_model import HandModel, hands_by_side
 from cgen_tool.paths import cache_dir
 from cgen_tool.solver import ContactSolver
 
-KEEP, CANDIDATES = 20, 40
+KEEP = 20
+CANDIDATES = round(KEEP * GenerateRequest.candidates)   # as many as the tool solves for 20
 
 
 def solved_candidates(mesh, work: Path, name: str, model, solver, count: int) -> list[Grasp]:
@@ -85,7 +86,7 @@ def main() -> None:
     parser.add_argument("--weights", type=float, nargs="*", default=[0.1, 0.3, 1.0])
     parser.add_argument("--penetration-weights", type=float, nargs="*", default=[selection.PENETRATION_WEIGHT_CM],
                         help="cm of displacement a cm³ of penetration costs in the hold score")
-    parser.add_argument("--solved", type=int, default=CANDIDATES, help="candidates solved per object")
+    parser.add_argument("--solved", type=int, default=CANDIDATES, help="candidates solved per object [default: as the tool]")
     parser.add_argument("--pools", type=int, nargs="*",
                         help="candidates chosen from (the first n of those solved) [default: all]")
     parser.add_argument("--work", type=Path, default=Path("data/selection_bench"))

@@ -35,9 +35,10 @@ PENETRATION_WEIGHT_CM = 0.3
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
-# canonical keypoints). Measured as above: 0 (hold alone) gives entropy 2.83 and cluster
-# size 4.16 cm, 0.5 gives 2.85 and 4.37 cm, 1.0 gives 2.80 and 4.39 cm at more penetration
-# (1.86, 1.95, 1.96 cm³); the synthesised grasps on those objects: 2.87 and 4.27 cm.
+# canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
+# alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
+# 2.91, 5.06 cm and 1.45 cm; the synthesised grasps on those objects: 2.84 and 3.98 cm.
+# (On the ten easiest, 20 of 40, 1.0 gave no larger clusters than 0.5 and lower entropy.)
 SPREAD_WEIGHT_PER_CM = 0.5
 
 
