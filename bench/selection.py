@@ -104,9 +104,7 @@ def main() -> None:
         grasps = solved_candidates(mesh, args.work, name, model, solver, args.solved)
         posed = [evaluation.posed_hand(g, hand_for(g.side)) for g in grasps]
         selection.hold_scores(mesh, grasps, posed, hand_for)
-        moved, volume = (np.array([g.scores[key] for g in grasps]) for key in ("sim_displacement_cm",
-                                                                              "penetration_volume_cm3"))
-        scores = {p: moved + p * volume for p in args.penetration_weights}
+        scores = {p: selection.weighed_hold(grasps, p) for p in args.penetration_weights}
         pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, posed), reference))
 
     first_p = args.penetration_weights[0]

@@ -12,7 +12,8 @@ bimanual request splits the samples between a right and a left hand.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,8 +23,8 @@ import torch
 from .cvae import LOCKS, ContactGenCVAE
 from .errors import CgenError
 from .geometry import bounding_box_centre
-from .grasp import ContactMaps, Grasp, ObjectMesh
 from .forking import default_processes, forked_map
+from .grasp import ContactMaps, Grasp, ObjectMesh
 from .hand_model import hands_by_side
 from .object_sdf import ObjectSDF
 from .paths import model_dir
@@ -83,23 +84,22 @@ def sample_maps(model: ContactGenCVAE, points: np.ndarray, normals: np.ndarray, 
                         direction=direction[k].numpy()) for k in range(n)]
 
 
-def _solve_share(task: tuple[ContactSolver, tuple], maps: list[ContactMaps]) -> list[Grasp]:
-    solver, arguments = task
-    return solver.solve(maps, *arguments)
+def _solve_share(solve: Callable[[list[ContactMaps]], list[Grasp]], maps: list[ContactMaps]) -> list[Grasp]:
+    return solve(maps)
 
 
-def solve_split(solver: ContactSolver, maps: list[ContactMaps], arguments: tuple,
-                processes: int | None = None) -> list[Grasp]:
-    """``solver.solve(maps, *arguments)`` with the maps shared out over forked workers
-    (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
+def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, preset: str, seed: int,
+                object_sdf: ObjectSDF | None = None, processes: int | None = None) -> list[Grasp]:
+    """``solver.solve(maps, side, preset, seed, object_sdf)`` with the maps shared out over
+    forked workers (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
     on its own, so the split changes nothing but the last bits of rounding; on tensors this
     small two processes of one thread beat one process of two (40 maps: 10.6-11.2 s
     against 14.9-17.5 s on 2 cores)."""
     processes = default_processes() if processes is None else processes
     workers = max(1, min(processes, len(maps) // MAPS_A_WORKER))
-    shares = [list(share) for share in np.array_split(np.arange(len(maps)), workers)]
-    solved = forked_map(_solve_share, [[maps[i] for i in share] for share in shares], (solver, arguments), processes)
-    return [grasp for share in solved for grasp in share]
+    shares = [[maps[i] for i in share] for share in np.array_split(np.arange(len(maps)), workers)]
+    solve = functools.partial(solver.solve, side=side, preset=preset, seed=seed, object_sdf=object_sdf)
+    return [grasp for solved in forked_map(_solve_share, shares, solve, workers) for grasp in solved]
 
 
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver,
@@ -125,7 +125,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
             continue
-        solved = solve_split(solver, chosen, (side, request.preset, request.seed, object_sdf))
+        solved = solve_split(solver, chosen, side, request.preset, request.seed, object_sdf)
         for g in solved:  # back to the object's own frame
             g.trans = g.trans + centre
             g.maps.points = g.maps.points + centre

@@ -35,6 +35,12 @@ KEYPOINT_NAMES = PART_NAMES + TIP_NAMES
 MIRROR = np.diag([1.0, 1.0, -1.0])
 
 
+def mirror_pose(pose: np.ndarray) -> np.ndarray:
+    """``[..., 48]`` axis-angle pose of a right hand -> the pose of its mirror image, the
+    left hand (and back): reflecting through z flips the x and y rotation components."""
+    return pose * np.tile([-1.0, -1.0, 1.0], NUM_JOINTS)
+
+
 def parts_that_may_overlap() -> np.ndarray:
     """``[16, 16]`` True where the skins of two parts overlap in a healthy hand, so that one
     lying inside the other is no self-penetration: a part and itself, parent and child,

@@ -38,7 +38,8 @@ RANKING_VOXEL_M = 0.003
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
 # alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
 # 2.91, 5.06 cm and 1.45 cm; the synthesised grasps on those objects: 2.84 and 3.98 cm.
-# (On the ten easiest, 20 of 40, 1.0 gave no larger clusters than 0.5 and lower entropy.)
+# (On the ten easiest, 20 of 40, 1.0 gave clusters of 4.39 cm against 4.37 at 0.5, and
+# entropy 2.80 against 2.85.)
 SPREAD_WEIGHT_PER_CM = 0.5
 
 
@@ -54,16 +55,21 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
     hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
     with metrics.DropTest(obj.vertices, obj.faces) as drop:
         moved = forked_map(_dropped, hands, drop, processes)   # workers inherit the decomposed object
-    scores = np.empty(len(grasps))
-    for i, (grasp, (v, f)) in enumerate(zip(grasps, hands)):
+    for grasp, moved_cm, (v, f) in zip(grasps, moved, hands):
         try:
             volume = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
         except ValueError:
             volume = 0.0
-        grasp.scores["sim_displacement_cm"] = float(moved[i])
+        grasp.scores["sim_displacement_cm"] = float(moved_cm)
         grasp.scores["penetration_volume_cm3"] = float(volume)
-        scores[i] = moved[i] + PENETRATION_WEIGHT_CM * volume
-    return scores
+    return weighed_hold(grasps)
+
+
+def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM) -> np.ndarray:
+    """``[K]`` hold score of grasps that :func:`hold_scores` has measured: drop-test
+    displacement (cm) plus ``penetration_weight`` times the penetration volume (cm³)."""
+    return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
+                     for g in grasps])
 
 
 def _dropped(drop: metrics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:

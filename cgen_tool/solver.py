@@ -7,7 +7,7 @@ Loss (ContactGen, Sec. 3.3), per hand:
   + λr |θ|²                                     stay near rest
 and beyond the paper
   + λs Σ max(-SDF_b(v), 0) over hand vertices v of non-adjacent parts b   (no finger-finger clipping)
-  + λo Σ max(-SDF_object(v), 0) over hand vertices v, given the object      (no hand inside it)
+  + λo Σ max(-SDF_object(v) - a, 0) over hand vertices v, given the object  (no hand deeper than a in it)
 
 Two stages as in the paper: global rotation and translation from several starts derived
 from the maps (each sample keeps its best start once they have settled), then the finger
@@ -27,7 +27,7 @@ import torch
 from .contact_maps import part_directions
 from .errors import CgenError
 from .grasp import ContactMaps, Grasp
-from .hand_asset import MIRROR, NUM_JOINTS, parts_that_may_overlap
+from .hand_asset import MIRROR, NUM_JOINTS, mirror_pose, parts_that_may_overlap
 from .hand_model import HandModel, HandPose
 from .pointnet2 import farthest_point_sample
 from .hand_sdf import PiecewiseHandSDF, pair_cutoffs
@@ -42,8 +42,9 @@ SDF_CUTOFF = 0.02
 # Hand vertices may sink this far (metres) into the object before the object term pulls
 # them out: skin presses into what it holds, and a hand kept wholly outside hovers. 3 mm is
 # the synthesised training grasps' depth limit. On one object of each validation family
-# (20 kept of 40, bench/selection.py): 0 mm gives contact 0.92 and displacement 2.64 cm,
-# 2 mm 0.98 and 2.23 cm, 3 mm 0.99 and 2.12 cm, 6 mm 0.98 and 2.09 cm.
+# (20 kept of 40, bench/selection.py): 2 mm gives contact 0.98 and displacement 2.21 cm,
+# 3 mm 0.99 and 2.12 cm, 6 mm 0.98 and 2.09 cm; 0 mm gave 0.92 and 2.64 cm (with the
+# hold score's penetration weight at 0.6, the others at 0.3).
 OBJECT_DEPTH_ALLOWED = 0.003
 
 
@@ -117,10 +118,6 @@ def _mirror_maps(m: ContactMaps) -> ContactMaps:
                        part=m.part, direction=m.direction @ MIRROR)
 
 
-def _mirror_pose(pose: np.ndarray) -> np.ndarray:
-    return pose * np.tile([-1.0, -1.0, 1.0], NUM_JOINTS)
-
-
 def _to_input(maps: list[ContactMaps], dtype: torch.dtype) -> SolverInput:
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
     return SolverInput(
@@ -161,9 +158,10 @@ class ContactSolver:
             maps = [_mirror_maps(m) for m in maps]
         data = _to_input(maps, self.hand.dtype)
         generator = torch.Generator().manual_seed(seed)
-        inside = None
-        if object_sdf is not None:   # a left hand is solved on the mirrored object
-            inside = object_sdf if side == "right" else (lambda v: object_sdf(v @ torch.as_tensor(MIRROR, dtype=v.dtype)))
+        inside = object_sdf
+        if object_sdf is not None and side == "left":   # a left hand is solved on the mirrored object
+            mirror = torch.as_tensor(MIRROR, dtype=self.hand.dtype)
+            inside = lambda v: object_sdf(v @ mirror)  # noqa: E731
         rot, trans, angles, terms = self._optimise(data, preset, generator, inside)
         with torch.no_grad():
             pose_t = self.hand.pose_from_angles(rot, angles)
@@ -175,7 +173,7 @@ class ContactSolver:
         for k, m in enumerate(maps):
             p, t = pose[k], trans_np[k]
             if side == "left":
-                p, t = _mirror_pose(p), t @ MIRROR
+                p, t = mirror_pose(p), t @ MIRROR
             scores = {name: float(value[k]) for name, value in terms.items()}
             grasps.append(Grasp(side=side, pose=p, shape=self.shape[0].detach().numpy().astype(np.float64),
                                 trans=t, hand=self.hand.asset.name,

@@ -19,6 +19,7 @@ from pxr import Usd, UsdSkel
 from cgen_tool.batch import ParamsSource, run_batch
 from cgen_tool.errors import CgenError
 from cgen_tool.grasp import Grasp
+from cgen_tool.hand_asset import mirror_pose
 from cgen_tool.hand_model import HandModel
 from cgen_tool.interrupts import StopRequest
 from cgen_tool.presets import load_pose
@@ -41,7 +42,7 @@ def make_inputs(root: Path, n: int, corrupt: bool = True) -> tuple[Path, Path]:
         name = f"obj{k:02d}"
         box.export(inputs / f"{name}.{formats[k % len(formats)]}")
         grasps = [Grasp("right", pose, hand.default_shape()[0].numpy(), np.zeros(3), scores={"loss": 0.1 * k}),
-                  Grasp("left", pose * np.tile([-1.0, -1.0, 1.0], 16), hand.default_shape()[0].numpy(), np.array([0, 0, 0.2]))]
+                  Grasp("left", mirror_pose(pose), hand.default_shape()[0].numpy(), np.array([0, 0, 0.2]))]
         write_params(params / f"{name}.json", grasps)
     if corrupt:
         (inputs / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n\x00\x01")

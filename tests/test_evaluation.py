@@ -145,14 +145,14 @@ def test_diversity_is_given_only_for_more_grasps_than_clusters():
 
 
 def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
-    from cgen_tool.hand_asset import MIRROR
+    from cgen_tool.hand_asset import MIRROR, mirror_pose
 
     right = HandModel.builtin("right")
     rng = np.random.default_rng(0)
     pose = np.concatenate([rng.normal(0, 0.5, 3), rng.uniform(0, 0.6, 45)])
     trans = np.array([0.03, -0.02, 0.05])
     as_right = Grasp("right", pose, right.default_shape()[0].numpy().astype(np.float64), trans)
-    as_left = Grasp("left", pose * np.tile([-1.0, -1.0, 1.0], 16), as_right.shape, trans @ MIRROR)
+    as_left = Grasp("left", mirror_pose(pose), as_right.shape, trans @ MIRROR)
     left = right.mirrored()
     kept = evaluation.right_hand_keypoints(evaluation.posed_hand(as_right, right), "right")
     mirrored = evaluation.right_hand_keypoints(evaluation.posed_hand(as_left, left), "left")

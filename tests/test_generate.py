@@ -17,6 +17,7 @@ from pxr import Usd, UsdSkel
 from cgen_tool.cvae import CVAEConfig
 from cgen_tool.generation import load_generator, object_points, sample_maps
 from cgen_tool.grasp import ObjectMesh
+from cgen_tool.hand_asset import mirror_pose
 from cgen_tool.hand_model import HandModel
 from cgen_tool.training import export_model, synthetic_cache, train
 from exporters.params import read_params
@@ -56,7 +57,7 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
     assert [g.side for g in grasps] == ["right", "left", "right"]   # 'both' alternates the hands
     for g in grasps:
         hand = HandModel.builtin("right")
-        pose = torch.as_tensor(g.pose if g.side == "right" else g.pose * np.tile([-1.0, -1.0, 1.0], 16),
+        pose = torch.as_tensor(g.pose if g.side == "right" else mirror_pose(g.pose),
                                dtype=torch.float32)[None]
         assert hand.limits.contains(hand.angles(pose), tol=1e-3).all()
     stage = Usd.Stage.Open(str(folder / "stage.usda"))
@@ -212,10 +213,10 @@ def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
     points, normals, _ = object_points(obj, 0)
     maps = sample_maps(load_generator(), points.astype(np.float32), normals.astype(np.float32), 5, 0)
     solver = ContactSolver(HandModel.builtin("right"))
-    here = generation.solve_split(solver, maps, ("left", "fast", 0), processes=2)   # too few maps to split
+    here = generation.solve_split(solver, maps, "left", "fast", 0, processes=2)   # too few maps to split
     assert all(g.maps.contact is m.contact for g, m in zip(here, maps))
     monkeypatch.setattr(generation, "MAPS_A_WORKER", 2)
-    forked = generation.solve_split(solver, maps, ("left", "fast", 0), processes=2)
+    forked = generation.solve_split(solver, maps, "left", "fast", 0, processes=2)
     assert [g.side for g in forked] == ["left"] * 5
     for a, b, m in zip(here, forked, maps):          # the same hands, in the same order
         np.testing.assert_allclose(b.pose, a.pose, atol=1e-4)

@@ -136,6 +136,7 @@ def test_bad_maps_are_rejected(hand, solver):
 
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
+    from cgen_tool.evaluation import posed_hand
     from cgen_tool.generation import load_generator, object_points, sample_maps
     from cgen_tool.grasp import ObjectMesh
     from cgen_tool.hand_model import hands_by_side
@@ -146,12 +147,10 @@ def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
     points, normals, _ = object_points(obj, 0)
     maps = sample_maps(load_generator(), points.astype(np.float32), normals.astype(np.float32), 4, 0)
     sdf = ObjectSDF(obj.vertices, obj.faces)
-    posed_hand = hands_by_side(hand)(side)
+    side_hand = hands_by_side(hand)(side)
 
     def deepest_mm(grasps) -> float:
-        t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)  # noqa: E731
-        vertices = posed_hand.skin(t([g.pose for g in grasps]), t([g.shape for g in grasps]), t([g.trans for g in grasps])).vertices
-        return float(-sdf(vertices).min()) * 1000.0
+        return max(float(-sdf(posed_hand(g, side_hand).vertices).min()) for g in grasps) * 1000.0
 
     without = deepest_mm(solver.solve(maps, side, "fast", 0))
     given = deepest_mm(solver.solve(maps, side, "fast", 0, object_sdf=sdf))
