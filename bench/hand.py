@@ -15,8 +15,8 @@ import time
 
 import torch
 
-from cgen_tool.hand_model import HandModel
-from cgen_tool.hand_sdf import PiecewiseHandSDF
+from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.sdf import PiecewiseHandSDF
 
 TARGET_MS = 30.0
 

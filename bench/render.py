@@ -21,8 +21,8 @@ import open3d as o3d
 import torch
 import trimesh
 
-from cgen_tool import render as R
-from cgen_tool.hand_model import HandModel
+from cgen_tool.render import scene as R
+from cgen_tool.hand.model import HandModel
 
 TARGET_MS = 200.0
 

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 import trimesh
 
-from cgen_tool.contact_maps import maps_for_grasp
-from cgen_tool.hand_model import HandModel
-from cgen_tool.presets import load_pose
-from cgen_tool.solver import ContactSolver
+from cgen_tool.contact.maps import maps_for_grasp
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.presets import load_pose
+from cgen_tool.contact.solver import ContactSolver
 
 TARGET_S_PER_GRASP = 1.0
 

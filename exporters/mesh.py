@@ -10,7 +10,7 @@ Formats and what they carry (positions in metres, as inside the tool):
   shade flat), ``COLOR_0`` vertex colours. glTF is y-up and in metres; no axis
   conversion is applied here.
 
-Every file is written through :func:`cgen_tool.atomic.atomic_write`, so an interrupted
+Every file is written through :func:`cgen_tool.core.atomic.atomic_write`, so an interrupted
 batch never leaves a truncated mesh behind.
 """
 
@@ -25,8 +25,8 @@ import trimesh
 from trimesh.exchange.gltf import export_glb
 from trimesh.exchange.ply import export_ply
 
-from cgen_tool.atomic import atomic_write
-from cgen_tool.errors import CgenError
+from cgen_tool.core.atomic import atomic_write
+from cgen_tool.core.errors import CgenError
 
 MeshArrays = tuple[np.ndarray, np.ndarray, np.ndarray | None]   # (vertices [V, 3], faces [F, 3], colors or None)
 

@@ -24,11 +24,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.atomic import atomic_write
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import Grasp
-from cgen_tool.hand_model import POSE_DIM
-from cgen_tool.presets import finite_numbers, read_json
+from cgen_tool.core.atomic import atomic_write
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import Grasp
+from cgen_tool.hand.model import POSE_DIM
+from cgen_tool.core.presets import finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"
 VERSION = 1

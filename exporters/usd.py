@@ -33,7 +33,7 @@ k-th left grasp of a bimanual run share a name). Everything that depends on the 
 the hand shape's rest points, normals, bind and rest transforms and the animation, is
 authored only inside the variants: an opinion outside them would win over every variant.
 
-The stage is composed in memory and written through :func:`cgen_tool.atomic.atomic_write`,
+The stage is composed in memory and written through :func:`cgen_tool.core.atomic.atomic_write`,
 so an interrupted export never leaves a partial stage.
 """
 
@@ -51,14 +51,14 @@ import torch
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 from scipy.spatial import cKDTree
 
-from cgen_tool.atomic import atomic_write, ensure_writable_dir
-from cgen_tool.errors import CgenError
-from cgen_tool.geometry import vertex_normals
-from cgen_tool.grasp import Grasp, ObjectMesh
-from cgen_tool.hand_asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
-from cgen_tool.hand_model import POSE_DIM, HandModel
-from cgen_tool.presets import load_preset
-from cgen_tool.rotations import axis_angle_to_matrix, matrix_to_quaternion
+from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.geometry import vertex_normals
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
+from cgen_tool.hand.model import POSE_DIM, HandModel
+from cgen_tool.core.presets import load_preset
+from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion
 
 SUFFIXES = (".usda", ".usdc")
 START_FRAME = 1                 # Blender's and Maya's first frame

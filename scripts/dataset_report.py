@@ -9,7 +9,7 @@ back of the hand, and from the little-finger side below the palm, each turned ab
 fingers where the object would hide the hand. The summary gives
 counts, acceptance per template, the rejection reasons and the distributions of the
 stored quality scores. With ``--validation``, a second dataset (synthesised on held-out
-objects) is measured with the literature's definitions (:mod:`cgen_tool.metrics`:
+objects) is measured with the literature's definitions (:mod:`cgen_tool.measure.metrics`:
 penetration volume, contact ratio, simulation displacement with gravity along -y,
 diversity), as DESIGN.md's Evaluation section describes.
 """
@@ -30,10 +30,12 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cgen_tool import dataset, evaluation, render  # noqa: E402
-from cgen_tool.hand_model import POSE_DIM, HandModel  # noqa: E402
-from cgen_tool.paths import cache_dir  # noqa: E402
-from cgen_tool.rotations import axis_angle_to_matrix  # noqa: E402
+from cgen_tool import render  # noqa: E402
+from cgen_tool.synth import store as dataset
+from cgen_tool.evaluate import report as evaluation
+from cgen_tool.hand.model import POSE_DIM, HandModel  # noqa: E402
+from cgen_tool.core.paths import cache_dir  # noqa: E402
+from cgen_tool.core.rotations import axis_angle_to_matrix  # noqa: E402
 
 OBJECT = (0.55, 0.65, 0.85)
 # Camera directions in the hand's canonical frame (x to the middle finger, palm facing -y,
@@ -208,7 +210,7 @@ def progress_bar(description: str):
 
 def evaluate(folder: Path, per_object: int = 20, workers: int = 2) -> tuple[list[str], dict]:
     """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object),
-    cached per object (:func:`cgen_tool.evaluation.evaluate_objects`), so a rerun is quick."""
+    cached per object (:func:`cgen_tool.evaluate.report.evaluate_objects`), so a rerun is quick."""
     started = time.perf_counter()
     items = list(dataset.object_grasps(folder, per_object))
     summary = evaluation.evaluate_objects(items, workers=workers, cache=cache_dir() / "evaluation",
@@ -274,7 +276,7 @@ def main() -> None:
             f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
             f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
             "below the palm, each turned about the fingers where the object would hide the hand.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
-    from cgen_tool.atomic import atomic_write
+    from cgen_tool.core.atomic import atomic_write
 
     with atomic_write(args.summary, "w") as handle:
         handle.write("\n".join(doc) + "\n")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from cgen_tool.cli import main
+from cgen_tool.app.cli import main
 
 
 def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:

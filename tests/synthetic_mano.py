@@ -21,7 +21,7 @@ import scipy.sparse
 from scipy.optimize import nnls
 from scipy.spatial.transform import Rotation
 
-from cgen_tool.hand_asset import load_builtin_asset
+from cgen_tool.hand.asset import load_builtin_asset
 
 # The built-in hand's canonical frame -> MANO's right-hand placement.
 TO_MANO = np.diag([-1.0, 1.0, -1.0])

@@ -7,9 +7,9 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from cgen_tool.assets import detect_units, load_object, sample_surface
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import ObjectMesh
+from cgen_tool.objects.loading import detect_units, load_object, sample_surface
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import ObjectMesh
 
 BOX_SIDES = np.array([0.1, 0.06, 0.04])
 BOX_OFFSET = np.array([0.01, 0.02, 0.03])

@@ -16,14 +16,14 @@ import pytest
 import trimesh
 from pxr import Usd, UsdSkel
 
-from cgen_tool.batch import ParamsSource, run_batch
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import Grasp
-from cgen_tool.hand_asset import mirror_pose
-from cgen_tool.hand_model import HandModel
-from cgen_tool.interrupts import StopRequest
-from cgen_tool.presets import load_pose
-from cgen_tool.results import ExportOptions
+from cgen_tool.app.batch import ParamsSource, run_batch
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import Grasp
+from cgen_tool.hand.asset import mirror_pose
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.interrupts import StopRequest
+from cgen_tool.core.presets import load_pose
+from cgen_tool.results.folder import ExportOptions
 from exporters.params import write_params
 
 

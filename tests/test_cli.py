@@ -16,10 +16,11 @@ from cli_run import assert_one_line_error, run_cli
 from PIL import Image
 from pxr import Usd, UsdSkel
 
-from cgen_tool import __version__, operators
-from cgen_tool.cli import cli
-from cgen_tool.hand_model import HandModel
-from cgen_tool.presets import load_pose
+from cgen_tool import __version__
+from cgen_tool.app import operators
+from cgen_tool.app.cli import cli
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.presets import load_pose
 from exporters.params import read_params
 
 

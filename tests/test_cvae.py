@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from cgen_tool.cvae import CODES, ContactGenCVAE, CVAEConfig, kl_normal, parameter_count
-from cgen_tool.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstraction, _ball_query_dense, _fps_torch,
+from cgen_tool.learn.cvae import CODES, ContactGenCVAE, CVAEConfig, kl_normal, parameter_count
+from cgen_tool.learn.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstraction, _ball_query_dense, _fps_torch,
                                  ball_query, farthest_point_sample, index_points, knn, square_distance,
                                  three_nn_interpolate)
-from cgen_tool.training import MapsDataset, synthetic_cache
+from cgen_tool.learn.training import MapsDataset, synthetic_cache
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -10,10 +10,11 @@ import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
-from cgen_tool import evaluation, metrics
-from cgen_tool.grasp import Grasp, ObjectMesh
-from cgen_tool.hand_model import HandModel
-from cgen_tool.presets import load_pose
+from cgen_tool.evaluate import report as evaluation
+from cgen_tool.measure import metrics
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.presets import load_pose
 from exporters.mesh import write_mesh
 from exporters.params import write_params
 
@@ -145,7 +146,7 @@ def test_diversity_is_given_only_for_more_grasps_than_clusters():
 
 
 def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
-    from cgen_tool.hand_asset import MIRROR, mirror_pose
+    from cgen_tool.hand.asset import MIRROR, mirror_pose
 
     right = HandModel.builtin("right")
     rng = np.random.default_rng(0)

@@ -24,13 +24,13 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from synthetic_mano import mano_forward
 
-from cgen_tool.contact_maps import contact_from_distance
-from cgen_tool.errors import CgenError
-from cgen_tool.geometry import bounding_box_centre
-from cgen_tool.grab import ImportSettings, import_grab, read_sequence, select_frames
-from cgen_tool.hand_model import HandModel
-from cgen_tool.maps_cache import build_maps_cache, read_object_grasps
-from cgen_tool.mano import load_mano_asset
+from cgen_tool.contact.maps import contact_from_distance
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.geometry import bounding_box_centre
+from cgen_tool.synth.grab import ImportSettings, import_grab, read_sequence, select_frames
+from cgen_tool.hand.model import HandModel
+from cgen_tool.learn.maps_build import build_maps_cache, read_object_grasps
+from cgen_tool.hand.mano import load_mano_asset
 
 SPHERE_OFFSET = np.array([0.012, -0.02, 0.007])   # the object's frame is not centred on it
 RADIUS = 0.03

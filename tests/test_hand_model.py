@@ -11,12 +11,12 @@ import torch
 import trimesh
 from scipy.sparse.csgraph import connected_components
 
-from cgen_tool.errors import CgenError
-from cgen_tool.hand_asset import BUILTIN_ASSET, JOINT_PARENTS, MIRROR, load_builtin_asset
-from cgen_tool.hand_model import HandModel, hands_by_side
-from cgen_tool.joint_limits import JOINT_KIND, RANGES_DEG
-from cgen_tool.paths import model_dir
-from cgen_tool.presets import load_pose, preset_names
+from cgen_tool.core.errors import CgenError
+from cgen_tool.hand.asset import BUILTIN_ASSET, JOINT_PARENTS, MIRROR, load_builtin_asset
+from cgen_tool.hand.model import HandModel, hands_by_side
+from cgen_tool.hand.limits import JOINT_KIND, RANGES_DEG
+from cgen_tool.core.paths import model_dir
+from cgen_tool.core.presets import load_pose, preset_names
 
 POSE_PRESETS = ["flat", "relaxed", "fist", "pinch"]
 

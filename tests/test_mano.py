@@ -14,10 +14,10 @@ import torch
 import trimesh
 from synthetic_mano import KINTREE, TO_MANO, mano_forward, mano_left, write_mano
 
-from cgen_tool.errors import CgenError
-from cgen_tool.hand_asset import MIRROR, load_builtin_asset
-from cgen_tool.hand_model import HandModel
-from cgen_tool.mano import load_mano_asset
+from cgen_tool.core.errors import CgenError
+from cgen_tool.hand.asset import MIRROR, load_builtin_asset
+from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.mano import load_mano_asset
 
 PALMAR = np.array([0.0, -1.0, 0.0])
 

@@ -7,10 +7,10 @@ import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
-from cgen_tool.hand_model import HandModel
-from cgen_tool.maps_cache import build_maps_cache, validation_count
-from cgen_tool.presets import load_pose
-from cgen_tool.training import MapsCache
+from cgen_tool.hand.model import HandModel
+from cgen_tool.learn.maps_build import build_maps_cache, validation_count
+from cgen_tool.core.presets import load_pose
+from cgen_tool.learn.training import MapsCache
 
 
 def write_box_dataset(folder, hand: HandModel) -> None:

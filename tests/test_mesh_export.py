@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cgen_tool.atomic import atomic_write, ensure_writable_dir
-from cgen_tool.errors import CgenError
+from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
+from cgen_tool.core.errors import CgenError
 from exporters.mesh import SUPPORTED_SUFFIXES, write_mesh, write_scene_glb
 
 

@@ -9,8 +9,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from cgen_tool import metrics
-from cgen_tool.hand_asset import load_builtin_asset
+from cgen_tool.measure import metrics
+from cgen_tool.hand.asset import load_builtin_asset
 
 
 def box(extents: tuple[float, float, float], centre: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:

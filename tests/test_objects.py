@@ -9,8 +9,8 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from cgen_tool.errors import CgenError
-from cgen_tool.objects import (
+from cgen_tool.core.errors import CgenError
+from cgen_tool.objects.library import (
     BROKEN_RANDOM_URDFS,
     FAMILIES,
     RANDOM_URDF_EXTENT_M,
@@ -181,7 +181,7 @@ def test_isosurface_stays_closed_when_the_surface_passes_near_grid_points():
     """A box whose faces lie a hair off grid planes: Flying Edges then puts the vertices
     of neighbouring edges within merge tolerance of each other, and merging them would
     pinch the surface."""
-    from cgen_tool.objects import ISO_STEP, _isosurface, _sdf_box
+    from cgen_tool.objects.library import ISO_STEP, _isosurface, _sdf_box
 
     half = 20 * ISO_STEP + 1e-10
     lo, hi = np.full(3, -half), np.full(3, half)

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import Grasp
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import Grasp
 from exporters.params import FORMAT, read_extra, read_params, write_params
 
 

@@ -10,8 +10,8 @@ import torch
 import trimesh
 from PIL import Image
 
-from cgen_tool import render as R
-from cgen_tool.hand_model import HandModel
+from cgen_tool.render import scene as R
+from cgen_tool.hand.model import HandModel
 
 WHITE = np.array([255, 255, 255])
 W, H = 640, 480
@@ -206,7 +206,7 @@ def test_clearest_view_keeps_the_preferred_view_unless_it_is_hidden():
 
 
 def test_previews_turn_away_from_an_object_hiding_the_hand():
-    from cgen_tool.results import PREVIEW_AZIMUTHS, PREVIEW_ELEVATION, preview_cameras
+    from cgen_tool.results.folder import PREVIEW_AZIMUTHS, PREVIEW_ELEVATION, preview_cameras
 
     az, el = math.radians(PREVIEW_AZIMUTHS[0]), math.radians(PREVIEW_ELEVATION)
     towards_first_view = (math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az))

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from cgen_tool.grasp import Grasp, ObjectMesh
-from cgen_tool.hand_model import HandModel
-from cgen_tool.presets import load_pose
-from cgen_tool.results import ExportOptions, write_object_results
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.presets import load_pose
+from cgen_tool.results.folder import ExportOptions, write_object_results
 from exporters.params import read_params
 
 NO_PREVIEWS = ExportOptions(previews=False)

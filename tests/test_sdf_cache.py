@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import torch
 
-from cgen_tool.hand_model import HandModel
-from cgen_tool.hand_sdf import PiecewiseHandSDF
-from cgen_tool.paths import cache_dir
-from cgen_tool.presets import load_pose
-from cgen_tool.sdf_cache import cached_hand_sdf
+from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.sdf import PiecewiseHandSDF
+from cgen_tool.core.paths import cache_dir
+from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.sdf_cache import cached_hand_sdf
 
 
 def test_cached_sdf_equals_a_fresh_one_and_is_reused(tmp_path, monkeypatch):
@@ -50,6 +50,6 @@ def test_a_corrupt_or_unwritable_cache_is_skipped(tmp_path, monkeypatch):
     # permission bits do not stop writes, so the permission check is what says no)
     monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "read_only"))
     (tmp_path / "read_only").mkdir()
-    monkeypatch.setattr("cgen_tool.atomic.os.access", lambda *args, **kwargs: False)
+    monkeypatch.setattr("cgen_tool.core.atomic.os.access", lambda *args, **kwargs: False)
     torch.testing.assert_close(cached_hand_sdf(hand, resolution=12)(posed.vertices, posed), expected)
     assert not list((tmp_path / "read_only").iterdir())

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from cgen_tool import selection
-from cgen_tool.evaluation import posed_hand
-from cgen_tool.grasp import Grasp, ObjectMesh
-from cgen_tool.hand_model import HandModel
+from cgen_tool.generate import selection
+from cgen_tool.evaluate.report import posed_hand
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
 
 
 @pytest.fixture(scope="module")

@@ -12,12 +12,13 @@ import pytest
 import torch
 import trimesh
 
-from cgen_tool import dataset, metrics
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import ObjectMesh
-from cgen_tool.hand_model import HandModel
-from cgen_tool.object_sdf import ObjectSDF
-from cgen_tool.synthesis import SynthesisConfig, Synthesiser, load_templates, template_names
+from cgen_tool.synth import store as dataset
+from cgen_tool.measure import metrics
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import ObjectMesh
+from cgen_tool.hand.model import HandModel
+from cgen_tool.objects.sdf import ObjectSDF
+from cgen_tool.synth.synthesiser import SynthesisConfig, Synthesiser, load_templates, template_names
 
 # Small and quick: one batch of a few hands, a shorter optimisation.
 FAST = SynthesisConfig(batch=6, max_rounds=2, refine_steps=60, push_steps=15, sweep_steps=16,
@@ -248,7 +249,7 @@ def test_kill_stops_the_run_after_the_object_even_if_the_signal_is_swallowed(tmp
 
 
 def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects, monkeypatch):
-    from cgen_tool.synth_checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
+    from cgen_tool.synth.checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
 
     specs = dataset.resolve_objects([str(small_objects)])
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
@@ -289,7 +290,7 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
 
 
 def test_a_checkpoint_keeps_an_object_that_failed_and_later_succeeded(tmp_path, small_objects):
-    from cgen_tool.synth_checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
+    from cgen_tool.synth.checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
 
     specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] == "rod"]
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
@@ -329,7 +330,7 @@ def test_objects_resolve_from_splits_counts_entries_and_files(tmp_path):
 
 
 def test_grasp_arrays_read_back_what_was_written_and_nothing_when_absent(tmp_path):
-    from cgen_tool.grasp import Grasp
+    from cgen_tool.core.types import Grasp
 
     rng = np.random.default_rng(3)
     grasps = [Grasp("right", rng.normal(size=48), rng.normal(size=10), rng.normal(size=3)) for _ in range(4)]

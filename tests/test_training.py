@@ -10,9 +10,9 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from cgen_tool.cvae import CVAEConfig
-from cgen_tool.errors import CgenError
-from cgen_tool.training import (MapsCache, MapsDataset, export_model, kl_weight, load_checkpoint, load_model,
+from cgen_tool.learn.cvae import CVAEConfig
+from cgen_tool.core.errors import CgenError
+from cgen_tool.learn.training import (MapsCache, MapsDataset, export_model, kl_weight, load_checkpoint, load_model,
                                 random_rotations, synthetic_cache, train, train_command)
 
 pytestmark = pytest.mark.usefixtures("one_thread")

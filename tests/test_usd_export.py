@@ -9,10 +9,10 @@ import torch
 import trimesh
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation
 
-from cgen_tool.errors import CgenError
-from cgen_tool.grasp import ContactMaps, Grasp, ObjectMesh
-from cgen_tool.hand_model import HandModel
-from cgen_tool.rotations import axis_angle_to_matrix
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
+from cgen_tool.core.rotations import axis_angle_to_matrix
 from exporters.usd import APPROACH_DISTANCE, export_stage, palm_normal, top_influences
 
 PRESETS = {"blender": ("Z", 1.0), "maya": ("Y", 0.01), "houdini": ("Y", 1.0), "omniverse": ("Z", 0.01)}

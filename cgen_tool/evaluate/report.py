@@ -1,0 +1,287 @@
+"""Measure grasps with the literature's yardsticks, per object and overall.
+
+A results folder holds one subfolder per object with ``grasps.json`` (parameters, see
+:mod:`exporters.params`) and the object mesh ``object.obj`` in metres, as written by
+``cgen-tool generate`` and ``cgen-tool batch``. Scenes are Y-up, so gravity is -y.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import hashlib
+import importlib.metadata
+import inspect
+import multiprocessing
+import sys
+import zipfile
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sized
+
+import numpy as np
+import torch
+
+from cgen_tool.hand import asset as hand_asset
+from cgen_tool.hand import model as hand_model
+from cgen_tool.measure import metrics
+from cgen_tool.core import rotations
+from cgen_tool.core.atomic import atomic_write
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.asset import BUILTIN_ASSET, MIRROR
+from cgen_tool.hand.model import HandModel, HandPose, hands_by_side
+from cgen_tool.core.paths import model_dir
+
+OBJECT_FILE = "object.obj"
+GRASPS_FILE = "grasps.json"
+
+
+def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=hand.dtype)[None]
+
+    with torch.no_grad():
+        return hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans))
+
+
+def right_hand_keypoints(posed: HandPose, side: str) -> np.ndarray:
+    """``[21, 3]`` keypoints of a one-hand ``posed``, a left hand mirrored: the diversity
+    metric compares hand poses as right hands, whichever hand made them."""
+    keypoints = posed.keypoints[0].numpy().astype(np.float64)
+    return keypoints @ MIRROR if side == "left" else keypoints
+
+
+def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                    simulate: bool = True) -> dict[str, object]:
+    """Per-grasp penetration (cm³), contact (strict and 2 mm), simulation displacement (cm,
+    0.15 s and 1 s) and the object's diversity (entropy, cluster size in cm) where
+    :func:`metrics.informative_diversity` gives one; the keypoints are kept for pooling."""
+    out: dict[str, list[float]] = {k: [] for k in ("penetration_volume", "contact", "contact_2mm")}
+    if simulate:
+        out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
+    keypoints = []
+    with metrics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+        for index, grasp in enumerate(grasps):
+            hand = hand_for(grasp.side)
+            hand.check_fits(grasp, f"{obj.source or obj.name}: grasp {index}")
+            posed = posed_hand(grasp, hand)
+            verts, faces = posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy()
+            try:
+                out["penetration_volume"].append(metrics.penetration_volume(verts, faces, obj.vertices, obj.faces))
+            except ValueError as exc:
+                raise CgenError(f"{obj.source or obj.name}: {exc}")
+            gap = metrics.contact_distance(verts, obj.vertices, obj.faces)
+            out["contact"].append(float(gap <= 0.0))
+            out["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
+            if simulate:
+                short, long = drop.displacement(verts, faces, (35, 240), metrics.GRAVITY)
+                out["simulation_displacement"].append(short)
+                out["simulation_displacement_1s"].append(long)
+            keypoints.append(right_hand_keypoints(posed, grasp.side))
+    result: dict[str, object] = dict(out)
+    result["keypoints"] = np.stack(keypoints)
+    diverse = metrics.informative_diversity(result["keypoints"])
+    if diverse is not None:
+        result["entropy"], result["cluster_size"] = diverse
+    return result
+
+
+# What the figures are computed by, besides each object's own mesh and grasps: a cached
+# result is reused only while all of these are unchanged.
+MEASURING_MODULES = (metrics, hand_model, hand_asset, rotations)
+MEASURING_LIBRARIES = ("numpy", "scipy", "torch", "open3d", "trimesh", "pybullet")
+
+Progress = Callable[[Iterable, "int | None"], Iterable]   # (results, how many) -> the same, with a progress bar
+
+
+def _measuring_digest() -> bytes:
+    digest = hashlib.sha256()
+    for module in (*MEASURING_MODULES, sys.modules[__name__]):
+        digest.update(inspect.getsource(module).encode())
+    for library in MEASURING_LIBRARIES:
+        digest.update(f"{library}=={importlib.metadata.version(library)}".encode())
+    digest.update((model_dir() / BUILTIN_ASSET).read_bytes())
+    return digest.digest()
+
+
+def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
+    digest = hashlib.sha256(base)
+    digest.update(repr((simulate, metrics.GRAVITY, len(grasps))).encode())
+    arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
+    for grasp in grasps:
+        digest.update(grasp.side.encode())
+        arrays += [np.asarray(a, np.float64) for a in (grasp.pose, grasp.shape, grasp.trans)]
+    for array in arrays:            # shapes too, so that no two inputs hash the same bytes
+        digest.update(repr(array.shape).encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()[:24]
+
+
+def _read_result(path: Path) -> dict[str, object] | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | None,
+             hand_for: Callable[[str], HandModel] | None = None) -> dict[str, object]:
+    """:func:`evaluate_grasps`, stored at ``path`` as soon as it is known (a cache that
+    cannot be written is skipped). Run in the pool's workers, or here without one."""
+    result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate)
+    if path is not None:
+        with contextlib.suppress(OSError, CgenError):
+            with atomic_write(path) as handle:
+                np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
+    return result
+
+
+def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
+               cache: Path | None) -> Iterator[tuple[str, dict[str, object] | None]]:
+    """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
+    without grasps): from ``cache`` where an earlier run stored it, else measured, by a
+    pool of ``workers`` one-thread processes when there are several."""
+    base = _measuring_digest() if cache is not None else b""
+    hand_for = hands_by_side(HandModel.builtin("right"))
+    pool = None
+    if workers > 1:
+        pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=torch.set_num_threads, initargs=(1,))
+    pending: list[tuple[str, cf.Future | dict[str, object] | None]] = []
+    try:
+        for name, obj, grasps in items:
+            path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
+            stored = _read_result(path) if path is not None else None
+            if not grasps or stored is not None:
+                pending.append((name, stored))
+            elif pool is None:
+                pending.append((name, _measure(obj, grasps, simulate, path, hand_for)))
+            else:
+                pending.append((name, pool.submit(_measure, obj, grasps, simulate, path)))
+            # hand results on in order, as soon as the oldest is ready; wait once the pool is full
+            while pending and (not isinstance(pending[0][1], cf.Future) or pending[0][1].done()
+                               or len(pending) > 2 * workers):
+                yield _in_hand(*pending.pop(0))
+        while pending:
+            yield _in_hand(*pending.pop(0))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+
+def _in_hand(name: str, work: cf.Future | dict[str, object] | None) -> tuple[str, dict[str, object] | None]:
+    return name, work.result() if isinstance(work, cf.Future) else work
+
+
+def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
+                     workers: int = 1, cache: Path | None = None, progress: Progress | None = None
+                     ) -> dict[str, dict[str, float]]:
+    """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
+    figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
+    ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
+    where :func:`metrics.informative_diversity` gives none).
+
+    ``workers`` > 1 measures objects in that many processes. With a ``cache`` folder each
+    object's measurements are stored there, keyed by its mesh, its grasps and the code
+    and hand that measured them, so an interrupted evaluation resumes and a repeated one
+    (the same validation grasps in two reports) costs nothing. ``progress`` sees each
+    object as its measurements come in.
+    """
+    results = _evaluated(items, simulate, workers, cache)
+    if progress is not None:
+        results = progress(results, len(items) if isinstance(items, Sized) else None)
+    per_object, pooled = {}, []
+    for name, result in results:
+        if result is None:
+            continue
+        result = dict(result)
+        pooled.append(result.pop("keypoints"))
+        per_object[name] = result
+    if not per_object:
+        raise CgenError("no grasps to evaluate")
+    summary = metrics.summarise(per_object)
+    diverse = metrics.informative_diversity(np.concatenate(pooled))
+    if diverse is not None:
+        summary["overall"]["entropy_pooled"], summary["overall"]["cluster_size_pooled"] = diverse
+    return summary
+
+
+def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
+                    cache: Path | None = None) -> dict[str, dict[str, float]]:
+    """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`)."""
+    from exporters.params import read_params
+
+    from cgen_tool.objects.loading import load_object
+
+    results_dir = Path(results_dir)
+    folders = sorted(p for p in results_dir.iterdir() if (p / GRASPS_FILE).exists()) if results_dir.is_dir() else []
+    if not folders:
+        raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
+    hand_for = hands_by_side(HandModel.builtin("right"))
+    items = []
+    for folder in folders:   # all read and checked first, so a bad file stops eval before any measuring
+        grasps = read_params(folder / GRASPS_FILE)
+        for index, grasp in enumerate(grasps):
+            hand_for(grasp.side).check_fits(grasp, f"{folder / GRASPS_FILE}: grasp {index}")
+        items.append((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, grasps))
+    return evaluate_objects(items, simulate, workers, cache, progress)
+
+
+# The entropy's ceiling, as the tables print it beside the pooled figure.
+MAX_ENTROPY = f"max ln {metrics.DIVERSITY_CLUSTERS} = {np.log(metrics.DIVERSITY_CLUSTERS):.2f}"
+
+
+def format_table(summary: dict[str, dict[str, float]]) -> str:
+    """A fixed-width table, one row per object and the overall row last, then the pooled diversity."""
+    columns = [("penetration_volume", "pen cm³"), ("contact", "contact"), ("contact_2mm", "c@2mm"),
+               ("simulation_displacement", "sim cm"), ("simulation_displacement_1s", "sim1s cm"),
+               ("entropy", "entropy"), ("cluster_size", "clus cm")]
+    columns = [(k, label) for k, label in columns if any(k in row for row in summary.values())]
+    width = max(12, *(len(name) for name in summary))
+    lines = [f"{'object':<{width}} " + " ".join(f"{label:>9}" for _, label in columns)]
+    for name, row in summary.items():
+        cells = " ".join(f"{row[k]:>9.3f}" if k in row else f"{'-':>9}" for k, _ in columns)
+        lines.append(f"{name:<{width}} {cells}")
+    overall = summary.get("overall", {})
+    if "entropy_pooled" in overall:
+        lines.append(f"all grasps pooled: entropy {overall['entropy_pooled']:.3f} ({MAX_ENTROPY}), "
+                     f"cluster size {overall['cluster_size_pooled']:.3f} cm")
+    return "\n".join(lines)
+
+
+# Literature figures (ContactGen on GRAB, DESIGN.md) beside which our figures are printed.
+PAPER = {"penetration_volume": 2.72, "contact": 0.96, "simulation_displacement": 2.16,
+         "entropy_pooled": 2.88, "cluster_size_pooled": 4.11}
+
+
+def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, dict[str, float]] | None = None,
+                   reference_name: str = "reference") -> list[str]:
+    """The overall figures as a Markdown table beside the paper's (and, optionally, a
+    second summary's), then one row per object."""
+    o = summary["overall"]
+    rows = [("penetration volume (cm³, mean)", "penetration_volume"), ("contact ratio", "contact"),
+            ("contact ratio within 2 mm", "contact_2mm"),
+            ("simulation displacement 0.15 s (cm, mean)", "simulation_displacement"),
+            ("simulation displacement 1 s (cm, mean)", "simulation_displacement_1s"),
+            (f"entropy, all grasps pooled ({MAX_ENTROPY})", "entropy_pooled"),
+            ("cluster size, all grasps pooled (cm)", "cluster_size_pooled")]
+    head = "| metric | value |" + (f" {reference_name} |" if reference else "") + " ContactGen paper |"
+    lines = [head, "|---|---:|" + ("---:|" if reference else "") + "---:|"]
+    for label, key in rows:
+        if key not in o:
+            continue
+        cells = [f"{o[key]:.2f}"]
+        if reference:
+            cells.append(f"{reference['overall'].get(key, float('nan')):.2f}")
+        cells.append(f"{PAPER[key]:.2f}" if key in PAPER else "-")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    short = {"penetration_volume": "pen. cm³", "contact": "contact", "contact_2mm": "contact 2 mm",
+             "simulation_displacement": "sim. cm", "simulation_displacement_1s": "sim. 1 s cm",
+             "entropy": "entropy", "cluster_size": "cluster cm"}
+    keys = [k for k in short if any(k in row for name, row in summary.items() if name != "overall")]
+    lines += ["", "| object | " + " | ".join(short[k] for k in keys) + " |", "|---|" + "---:|" * len(keys)]
+    for name, row in summary.items():
+        if name != "overall":
+            lines.append(f"| {name} | " + " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in keys) + " |")
+    return lines

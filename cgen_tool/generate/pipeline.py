@@ -1,0 +1,134 @@
+"""The tool's main job: an object in, many diverse grasps out.
+
+    object mesh -> 2048 surface points with normals (object-centred)
+                -> CVAE samples of (C, P, D)            [cgen_tool.learn.cvae]
+                -> contact solver per sample           [cgen_tool.contact.solver]
+                -> the ones that hold the object best   [cgen_tool.generate.selection]
+                -> Grasp objects in the object's own frame
+
+Left hands are solved on the mirrored object and mirrored back (in the solver); a
+bimanual request splits the samples between a right and a left hand.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cgen_tool.learn.cvae import LOCKS, ContactGenCVAE
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.geometry import bounding_box_centre
+from cgen_tool.core.forking import default_processes, forked_map
+from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
+from cgen_tool.hand.model import hands_by_side
+from cgen_tool.objects.sdf import ObjectSDF
+from cgen_tool.core.paths import model_dir
+from cgen_tool.generate.selection import keep_holding
+from cgen_tool.contact.solver import ContactSolver
+
+DEFAULT_MODEL = "contactgen_cpu.pt"
+POINTS = 2048
+SIDES = ("right", "left", "both")
+# Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
+# the solver's fixed cost (starts, per-step overhead) again, 3-4 s on one thread.
+MAPS_A_WORKER = 8
+
+
+@dataclass(frozen=True)
+class GenerateRequest:
+    samples: int = 20
+    side: str = "right"
+    seed: int = 0
+    lock: str | None = None
+    preset: str = "balanced"
+    candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
+
+
+def default_model_path() -> Path:
+    return model_dir() / DEFAULT_MODEL
+
+
+def load_generator(path: Path | None = None) -> ContactGenCVAE:
+    """The trained CVAE (default: the shipped model)."""
+    from cgen_tool.learn.training import load_model
+
+    path = Path(path) if path else default_model_path()
+    if not path.exists():
+        raise CgenError(f"{path}: no trained model here (train one with `cgen-tool train`)")
+    return load_model(path)
+
+
+def object_points(obj: ObjectMesh, seed: int, n: int = POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeded surface samples ``[n, 3]`` and normals, and the centre they were taken about."""
+    from cgen_tool.objects.loading import sample_surface
+
+    points, normals = sample_surface(obj, n, seed)
+    centre = bounding_box_centre(points)
+    return points, normals, centre
+
+
+def sample_maps(model: ContactGenCVAE, points: np.ndarray, normals: np.ndarray, n: int, seed: int,
+                lock: str | None = None) -> list[ContactMaps]:
+    """``n`` CVAE samples of the maps on object-centred points."""
+    if lock not in LOCKS:
+        raise CgenError(f"lock must be one of contact, contact+part (got '{lock}')")
+    obj = torch.as_tensor(np.concatenate([points, normals], 1), dtype=torch.float32)
+    generator = torch.Generator().manual_seed(seed)
+    contact, part, direction, _ = model.sample(obj, n, generator=generator, lock=lock)
+    return [ContactMaps(points=points, normals=normals, contact=contact[k].numpy(), part=part[k].numpy(),
+                        direction=direction[k].numpy()) for k in range(n)]
+
+
+def _solve_share(solve: Callable[[list[ContactMaps]], list[Grasp]], maps: list[ContactMaps]) -> list[Grasp]:
+    return solve(maps)
+
+
+def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, preset: str, seed: int,
+                object_sdf: ObjectSDF | None = None, processes: int | None = None) -> list[Grasp]:
+    """``solver.solve(maps, side, preset, seed, object_sdf)`` with the maps shared out over
+    forked workers (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
+    on its own, so the split changes nothing but the last bits of rounding; on tensors this
+    small two processes of one thread beat one process of two (40 maps: 10.6-11.2 s
+    against 14.9-17.5 s on 2 cores)."""
+    processes = default_processes() if processes is None else processes
+    workers = max(1, min(processes, len(maps) // MAPS_A_WORKER))
+    shares = [[maps[i] for i in share] for share in np.array_split(np.arange(len(maps)), workers)]
+    solve = functools.partial(solver.solve, side=side, preset=preset, seed=seed, object_sdf=object_sdf)
+    return [grasp for solved in forked_map(_solve_share, shares, solve, workers) for grasp in solved]
+
+
+def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver,
+                    request: GenerateRequest) -> list[Grasp]:
+    """Sample maps, solve a hand for each, and return grasps in the object's frame."""
+    if request.side not in SIDES:
+        raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
+    if request.samples < 1:
+        raise CgenError(f"the number of samples must be at least 1 (got {request.samples})")
+    if not request.candidates >= 1.0:
+        raise CgenError(f"candidates must be at least 1 (times the samples; got {request.candidates})")
+    points, normals, centre = object_points(obj, request.seed)
+    local = points - centre
+    n = max(request.samples, round(request.samples * request.candidates))
+    maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
+    alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
+    sides = [request.side] * n if request.side != "both" else alternate[:n]
+    wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
+    object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
+    kept: dict[str, Iterator[Grasp]] = {}
+    hand_for = hands_by_side(solver.hand)
+    for side in ("right", "left"):
+        chosen = [m for m, s in zip(maps, sides) if s == side]
+        if not chosen:
+            continue
+        solved = solve_split(solver, chosen, side, request.preset, request.seed, object_sdf)
+        for g in solved:  # back to the object's own frame
+            g.trans = g.trans + centre
+            g.maps.points = g.maps.points + centre
+        kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
+    in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
+    return [g for g in in_order if g is not None]

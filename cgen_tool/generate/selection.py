@@ -1,0 +1,109 @@
+"""Keeping the generated grasps that hold the object.
+
+A sampled contact map can be plausible point by point and still give a hand that the
+object slips out of: contacts all on one side, or touching without pressing. The
+synthesiser that made the training data rejects such hands with a drop test; generation
+does the same at the end, as a grasp planner would. It solves more candidates than were
+asked for and keeps those that best hold the object in the evaluation's drop test
+(:class:`cgen_tool.measure.metrics.DropTest`, gravity -y), weighed against how much of the hand
+the object sinks into (holding by penetrating is not holding).
+
+Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
+of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
+best-holding grasp first, then each time the one that best trades holding against its
+distance to the nearest hand already kept, measured on the keypoints the diversity
+metric clusters (:func:`cgen_tool.measure.metrics.canonical_keypoints`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from cgen_tool.measure import metrics
+from cgen_tool.evaluate.report import posed_hand, right_hand_keypoints
+from cgen_tool.core.forking import forked_map
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel, HandPose
+
+# cm of drop-test displacement one cm³ of penetration costs. Since the solver keeps hands
+# out of the object (its object term), the weight hardly matters: on one object of each
+# validation family, 20 kept of 40 (spread weight 0.5), 0.6 gives 0.47 cm³ and 2.14 cm,
+# 0.3 gives 0.53 cm³ and 2.12 cm, 0.1 gives 0.56 cm³ and 2.11 cm.
+PENETRATION_WEIGHT_CM = 0.3
+# The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
+RANKING_VOXEL_M = 0.003
+# cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
+# canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
+# alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
+# 2.91, 5.06 cm and 1.45 cm; the synthesised grasps on those objects: 2.84 and 3.98 cm.
+# (On the ten easiest, 20 of 40, 1.0 gave clusters of 4.39 cm against 4.37 at 0.5, and
+# entropy 2.80 against 2.85.)
+SPREAD_WEIGHT_PER_CM = 0.5
+
+
+def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                processes: int | None = None) -> np.ndarray:
+    """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
+    given each one ``posed`` (:func:`evaluation.posed_hand`), lower is better; each grasp
+    gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
+    inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
+    (default: as many as torch has threads), since pybullet holds the interpreter while it
+    steps (:func:`forking.forked_map`)."""
+    faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
+    hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
+    with metrics.DropTest(obj.vertices, obj.faces) as drop:
+        moved = forked_map(_dropped, hands, drop, processes)   # workers inherit the decomposed object
+    for grasp, moved_cm, (v, f) in zip(grasps, moved, hands):
+        try:
+            volume = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
+        except ValueError:
+            volume = 0.0
+        grasp.scores["sim_displacement_cm"] = float(moved_cm)
+        grasp.scores["penetration_volume_cm3"] = float(volume)
+    return weighed_hold(grasps)
+
+
+def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM) -> np.ndarray:
+    """``[K]`` hold score of grasps that :func:`hold_scores` has measured: drop-test
+    displacement (cm) plus ``penetration_weight`` times the penetration volume (cm³)."""
+    return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
+                     for g in grasps])
+
+
+def _dropped(drop: metrics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
+    """Displacement (cm) of the object dropped into one ``(vertices, faces)`` hand."""
+    return drop.displacement(*hand, (35,), metrics.GRAVITY)[0]
+
+
+def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:
+    """``[K, 63]`` canonical keypoints in cm of the ``posed`` grasps, left hands mirrored:
+    how the diversity metric tells hand poses apart, wherever the hand is on the object."""
+    keypoints = np.stack([right_hand_keypoints(p, g.side) for g, p in zip(grasps, posed)])
+    return (metrics.canonical_keypoints(keypoints) * metrics.M_TO_CM).reshape(len(grasps), -1)
+
+
+def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: float) -> np.ndarray:
+    """Indices of ``keep`` rows chosen greedily: the lowest score first, then each time the
+    row with the lowest ``score - weight * distance to the nearest chosen row``."""
+    chosen = [int(np.argmin(scores))]
+    nearest = np.linalg.norm(features - features[chosen[0]], axis=1)
+    while len(chosen) < keep:
+        cost = scores - weight * nearest
+        cost[chosen] = np.inf
+        chosen.append(int(np.argmin(cost)))
+        nearest = np.minimum(nearest, np.linalg.norm(features - features[chosen[-1]], axis=1))
+    return np.array(chosen)
+
+
+def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Callable[[str], HandModel],
+                 spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
+    """``keep`` grasps of ``grasps`` that hold ``obj`` well (:func:`hold_scores`) and differ
+    from each other (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone),
+    in their original order; all of them when there are no more than ``keep``."""
+    if keep >= len(grasps):
+        return list(grasps)
+    posed = [posed_hand(g, hand_for(g.side)) for g in grasps]
+    chosen = spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep, spread_weight)
+    return [grasps[i] for i in np.sort(chosen)]

@@ -1,0 +1,165 @@
+"""From synthesised grasps (parameters) to the maps cache the CVAE trains on.
+
+Grasps are stored as parameters; their maps (C, P, D on the object's 2048 points) are
+recomputed here with the hand SDF, in batches, and written as one ``.npz``
+(:class:`cgen_tool.learn.training.MapsCache`), with each object's points about the centre
+generation takes them about (:func:`~cgen_tool.core.geometry.bounding_box_centre`): the maps do
+not change when the whole scene moves, but the network's input does. Objects, not grasps,
+are split into train and validation, so the validation loss is measured on objects the
+model never saw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import zipfile
+
+import click
+import numpy as np
+import torch
+
+from cgen_tool.contact.maps import compute_maps
+from cgen_tool.core.errors import CgenError, one_line
+from cgen_tool.core.geometry import bounding_box_centre
+from cgen_tool.hand.model import POSE_DIM, HandModel
+from cgen_tool.hand.sdf import PiecewiseHandSDF
+from cgen_tool.hand.sdf_cache import cached_hand_sdf
+from cgen_tool.learn.training import MapsCache
+
+
+OBJECT_KEYS = ("name", "points", "normals", "params")
+
+
+def _object_files(folder: Path) -> list[Path]:
+    files = sorted(p for p in Path(folder).glob("*.npz") if not p.name.startswith("."))
+    if not files:
+        raise CgenError(f"{folder}: no synthesised objects (*.npz) found")
+    return files
+
+
+def _read_object_file(path: Path, keys: tuple[str, ...] = OBJECT_KEYS) -> dict[str, np.ndarray]:
+    """Those of ``keys`` that one object file of a dataset holds, or a one-line error naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in OBJECT_KEYS if k not in data.files]
+            if missing:
+                raise CgenError(f"{path}: not an object file of a grasp dataset (no {', '.join(missing)})")
+            return {k: data[k] for k in keys if k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise CgenError(f"{path}: cannot read this object file ({one_line(exc)})") from exc
+
+
+def read_object_grasps(folder: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(name, points [N,3], normals [N,3], params [K, 48 + S + 3])`` for each object with grasps."""
+    for path in _object_files(folder):
+        data = _read_object_file(path)
+        if len(data["params"]):
+            yield str(data["name"]), data["points"], data["normals"], data["params"]
+
+
+def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
+    """The hand a folder's grasps are parameters of: the built-in one, or MANO for files
+    marked ``hand = "mano"`` (:mod:`cgen_tool.synth.grab`). One kind per cache: direction maps
+    live in the hand's rest axes, and the two hands' axes differ."""
+    kinds = set()
+    for path in _object_files(folder):
+        data = _read_object_file(path, ("params", "hand"))
+        if len(data["params"]):
+            kinds.add(str(data["hand"]) if "hand" in data else "builtin")
+    if not kinds:
+        raise CgenError(f"{folder}: no object in this dataset has any grasps")
+    if len(kinds) > 1:
+        raise CgenError(f"{folder}: mixes grasps of different hands ({', '.join(sorted(kinds))}); build one cache per hand")
+    if kinds == {"mano"}:
+        if mano_dir is None:
+            raise CgenError(f"{folder}: holds MANO grasps (grab-import); pass mano_dir, the folder with MANO_RIGHT.pkl")
+        from cgen_tool.hand.mano import load_mano_asset
+
+        return HandModel(load_mano_asset(Path(mano_dir), "right"))
+    return HandModel.builtin("right")
+
+
+def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, seed: int = 0,
+                     batch: int = 16, mano_dir: Path | None = None, progress: bool = False) -> MapsCache:
+    hand = dataset_hand(folder, mano_dir)
+    s = hand.shape_dim
+    default = hand.default_shape()[0].numpy()
+    sdfs: dict[bytes, PiecewiseHandSDF] = {}
+
+    def sdf_for(shape: np.ndarray) -> PiecewiseHandSDF:
+        """The part SDFs at a grasp's own shape (imported hands differ per subject); a few kept."""
+        key = shape.astype(np.float64).tobytes()
+        if key not in sdfs:
+            if len(sdfs) >= 16:
+                sdfs.pop(next(iter(sdfs)))
+            same = np.array_equal(shape, default)
+            sdfs[key] = cached_hand_sdf(hand, None if same else torch.as_tensor(shape, dtype=hand.dtype)[None])
+        return sdfs[key]
+
+    arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "normals", "contact", "part", "direction", "object_id")}
+    names = []
+    objects = read_object_grasps(folder)
+    total = len(_object_files(folder))
+    if progress and total:
+        from tqdm import tqdm
+
+        objects = tqdm(objects, total=total, desc="maps", unit="object", dynamic_ncols=True)
+    for obj_id, (name, points, normals, params) in enumerate(objects):
+        names.append(name)
+        if params.shape[1] != POSE_DIM + s + 3:
+            raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {POSE_DIM + s + 3}")
+        pts = torch.as_tensor(points, dtype=hand.dtype)
+        centre = bounding_box_centre(points)
+        shapes = params[:, POSE_DIM:POSE_DIM + s]
+        start = 0   # batches end where the shape changes: one SDF per batch
+        while start < len(params):
+            same = (shapes[start:start + batch] == shapes[start]).all(1)
+            stop = start + (len(same) if same.all() else int(same.argmin()))
+            p = torch.as_tensor(params[start:stop], dtype=hand.dtype)
+            with torch.no_grad():
+                posed = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
+                contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf_for(shapes[start]))
+            start = stop
+            k = len(p)
+            arrays["points"].append(np.broadcast_to(points - centre, (k, *points.shape)))
+            arrays["normals"].append(np.broadcast_to(normals, (k, *normals.shape)))
+            arrays["contact"].append(contact.numpy())
+            arrays["part"].append(part.numpy())
+            arrays["direction"].append(direction.numpy())
+            arrays["object_id"].append(np.full(k, obj_id))
+    data = {k: np.concatenate(v) for k, v in arrays.items()}
+    rng = np.random.default_rng(seed)
+    val_objects = set(rng.permutation(len(names))[:validation_count(len(names), val_fraction)].tolist())
+    split = np.array(["val" if o in val_objects else "train" for o in data["object_id"]])
+    cache = MapsCache(**data, split=split, source=str(out_path))
+    cache.save(out_path)
+    return cache
+
+
+def validation_count(n_objects: int, val_fraction: float) -> int:
+    """How many objects to hold out: at least one when asked for any, never all of them."""
+    if val_fraction <= 0 or n_objects < 2:
+        return 0
+    return min(max(1, round(val_fraction * n_objects)), n_objects - 1)
+
+
+@click.command(name="maps")
+@click.argument("dataset", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--out", "out_path", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="The maps cache to write (.npz), for cgen-tool train --data.")
+@click.option("--val-fraction", type=click.FloatRange(0.0, 0.5), default=0.1, show_default=True,
+              help="Share of the objects held out for the validation loss.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the object split.")
+@click.option("--mano", "mano_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Folder with MANO_RIGHT.pkl, for datasets from grab-import.")
+def maps_command(dataset: Path, out_path: Path, val_fraction: float, seed: int, mano_dir: Path | None) -> None:
+    """Compute the contact maps of a grasp dataset (cgen-tool synth or grab-import) for training."""
+    from cgen_tool.core.atomic import ensure_writable_dir
+
+    ensure_writable_dir(out_path.parent)
+    cache = build_maps_cache(dataset, out_path, val_fraction, seed, mano_dir=mano_dir, progress=True)
+    n_val = int((cache.split == "val").sum())
+    click.echo(f"{len(cache.split)} grasps on {int(cache.object_id.max()) + 1} objects "
+               f"({n_val} of them on held-out objects) -> {out_path}")

@@ -1,0 +1,151 @@
+"""One object's results folder: what `generate` and `batch` write, and `eval` reads.
+
+    <out>/<object>/object.obj        the object, metres (scene frame, Y-up)
+                   grasps.json       parameters in MANO layout (exporters.params)
+                   stage.usda        the USD stage (all samples as variants)
+                   hand_000.obj ...  each posed hand mesh
+                   preview.png       a contact sheet: every sample from two views
+                   contact.png       the first sample's contact map as a heat map
+                   turntable.gif     optional, the first sample turning
+
+The folder is assembled under a temporary name and renamed when complete, so a folder
+with the final name is always whole: resuming a batch skips it, and an interrupted
+object leaves nothing behind but its temporary folder, removed on the next run. An
+earlier folder of the same name is moved aside before the new one takes its name, and
+put back if that fails, so it is replaced whole or kept whole.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from cgen_tool.render import scene as render
+from cgen_tool.core.atomic import ensure_writable_dir
+from cgen_tool.core.errors import CgenError
+from cgen_tool.evaluate.report import GRASPS_FILE, OBJECT_FILE, posed_hand
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
+
+OBJECT_COLOR = (0.62, 0.66, 0.72)
+STAGE_FORMATS = ("usda", "usdc")
+PARTIAL_SUFFIX = ".partial"
+REPLACED_SUFFIX = ".replaced"
+# Preview views: orbit azimuths of the two preferred views (opposite sides), and their elevation.
+PREVIEW_AZIMUTHS = (35.0, 215.0)
+PREVIEW_ELEVATION = 25.0
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What to write besides the parameters and the object."""
+
+    export_preset: str = "blender"
+    stage_format: str = "usda"
+    mesh_format: str = "obj"
+    previews: bool = True
+    turntable: bool = False
+    preview_size: tuple[int, int] = (320, 240)
+
+
+def check_options(options: ExportOptions) -> None:
+    """Fail before any work on an unknown preset or format."""
+    from exporters.mesh import SUPPORTED_SUFFIXES
+
+    from cgen_tool.core.presets import load_preset
+
+    if f".{options.mesh_format}" not in SUPPORTED_SUFFIXES:
+        raise CgenError(f"unknown mesh format '{options.mesh_format}' (known: {', '.join(s[1:] for s in SUPPORTED_SUFFIXES)})")
+    if options.stage_format not in STAGE_FORMATS:
+        raise CgenError(f"unknown stage format '{options.stage_format}' (known: {', '.join(STAGE_FORMATS)})")
+    load_preset("export", options.export_preset)
+
+
+def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.RenderMesh]:
+    posed = posed_hand(grasp, hand)
+    return [
+        render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR),
+        render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=render.SKIN_COLOR),
+    ]
+
+
+def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
+    """Two views of a grasp from opposite sides, each turned in azimuth (45° steps, nearest
+    first) where the object hides the hand."""
+    centre, radius = scene.bounding_sphere()
+    candidates = [[render.orbit_camera(centre, radius, azimuth + step, PREVIEW_ELEVATION)
+                   for step in (0.0, 45.0, -45.0, 90.0, -90.0)] for azimuth in PREVIEW_AZIMUTHS]
+    return render.clearest_views(scene, candidates, hand_mesh)
+
+
+def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                  size: tuple[int, int] = (320, 240)) -> np.ndarray:
+    """Every grasp from two views, side by side: two grasps to a row of four cells."""
+    images, labels = [], []
+    for k, grasp in enumerate(grasps):
+        scene = render.Scene(scene_meshes(obj, grasp, hand_for(grasp.side)))
+        for camera in preview_cameras(scene, hand_mesh=1):
+            images.append(scene.render(camera, *size))
+            labels.append(f"sample {k} ({grasp.side})")
+    return render.contact_sheet(images, columns=4, labels=labels)
+
+
+def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = (480, 360)) -> np.ndarray | None:
+    """The object coloured by the first sample's contact map, from two views; None without maps."""
+    from exporters.usd import object_contact
+
+    contact = object_contact(obj, grasps)
+    if contact is None:
+        return None
+    scene = render.Scene([render.RenderMesh(obj.vertices, obj.faces, colors=render.heat_colors(contact))])
+    views = [scene.render(render.framing_camera(scene, az, PREVIEW_ELEVATION), *size) for az in PREVIEW_AZIMUTHS]
+    return render.contact_sheet(views, columns=2, labels=["contact map", "contact map (back)"])
+
+
+def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list[Grasp],
+                         hand_for: Callable[[str], HandModel], options: ExportOptions = ExportOptions()) -> Path:
+    """Write the whole results folder of one object (see module docstring); returns it."""
+    from exporters.mesh import write_mesh
+    from exporters.params import write_params
+    from exporters.usd import export_stage
+
+    if not grasps:
+        raise CgenError(f"{name}: no grasps to write")
+    out_dir = ensure_writable_dir(out_dir)
+    final = out_dir / name
+    partial = out_dir / f".{name}{PARTIAL_SUFFIX}"
+    replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
+    for leftover in (partial, replaced):
+        shutil.rmtree(leftover, ignore_errors=True)
+    partial.mkdir()
+    try:
+        write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
+        write_params(partial / GRASPS_FILE, grasps, extra={"object": obj.name, "source": obj.source})
+        export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset)
+        for k, grasp in enumerate(grasps):
+            hand = hand_for(grasp.side)
+            write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",
+                       posed_hand(grasp, hand).vertices[0].numpy(), hand.faces.numpy())
+        if options.previews:
+            render.write_png(partial / "preview.png", preview_sheet(obj, grasps, hand_for, options.preview_size))
+            contact = contact_image(obj, grasps)
+            if contact is not None:
+                render.write_png(partial / "contact.png", contact)
+        if options.turntable:
+            frames = render.turntable(scene_meshes(obj, grasps[0], hand_for(grasps[0].side)), n_frames=36,
+                                      width=options.preview_size[0], height=options.preview_size[1])
+            render.write_gif(partial / "turntable.gif", frames, fps=12)
+        if final.exists():
+            final.rename(replaced)
+        partial.rename(final)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        if replaced.exists() and not final.exists():
+            replaced.rename(final)
+        raise
+    shutil.rmtree(replaced, ignore_errors=True)
+    return final
