@@ -5,7 +5,7 @@
 Runs what ``cgen-tool generate mug.obj -n 20 --preset balanced`` runs, through the
 library: load (object file, shipped model, hand and solver), sample maps (surface
 points and CVAE), solve (contact solver, every candidate), select (drop test and
-penetration of each candidate, :mod:`cgen_tool.generate.selection`), write (USD stage, meshes,
+penetration of each candidate, :mod:`cgen_tool.generation.selection`), write (USD stage, meshes,
 parameters, previews). The object is the bundled mug the demo generates on, written once as an
 OBJ so that loading goes through the same reader as a user's asset. The first run is
 cold, like a fresh CLI process; a 1-grasp run after it is the reference. Prints wall
@@ -29,12 +29,12 @@ from pathlib import Path
 import torch
 import trimesh
 
-from cgen_tool.generate import pipeline as generation
+from cgen_tool.generation import pipeline as generation
 from cgen_tool.objects.loading import load_object
 from cgen_tool.app.batch import Worker
-from cgen_tool.generate.pipeline import GenerateRequest, generate_grasps, load_generator
+from cgen_tool.generation.pipeline import GenerateRequest, generate_grasps, load_generator
 from cgen_tool.objects.library import build_object, library
-from cgen_tool.app.operators import DEMO_OBJECT
+from cgen_tool.app.operators.demo import DEMO_OBJECT
 from cgen_tool.results.folder import ExportOptions, write_object_results
 from cgen_tool.contact.solver import ContactSolver
 

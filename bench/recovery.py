@@ -18,7 +18,7 @@ limits, and no finger deeper than 2 mm inside another part of the hand.
 
 With ``--physics`` the solved hands and their ground truth are also measured as grasps
 (penetration volume, contact ratio, simulation displacement, pooled entropy and cluster
-size; :mod:`cgen_tool.evaluate.report`): whether maps that are exactly right give a hand that
+size; :mod:`cgen_tool.evaluation.report`): whether maps that are exactly right give a hand that
 holds the object and keeps the ground truth's variety of finger poses, which separates
 the solver's share of a generated grasp's instability or sameness from the model's.
 """
@@ -33,9 +33,10 @@ import numpy as np
 import torch
 
 from cgen_tool.synth import store as dataset
-from cgen_tool.evaluate import report as evaluation
+from cgen_tool.evaluation import report as evaluation
 from cgen_tool.contact.maps import maps_for_grasp
-from cgen_tool.hand.model import POSE_DIM, HandModel
+from cgen_tool.core.hand_layout import POSE_DIM
+from cgen_tool.hand.model import HandModel
 from cgen_tool.learn.maps_build import read_object_grasps
 from cgen_tool.measure.metrics import recovery_metrics
 from cgen_tool.contact.solver import ContactSolver

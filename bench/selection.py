@@ -10,17 +10,17 @@ each family, the name before ``/``: the first ten alone are easier than the rest
 so a choice tuned on them does worse on the whole set), ``--solved`` candidates are
 sampled and solved once (``cgen-tool generate``'s pipeline with every candidate kept;
 stored under ``--work``, so a rerun only re-selects). Then 20 are chosen in several ways and each
-choice is measured with :mod:`cgen_tool.evaluate.report`:
+choice is measured with :mod:`cgen_tool.evaluation.report`:
 
 - ``first 20``: the model's raw samples, no choice;
 - ``hold``: the best holding (``spread_weight`` 0);
 - ``spread w``: the greedy hold-and-spread choice with ``spread_weight`` w
-  (:data:`cgen_tool.generate.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
+  (:data:`cgen_tool.generation.selection.SPREAD_WEIGHT_PER_CM` is the shipped one);
 - ``spread w of n``: the same from the first n candidates only, for each n in
   ``--pools`` below ``--solved``: what solving fewer candidates (``--candidates n/20``)
   would keep;
 - ``spread w pen p``: the same with each ``--penetration-weights`` p in place of
-  :data:`cgen_tool.generate.selection.PENETRATION_WEIGHT_CM`, when more than one is given;
+  :data:`cgen_tool.generation.selection.PENETRATION_WEIGHT_CM`, when more than one is given;
 - ``synthesised``: the same objects' training-engine grasps, the reference.
 
 It prints one row per choice: penetration volume, contact ratio, simulation
@@ -42,11 +42,11 @@ import numpy as np
 import torch
 
 from cgen_tool.synth import store as dataset
-from cgen_tool.evaluate import report as evaluation
-from cgen_tool.generate import selection
-from cgen_tool.generate.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
+from cgen_tool.evaluation import report as evaluation
+from cgen_tool.generation import selection
+from cgen_tool.generation.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
 from cgen_tool.core.types import Grasp
-from cgen_tool.hand.model import HandModel, hands_by_side
+from cgen_tool.hand.model import HandModel, hands_by_side, posed_hand
 from cgen_tool.core.paths import cache_dir
 from cgen_tool.contact.solver import ContactSolver
 
@@ -104,7 +104,7 @@ def main() -> None:
     for name, mesh, reference in chosen_objects(dataset.object_grasps(args.validation, KEEP), args.objects,
                                                 args.per_family):
         grasps = solved_candidates(mesh, args.work, name, model, solver, args.solved)
-        posed = [evaluation.posed_hand(g, hand_for(g.side)) for g in grasps]
+        posed = [posed_hand(g, hand_for(g.side)) for g in grasps]
         selection.hold_scores(mesh, grasps, posed, hand_for)
         scores = {p: selection.weighed_hold(grasps, p) for p in args.penetration_weights}
         pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, posed), reference))

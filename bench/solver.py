@@ -18,7 +18,7 @@ import trimesh
 
 from cgen_tool.contact.maps import maps_for_grasp
 from cgen_tool.hand.model import HandModel
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.contact.solver import ContactSolver
 
 TARGET_S_PER_GRASP = 1.0

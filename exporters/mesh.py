@@ -117,3 +117,20 @@ def _rgba8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
     if colors.shape[1] == 3:
         colors = np.concatenate([colors, np.full((n, 1), 255, np.uint8)], axis=1)
     return colors
+
+
+def export_scene_glb(folder: Path, obj, grasps, hand_for) -> list[Path]:
+    """The ``scene-glb`` exporter (:mod:`exporters.plugins`): the object and every posed hand
+    as named nodes of one ``scene.glb``, registered to each other."""
+    import torch
+
+    meshes: dict[str, MeshArrays] = {"object": (obj.vertices, obj.faces, None)}
+    for k, grasp in enumerate(grasps):
+        hand = hand_for(grasp.side)
+        as_tensor = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
+        with torch.no_grad():
+            posed = hand.skin(as_tensor(grasp.pose), as_tensor(grasp.shape), as_tensor(grasp.trans))
+        meshes[f"hand_{k:03d}_{grasp.side}"] = (posed.vertices[0].numpy(), hand.faces.numpy(), None)
+    path = Path(folder) / "scene.glb"
+    write_scene_glb(path, meshes)
+    return [path]

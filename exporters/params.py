@@ -27,7 +27,7 @@ from typing import Any
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp
-from cgen_tool.hand.model import POSE_DIM
+from cgen_tool.core.hand_layout import POSE_DIM
 from cgen_tool.core.presets import finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"

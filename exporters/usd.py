@@ -44,7 +44,7 @@ import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -55,10 +55,12 @@ from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import vertex_normals
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
-from cgen_tool.hand.model import POSE_DIM, HandModel
+from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS, PART_NAMES, POSE_DIM
 from cgen_tool.core.presets import load_preset
 from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion
+
+if TYPE_CHECKING:   # exporters take hand models from their caller and never import the hand layer
+    from cgen_tool.hand.model import HandModel
 
 SUFFIXES = (".usda", ".usdc")
 START_FRAME = 1                 # Blender's and Maya's first frame
@@ -71,7 +73,7 @@ SKIN_TONE = (0.80, 0.58, 0.47)
 # +90 degrees about X: the internal +Y (up) becomes +Z.
 _Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
-HandSource = Callable[[str], HandModel] | Mapping[str, HandModel]
+HandSource = Callable[[str], "HandModel"] | Mapping[str, "HandModel"]
 
 
 # -- settings -----------------------------------------------------------------------------

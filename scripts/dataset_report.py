@@ -32,8 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 from cgen_tool import render  # noqa: E402
 from cgen_tool.synth import store as dataset
-from cgen_tool.evaluate import report as evaluation
-from cgen_tool.hand.model import POSE_DIM, HandModel  # noqa: E402
+from cgen_tool.evaluation import report as evaluation
+from cgen_tool.core.hand_layout import POSE_DIM
+from cgen_tool.hand.model import HandModel  # noqa: E402
 from cgen_tool.core.paths import cache_dir  # noqa: E402
 from cgen_tool.core.rotations import axis_angle_to_matrix  # noqa: E402
 
@@ -210,7 +211,7 @@ def progress_bar(description: str):
 
 def evaluate(folder: Path, per_object: int = 20, workers: int = 2) -> tuple[list[str], dict]:
     """The Evaluation section's metrics on a dataset's grasps (first ``per_object`` per object),
-    cached per object (:func:`cgen_tool.evaluate.report.evaluate_objects`), so a rerun is quick."""
+    cached per object (:func:`cgen_tool.evaluation.report.evaluate_objects`), so a rerun is quick."""
     started = time.perf_counter()
     items = list(dataset.object_grasps(folder, per_object))
     summary = evaluation.evaluate_objects(items, workers=workers, cache=cache_dir() / "evaluation",

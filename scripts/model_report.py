@@ -8,7 +8,7 @@ VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --obj
 its objects are the test set, and its synthesised grasps are the reference the issue
 compares with (the cluster size of generated grasps should be at least theirs). For
 each object ``--per-object`` grasps are generated (sampled maps, solved) and both sets
-are measured with :mod:`cgen_tool.evaluate.report`, beside the ContactGen paper's figures.
+are measured with :mod:`cgen_tool.evaluation.report`, beside the ContactGen paper's figures.
 Objects are generated and measured ``--workers`` at a time. Generated grasps are kept
 under ``--work`` (in a subfolder named by what made them: the model file, the request,
 the package's code and presets, the hand asset) and the measurements in the evaluation
@@ -38,9 +38,9 @@ from dataset_report import grasp_views, positive_int, progress_bar  # noqa: E402
 import cgen_tool  # noqa: E402
 from cgen_tool import render  # noqa: E402
 from cgen_tool.synth import store as dataset
-from cgen_tool.evaluate import report as evaluation
+from cgen_tool.evaluation import report as evaluation
 from cgen_tool.core.atomic import atomic_write  # noqa: E402
-from cgen_tool.generate.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator  # noqa: E402
+from cgen_tool.generation.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator  # noqa: E402
 from cgen_tool.core.types import Grasp  # noqa: E402
 from cgen_tool.hand.asset import BUILTIN_ASSET  # noqa: E402
 from cgen_tool.hand.model import HandModel  # noqa: E402
@@ -145,9 +145,9 @@ def main() -> None:
         f"Made by `scripts/model_report.py {args.validation.name}` with `{args.model.name}`: {args.per_object} grasps "
         f"per object on {len(objects)} validation objects ({n} in all), preset {args.preset}, seed {args.seed}, "
         f"{args.candidates:g} candidates solved per grasp kept, chosen by how well they hold and how they "
-        f"differ (`cgen_tool.generate.selection`); {np.sum(seconds) / max(n, 1):.2f} s per grasp to generate "
+        f"differ (`cgen_tool.generation.selection`); {np.sum(seconds) / max(n, 1):.2f} s per grasp to generate "
         "(sample, solve and choose, one thread). "
-        "Measured with `cgen_tool.evaluate.report` (gravity -y). The reference column is the same objects' "
+        "Measured with `cgen_tool.evaluation.report` (gravity -y). The reference column is the same objects' "
         "synthesised grasps (the engine that made the training data).", "",
     ] + evaluation.markdown_table(ours, theirs, "synthesised") + [
         "", f"Contact sheet: `{sheet}` (16 generated grasps at random, two views each).",

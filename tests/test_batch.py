@@ -19,10 +19,10 @@ from pxr import Usd, UsdSkel
 from cgen_tool.app.batch import ParamsSource, run_batch
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp
-from cgen_tool.hand.asset import mirror_pose
+from cgen_tool.core.hand_layout import mirror_pose
 from cgen_tool.hand.model import HandModel
-from cgen_tool.core.interrupts import StopRequest
-from cgen_tool.core.presets import load_pose
+from cgen_tool.core.cancel import CancelToken, Cancelled, cancel_on_signals
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.results.folder import ExportOptions
 from exporters.params import write_params
 
@@ -206,24 +206,62 @@ class SwallowsCtrlC(ParamsSource):
 
 
 def test_a_swallowed_ctrl_c_still_stops_the_batch_after_that_object(tmp_path):
+    """As the CLI runs it: Ctrl-C cancels the run's token, which the batch checks between objects."""
     inputs, params = make_inputs(tmp_path, 4, corrupt=False)
     before = signal.getsignal(signal.SIGINT)
-    summary = run_batch(inputs, tmp_path / "out", SwallowsCtrlC(params), ExportOptions(previews=False), workers=1)
+    with cancel_on_signals(CancelToken(), signal.SIGINT) as token:
+        summary = run_batch(inputs, tmp_path / "out", SwallowsCtrlC(params), ExportOptions(previews=False),
+                            workers=1, cancel=token)
     assert summary.interrupted and summary.done == 2
     records = json.loads((tmp_path / "out" / "manifest.json").read_text())["objects"]
     assert sorted(records) == ["obj00", "obj01"]
     assert signal.getsignal(signal.SIGINT) is before
 
 
-def test_stop_request_remembers_a_signal_and_restores_the_handler():
+def test_cancel_on_signals_cancels_the_token_and_restores_the_handler():
     before = signal.getsignal(signal.SIGTERM)
-    with StopRequest(signal.SIGTERM) as stop:
-        stop.raise_if_requested()  # nothing requested yet
+    with cancel_on_signals(CancelToken(), signal.SIGTERM) as token:
+        token.raise_if_cancelled()  # nothing asked for yet
         try:
             signal.raise_signal(signal.SIGTERM)
-        except KeyboardInterrupt:
+        except Cancelled:
             pass
-        assert stop.requested == signal.SIGTERM
-        with pytest.raises(KeyboardInterrupt):
-            stop.raise_if_requested()
+        assert token.cancelled
+        with pytest.raises(Cancelled):
+            token.raise_if_cancelled()
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_cancel_from_another_thread_keeps_finished_objects_and_no_half_objects(tmp_path):
+    """A GUI's Cancel button: the batch runs in a worker thread, the token is set from the
+    main thread once the first object is done; two worker processes were busy then."""
+    inputs, params = make_inputs(tmp_path, 8, corrupt=False)
+    out = tmp_path / "out"
+    token, summaries = CancelToken(), []
+
+    class Bar:
+        def update(self, n):
+            token.cancel("the user pressed Cancel")
+
+        def set_postfix_str(self, text):
+            pass
+
+        def close(self):
+            pass
+
+    import threading
+
+    worker = threading.Thread(target=lambda: summaries.append(run_batch(
+        inputs, out, ParamsSource(params), ExportOptions(previews=False), workers=2,
+        progress=lambda **kw: Bar(), cancel=token)))
+    worker.start()
+    worker.join(240)
+    assert not worker.is_alive()
+    summary = summaries[0]
+    assert summary.interrupted and 1 <= summary.done < 8
+    records = json.loads((out / "manifest.json").read_text())["objects"]
+    assert len(records) == summary.done and all(r["status"] == "done" for r in records.values())
+    on_disk = sorted(p.name for p in out.iterdir())
+    assert on_disk == sorted(["manifest.json", *records])      # no .partial folder, no unrecorded object
+    for name in records:
+        assert (out / name / "grasps.json").exists() and (out / name / "stage.usda").exists()

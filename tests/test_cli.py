@@ -17,10 +17,10 @@ from PIL import Image
 from pxr import Usd, UsdSkel
 
 from cgen_tool import __version__
-from cgen_tool.app import operators
+from cgen_tool.app.operators import demo as demo_operator
 from cgen_tool.app.cli import cli
 from cgen_tool.hand.model import HandModel
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from exporters.params import read_params
 
 
@@ -30,11 +30,15 @@ def test_version(monkeypatch, capsys):
 
 
 def test_every_command_has_help(monkeypatch, capsys):
-    assert len(cli.commands) >= 10
-    for name, command in cli.commands.items():
+    names = cli.list_commands(click.Context(cli))
+    assert len(names) >= 10 and {"generate", "batch", "eval", "synth", "train"} <= set(names)
+    for name in names:
         code, out, _ = run_cli(monkeypatch, capsys, name, "--help")
         assert code == 0 and f"Usage: cgen-tool {name}" in out, name
-        for option in (o for p in command.params if isinstance(p, click.Option) for o in p.opts):
+        command = cli.get_command(click.Context(cli), name)
+        options = [o for p in command.get_params(click.Context(command)) if isinstance(p, click.Option) for o in p.opts]
+        assert "--help" in options and len(options) >= 2, name
+        for option in options:
             assert option in out, (name, option)            # every option is documented
 
 
@@ -55,7 +59,7 @@ def test_hand_writes_meshes_and_preview(monkeypatch, capsys, tmp_path):
 def test_demo_writes_hands_and_a_generated_mug(monkeypatch, capsys, tmp_path):
     """What `make demo` runs on a fresh machine: the built-in hand, the shipped model, the mug
     (two grasps instead of eight, to keep the test short)."""
-    monkeypatch.setattr(operators, "demo_generate", functools.partial(operators.demo_generate, samples=2))
+    monkeypatch.setattr(demo_operator, "demo_generate", functools.partial(demo_operator.demo_generate, samples=2))
     code, out, err = run_cli(monkeypatch, capsys, "demo", "--out", str(tmp_path))
     assert code == 0, err
     right = HandModel.builtin("right")

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from cgen_tool.learn.cvae import CODES, ContactGenCVAE, CVAEConfig, kl_normal, parameter_count
-from cgen_tool.learn.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstraction, _ball_query_dense, _fps_torch,
-                                 ball_query, farthest_point_sample, index_points, knn, square_distance,
+from cgen_tool.core.sampling import _fps_torch, farthest_point_sample
+from cgen_tool.learn.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstraction, _ball_query_dense,
+                                 ball_query, index_points, knn, square_distance,
                                  three_nn_interpolate)
 from cgen_tool.learn.training import MapsDataset, synthetic_cache
 

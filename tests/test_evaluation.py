@@ -10,11 +10,11 @@ import pytest
 import trimesh
 from cli_run import assert_one_line_error, run_cli
 
-from cgen_tool.evaluate import report as evaluation
+from cgen_tool.evaluation import report as evaluation
 from cgen_tool.measure import metrics
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.model import HandModel
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.model import HandModel, posed_hand, right_hand_keypoints
+from cgen_tool.hand.presets import load_pose
 from exporters.mesh import write_mesh
 from exporters.params import write_params
 
@@ -146,7 +146,7 @@ def test_diversity_is_given_only_for_more_grasps_than_clusters():
 
 
 def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
-    from cgen_tool.hand.asset import MIRROR, mirror_pose
+    from cgen_tool.core.hand_layout import MIRROR, mirror_pose
 
     right = HandModel.builtin("right")
     rng = np.random.default_rng(0)
@@ -155,8 +155,8 @@ def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
     as_right = Grasp("right", pose, right.default_shape()[0].numpy().astype(np.float64), trans)
     as_left = Grasp("left", mirror_pose(pose), as_right.shape, trans @ MIRROR)
     left = right.mirrored()
-    kept = evaluation.right_hand_keypoints(evaluation.posed_hand(as_right, right), "right")
-    mirrored = evaluation.right_hand_keypoints(evaluation.posed_hand(as_left, left), "left")
-    raw_left = evaluation.posed_hand(as_left, left).keypoints[0].numpy()
+    kept = right_hand_keypoints(posed_hand(as_right, right), "right")
+    mirrored = right_hand_keypoints(posed_hand(as_left, left), "left")
+    raw_left = posed_hand(as_left, left).keypoints[0].numpy()
     np.testing.assert_allclose(mirrored, kept, atol=1e-5)
     assert np.abs(raw_left - kept).max() > 0.01     # unmirrored, the two differ by centimetres

@@ -15,9 +15,9 @@ from cli_run import assert_one_line_error, run_cli
 from pxr import Usd, UsdSkel
 
 from cgen_tool.learn.cvae import CVAEConfig
-from cgen_tool.generate.pipeline import load_generator, object_points, sample_maps
+from cgen_tool.generation.pipeline import load_generator, object_points, sample_maps
 from cgen_tool.core.types import ObjectMesh
-from cgen_tool.hand.asset import mirror_pose
+from cgen_tool.core.hand_layout import mirror_pose
 from cgen_tool.hand.model import HandModel
 from cgen_tool.learn.training import export_model, synthetic_cache, train
 from exporters.params import read_params
@@ -144,7 +144,7 @@ def test_generate_refuses_an_unwritable_out_before_any_work(monkeypatch, capsys,
     def no_generation(*args, **kwargs):
         raise AssertionError("grasps were generated for an output folder that cannot exist")
 
-    monkeypatch.setattr("cgen_tool.generate.pipeline.generate_grasps", no_generation)
+    monkeypatch.setattr("cgen_tool.generation.pipeline.generate_grasps", no_generation)
     for out_dir in (blocker, blocker / "sub"):
         code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "1",
                                "--preset", "fast", "--out", str(out_dir))
@@ -189,7 +189,7 @@ def test_console_script_prints_only_the_error_line(tmp_path):
 
 
 def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp_path, monkeypatch, tiny_model):
-    from cgen_tool.generate.pipeline import GenerateRequest
+    from cgen_tool.generation.pipeline import GenerateRequest
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
     from model_report import generation_key
@@ -205,7 +205,7 @@ def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp
 
 
 def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
-    from cgen_tool.generate import pipeline as generation
+    from cgen_tool.generation import pipeline as generation
     from cgen_tool.contact.solver import ContactSolver
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)

@@ -12,11 +12,13 @@ import trimesh
 from scipy.sparse.csgraph import connected_components
 
 from cgen_tool.core.errors import CgenError
-from cgen_tool.hand.asset import BUILTIN_ASSET, JOINT_PARENTS, MIRROR, load_builtin_asset
+from cgen_tool.core.hand_layout import JOINT_PARENTS, MIRROR
+from cgen_tool.hand.asset import BUILTIN_ASSET, load_builtin_asset
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.hand.limits import JOINT_KIND, RANGES_DEG
 from cgen_tool.core.paths import model_dir
-from cgen_tool.core.presets import load_pose, preset_names
+from cgen_tool.core.presets import preset_names
+from cgen_tool.hand.presets import load_pose
 
 POSE_PRESETS = ["flat", "relaxed", "fist", "pinch"]
 

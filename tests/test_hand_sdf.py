@@ -9,7 +9,7 @@ import torch
 
 from cgen_tool.hand.model import HandModel, HandPose
 from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 
 
 @pytest.fixture(scope="module")

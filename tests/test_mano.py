@@ -15,7 +15,8 @@ import trimesh
 from synthetic_mano import KINTREE, TO_MANO, mano_forward, mano_left, write_mano
 
 from cgen_tool.core.errors import CgenError
-from cgen_tool.hand.asset import MIRROR, load_builtin_asset
+from cgen_tool.core.hand_layout import MIRROR
+from cgen_tool.hand.asset import load_builtin_asset
 from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.mano import load_mano_asset
 

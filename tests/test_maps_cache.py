@@ -9,7 +9,7 @@ from cli_run import assert_one_line_error, run_cli
 
 from cgen_tool.hand.model import HandModel
 from cgen_tool.learn.maps_build import build_maps_cache, validation_count
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.learn.training import MapsCache
 
 

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from cgen_tool.measure import metrics
+from cgen_tool.measure import metrics, physics
 from cgen_tool.hand.asset import load_builtin_asset
 
 
@@ -122,7 +122,7 @@ def test_box_resting_on_a_floor_stays():
     # Bullet keeps shapes about their collision margins apart (1 mm each) and V-HACD's hull
     # is ~0.4 mm larger, so a box placed exactly on the floor settles ~2.4 mm higher.
     for steps in (35, 240):
-        moved = metrics.simulation_displacement(floor.vertices, floor.faces, obj.vertices, obj.faces, steps=steps,
+        moved = physics.simulation_displacement(floor.vertices, floor.faces, obj.vertices, obj.faces, steps=steps,
                                                 gravity=Z_DOWN)
         assert moved < 0.3
 
@@ -132,7 +132,7 @@ def test_friction_holds_a_box_on_a_slope():
     tilt = trimesh.transformations.rotation_matrix(math.radians(30.0), [1.0, 0.0, 0.0])
     slope = box((1.0, 1.0, 0.1), centre=(0.0, 0.0, -0.05)).apply_transform(tilt)
     obj = cube(0.05, centre=(0.0, 0.0, 0.025)).apply_transform(tilt)
-    assert metrics.simulation_displacement(slope.vertices, slope.faces, obj.vertices, obj.faces, gravity=Z_DOWN) < 0.5
+    assert physics.simulation_displacement(slope.vertices, slope.faces, obj.vertices, obj.faces, gravity=Z_DOWN) < 0.5
 
 
 @pytest.mark.parametrize(("steps", "g"), [(35, 9.8), (240, 9.8), (35, 4.9)])
@@ -141,7 +141,7 @@ def test_unsupported_box_falls_freely(steps: int, g: float):
     obj = cube(0.05)
     seconds = steps / 240.0
     expected_cm = 0.5 * g * seconds**2 * 100.0
-    moved = metrics.simulation_displacement(
+    moved = physics.simulation_displacement(
         far_hand.vertices, far_hand.faces, obj.vertices, obj.faces, steps=steps, gravity=(0.0, 0.0, -g),
     )
     assert moved == pytest.approx(expected_cm, rel=0.10)
@@ -150,7 +150,7 @@ def test_unsupported_box_falls_freely(steps: int, g: float):
 def test_failed_simulation_counts_as_ten_cm():
     hand = cube(0.01)
     no_object = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    assert metrics.simulation_displacement(hand.vertices, hand.faces, *no_object) == metrics.FAILED_SIMULATION_CM
+    assert physics.simulation_displacement(hand.vertices, hand.faces, *no_object) == physics.FAILED_SIMULATION_CM
 
 
 # -------------------------------------------------------------------------- diversity

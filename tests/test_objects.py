@@ -10,6 +10,7 @@ import trimesh
 from click.testing import CliRunner
 
 from cgen_tool.core.errors import CgenError
+from cgen_tool.app.cli import cli
 from cgen_tool.objects.library import (
     BROKEN_RANDOM_URDFS,
     FAMILIES,
@@ -22,7 +23,6 @@ from cgen_tool.objects.library import (
     family_counts,
     library,
     make_object,
-    objects_command,
 )
 
 SEEDS = (0, 1, 2)
@@ -160,7 +160,7 @@ def test_a_corrupt_library_file_is_reported(tmp_path):
 # -- command line --------------------------------------------------------------------------
 
 def test_list_prints_counts_per_family():
-    result = CliRunner().invoke(objects_command, ["--list", "val"])
+    result = CliRunner().invoke(cli, ["objects", "--list", "val"])
     assert result.exit_code == 0, result.output
     val = library("val")
     assert f"val: {len(val)} objects" in result.output
@@ -168,7 +168,7 @@ def test_list_prints_counts_per_family():
 
 
 def test_export_writes_objs_and_a_contact_sheet(tmp_path):
-    result = CliRunner().invoke(objects_command, ["--export", str(tmp_path), "--split", "val", "-n", "3"])
+    result = CliRunner().invoke(cli, ["objects", "--export", str(tmp_path), "--split", "val", "-n", "3"])
     assert result.exit_code == 0, result.output
     objs = sorted(p.name for p in tmp_path.glob("*.obj"))
     assert len(objs) == 3 and "pybullet_mug.obj" in objs

@@ -10,7 +10,7 @@ import trimesh
 
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.results.folder import ExportOptions, write_object_results
 from exporters.params import read_params
 

@@ -7,7 +7,7 @@ import torch
 from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.sdf import PiecewiseHandSDF
 from cgen_tool.core.paths import cache_dir
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cgen_tool.generate import selection
-from cgen_tool.evaluate.report import posed_hand
+from cgen_tool.generation import selection
+from cgen_tool.hand.model import posed_hand
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 
@@ -47,7 +47,7 @@ class FakeDrop:
 
 
 def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
-    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     far = 0.5   # metres along z: no overlap with the box
     grasps = [hand_centred_at(hands, [0.0, y, far]) for y in (0.10, 0.01, 0.05, 0.02)]   # 10, 1, 5, 2 cm
     kept = selection.keep_holding(box(), grasps, 2, hands.get, spread_weight=0.0)
@@ -58,7 +58,7 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
 
 
 def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypatch, hands):
-    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)   # forked workers inherit the stand-in
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)   # forked workers inherit the stand-in
     grasps = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.10, 0.01, 0.05, 0.02, 0.03)]
     posed = [posed_hand(g, hands[g.side]) for g in grasps]
     serial = selection.hold_scores(box(), grasps, posed, hands.get, processes=1)
@@ -67,7 +67,7 @@ def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypa
 
 
 def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
-    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     through = hand_centred_at(hands, [0.0, 0.0, 0.0])       # "holds" perfectly, through the box
     beside = hand_centred_at(hands, [0.0, 0.01, 0.5])       # moves 1 cm, touches nothing
     kept = selection.keep_holding(box(), [through, beside], 1, hands.get, spread_weight=0.0)
@@ -84,7 +84,7 @@ def flexed(grasp: Grasp, degrees: float) -> Grasp:
 
 
 def test_a_different_hand_beats_a_near_copy_of_a_kept_one(monkeypatch, hands):
-    monkeypatch.setattr(selection.metrics, "DropTest", FakeDrop)
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     far = 0.5
     best, copy = (hand_centred_at(hands, [0.0, y, far]) for y in (0.010, 0.011))    # 1.0 and 1.1 cm
     other = flexed(hand_centred_at(hands, [0.0, 0.015, far]), 40.0)                  # about 1.5 cm

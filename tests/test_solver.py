@@ -12,10 +12,10 @@ import trimesh
 from cgen_tool.contact.maps import contact_from_distance, maps_for_grasp
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps
-from cgen_tool.hand.asset import MIRROR
+from cgen_tool.core.hand_layout import MIRROR
 from cgen_tool.hand.model import HandModel
 from cgen_tool.measure.metrics import epe_cm
-from cgen_tool.core.presets import load_pose
+from cgen_tool.hand.presets import load_pose
 from cgen_tool.core.rotations import axis_angle_to_matrix
 from cgen_tool.contact.solver import OBJECT_DEPTH_ALLOWED, ContactSolver, _to_input, load_solver_preset
 
@@ -136,8 +136,8 @@ def test_bad_maps_are_rejected(hand, solver):
 
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
-    from cgen_tool.evaluate.report import posed_hand
-    from cgen_tool.generate.pipeline import load_generator, object_points, sample_maps
+    from cgen_tool.hand.model import posed_hand
+    from cgen_tool.generation.pipeline import load_generator, object_points, sample_maps
     from cgen_tool.core.types import ObjectMesh
     from cgen_tool.hand.model import hands_by_side
     from cgen_tool.objects.sdf import ObjectSDF

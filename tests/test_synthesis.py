@@ -12,8 +12,10 @@ import pytest
 import torch
 import trimesh
 
+from cgen_tool.core.cancel import CancelToken, cancel_on_signals
+from cgen_tool.synth import runner
 from cgen_tool.synth import store as dataset
-from cgen_tool.measure import metrics
+from cgen_tool.measure import physics
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ObjectMesh
 from cgen_tool.hand.model import HandModel
@@ -125,7 +127,7 @@ def test_a_wrap_closes_on_a_cylinder_and_passes_the_filters(hand, synthesiser):
         assert closest >= -0.003                              # penetration depth at most 3 mm
         assert len(parts) >= 3 and parts & {13, 14, 15}       # at least 3 parts, the thumb among them
         assert hand.limits.contains(hand.angles(torch.as_tensor(grasp.pose[None], dtype=torch.float32)), tol=1e-3)
-        shift = metrics.simulation_displacement(vertices, hand.faces.numpy(), obj.vertices, obj.faces,
+        shift = physics.simulation_displacement(vertices, hand.faces.numpy(), obj.vertices, obj.faces,
                                                 gravity=(0.0, -9.8, 0.0))
         assert shift <= 2.0 and scores["sim_displacement_cm"] <= 2.0
 
@@ -165,11 +167,11 @@ def fast_config() -> dict:
 
 
 def test_dataset_records_a_corrupt_file_and_finishes_the_others(tmp_path, small_objects, monkeypatch, synthesiser):
-    monkeypatch.setitem(dataset._WORKER, "key", None)
+    monkeypatch.setitem(runner._WORKER, "key", None)
     specs = dataset.resolve_objects([str(small_objects)])
     assert [s["name"] for s in specs] == ["ball", "corrupt", "rod"]
     out = tmp_path / "data"
-    manifest = dataset.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
+    manifest = runner.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
                                           config=fast_config(), progress=False, seed=3)  # a seed where both get a grasp
     objects = manifest["objects"]
     assert objects["corrupt"]["status"] == "failed" and "corrupt.obj" in objects["corrupt"]["error"]
@@ -200,34 +202,34 @@ def test_dataset_resumes_where_it_stopped(tmp_path, small_objects, monkeypatch):
     specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] != "corrupt"]
     out = tmp_path / "data"
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(), progress=False)
-    first = dataset.synthesise_dataset(out, specs[:1], **kwargs)  # "stopped" after the first object
+    first = runner.synthesise_dataset(out, specs[:1], **kwargs)  # "stopped" after the first object
     assert first["runs"][0]["objects"] == 1 and first["runs"][0]["wall_seconds"] > 0
     ran, on_disk = [], []
-    real = dataset._run_object
+    real = runner._run_object
 
     def counting(out_dir, spec, per_object, seed):
         ran.append(spec["name"])
         on_disk.append(json.loads((out / "manifest.json").read_text())["runs"])
         return real(out_dir, spec, per_object, seed)
 
-    monkeypatch.setattr(dataset, "_run_object", counting)
-    manifest = dataset.synthesise_dataset(out, specs, **kwargs)
+    monkeypatch.setattr(runner, "_run_object", counting)
+    manifest = runner.synthesise_dataset(out, specs, **kwargs)
     assert ran == [specs[1]["name"]]                             # the finished object was skipped
     assert manifest["totals"]["done"] == 2
     assert len(on_disk[0]) == 2 and on_disk[0][1]["objects"] == 0  # the run is on record before any object ends
     run = manifest["runs"][1]
     assert run["objects"] == 1 and run["grasps"] == manifest["objects"][specs[1]["name"]]["grasps"]
     ran.clear()
-    dataset.synthesise_dataset(out, specs, **kwargs)
+    runner.synthesise_dataset(out, specs, **kwargs)
     assert ran == []
     with pytest.raises(CgenError, match="other settings"):
-        dataset.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
+        runner.synthesise_dataset(out, specs, **{**kwargs, "per_object": 3})
 
 
 def test_kill_stops_the_run_after_the_object_even_if_the_signal_is_swallowed(tmp_path, small_objects, monkeypatch):
     specs = [s for s in dataset.resolve_objects([str(small_objects)]) if s["name"] != "corrupt"]
     out = tmp_path / "data"
-    real = dataset._run_object
+    real = runner._run_object
 
     def swallowing(out_dir, spec, per_object, seed):
         try:
@@ -236,11 +238,11 @@ def test_kill_stops_the_run_after_the_object_even_if_the_signal_is_swallowed(tmp
             pass
         return real(out_dir, spec, per_object, seed)
 
-    monkeypatch.setattr(dataset, "_run_object", swallowing)
+    monkeypatch.setattr(runner, "_run_object", swallowing)
     before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt):
-        dataset.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
-                                   config=fast_config(), progress=False)
+    with pytest.raises(KeyboardInterrupt), cancel_on_signals(CancelToken(), signal.SIGTERM) as token:
+        runner.synthesise_dataset(out, specs, per_object=1, workers=1, templates=["medium_wrap", "tripod"],
+                                  config=fast_config(), progress=False, cancel=token)
     on_disk = json.loads((out / "manifest.json").read_text())
     statuses = {name: record["status"] for name, record in on_disk["objects"].items()}
     assert statuses[specs[0]["name"]] in ("done", "failed") and statuses[specs[1]["name"]] == "pending"
@@ -255,7 +257,7 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
                   progress=False, seed=3)
     first, shards = tmp_path / "first", tmp_path / "checkpoint"
-    done = dataset.synthesise_dataset(first, specs, checkpoint=shards, checkpoint_every=2, **kwargs)
+    done = runner.synthesise_dataset(first, specs, checkpoint=shards, checkpoint_every=2, **kwargs)
     assert sorted(p.name for p in shards.iterdir()) == ["part-0000.npz", "part-0001.npz"]  # 2 objects, then 1
     assert save_checkpoint(first, shards) is None                                         # nothing new to save
     header, saved = read_checkpoint(shards)
@@ -264,9 +266,9 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
 
     # a fresh checkout: the folder is gone, the run resumes from the checkpoint and runs nothing
     ran = []
-    monkeypatch.setattr(dataset, "_run_object", lambda *args: ran.append(args[1]["name"]))
+    monkeypatch.setattr(runner, "_run_object", lambda *args: ran.append(args[1]["name"]))
     second = tmp_path / "second"
-    manifest = dataset.synthesise_dataset(second, specs, checkpoint=shards, **kwargs)
+    manifest = runner.synthesise_dataset(second, specs, checkpoint=shards, **kwargs)
     assert ran == []
     assert manifest["totals"] == {**done["totals"], "seconds": manifest["totals"]["seconds"]}
     assert manifest["objects"]["corrupt"]["status"] == "failed"
@@ -283,7 +285,7 @@ def test_a_checkpoint_restores_the_run_in_a_fresh_folder(tmp_path, small_objects
                                   dataset.read_object(first / "rod.npz")["points"])
 
     with pytest.raises(CgenError, match="checkpoint.*other settings.*per_object"):
-        dataset.synthesise_dataset(tmp_path / "third", specs, checkpoint=shards, **{**kwargs, "per_object": 2})
+        runner.synthesise_dataset(tmp_path / "third", specs, checkpoint=shards, **{**kwargs, "per_object": 2})
     (shards / "part-0002.npz").write_bytes(b"not a zip")
     with pytest.raises(CgenError, match="part-0002.npz: not a readable synthesis checkpoint"):
         read_checkpoint(shards)
@@ -296,7 +298,7 @@ def test_a_checkpoint_keeps_an_object_that_failed_and_later_succeeded(tmp_path, 
     kwargs = dict(per_object=1, workers=1, templates=["medium_wrap", "tripod"], config=fast_config(),
                   progress=False, seed=3)
     out, shards = tmp_path / "data", tmp_path / "checkpoint"
-    done = dataset.synthesise_dataset(out, specs, **kwargs)
+    done = runner.synthesise_dataset(out, specs, **kwargs)
     record = done["objects"]["rod"]
     failed = {**done, "objects": {"rod": {"name": "rod", "spec": record["spec"], "status": "failed", "error": "x"}}}
     dataset.write_manifest(out, failed)

@@ -12,8 +12,9 @@ from click.testing import CliRunner
 
 from cgen_tool.learn.cvae import CVAEConfig
 from cgen_tool.core.errors import CgenError
+from cgen_tool.app.cli import cli
 from cgen_tool.learn.training import (MapsCache, MapsDataset, export_model, kl_weight, load_checkpoint, load_model,
-                                random_rotations, synthetic_cache, train, train_command)
+                                random_rotations, synthetic_cache, train)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 TINY = CVAEConfig.tiny()
@@ -234,12 +235,12 @@ def test_train_command(tmp_path, cache_file):
     runner = CliRunner()
     args = ["--data", str(cache_file), "--out", str(tmp_path / "run"), "--batch-size", "8", "--model", "tiny",
             "--no-progress", "--threads", "1"]
-    first = runner.invoke(train_command, [*args, "--epochs", "1"])
+    first = runner.invoke(cli, ["train", *args, "--epochs", "1"])
     assert first.exit_code == 0, first.output
     assert (tmp_path / "run" / "last.pt").is_file() and (tmp_path / "run" / "best.pt").is_file()
-    second = runner.invoke(train_command, [*args, "--epochs", "2", "--export", str(tmp_path / "model.pt")])
+    second = runner.invoke(cli, ["train", *args, "--epochs", "2", "--export", str(tmp_path / "model.pt")])
     assert second.exit_code == 0, second.output
     assert "resuming" in second.output and "epoch 2/2" in second.output
     assert load_model(tmp_path / "model.pt").metadata["epoch"] >= 1
-    missing = runner.invoke(train_command, ["--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x")])
+    missing = runner.invoke(cli, ["train", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x")])
     assert isinstance(missing.exception, CgenError) and "not found" in str(missing.exception)

@@ -6,21 +6,18 @@ failed object in ``manifest.json`` (rewritten atomically after each), so
 
 - a second run skips the objects already done and finishes the rest,
 - one failing object is recorded with its error while the others go on,
-- Ctrl-C stops cleanly: running jobs remove their partial folders, the manifest keeps
-  what finished, and the exit status says the run was interrupted,
+- a cancel (a GUI's Cancel button from another thread, or Ctrl-C through the CLI) stops
+  the run: running workers are stopped and their partial folders removed, the manifest
+  keeps what finished, and the summary says the run was interrupted,
 - a worker process that dies (killed for memory, a crash in a native library) costs only
-  the objects it was running: they are retried in a fresh pool, one at a time, so a
-  second crash is the object's own and records it as failed.
+  the objects it was running (see :mod:`cgen_tool.core.executor`).
 """
 
 from __future__ import annotations
 
-import os
-import signal
+import functools
+import shutil
 import time
-from collections import Counter
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -29,18 +26,18 @@ import numpy as np
 
 from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.errors import CgenError
-from cgen_tool.generate.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
+from cgen_tool.generation.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
-from cgen_tool.core.interrupts import StopRequest
+from cgen_tool.core.cancel import CancelToken
+from cgen_tool.core.executor import Executor, Failure, local_executor
 from cgen_tool.core.manifest import read_manifest, write_manifest
-from cgen_tool.results.folder import ExportOptions, check_options, write_object_results
+from cgen_tool.results.folder import ExportOptions, check_options, partial_folder, write_object_results
 from cgen_tool.contact.solver import ContactSolver
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
 MANIFEST_VERSION = 1
-MAX_CRASHES = 2   # an object that was running when this many pools broke is recorded as failed
 
 
 class GraspSource(Protocol):
@@ -142,14 +139,11 @@ class Worker:
         return self.cached("hands", lambda: hands_by_side(HandModel.builtin("right")))(side)
 
 
-_worker: Worker | None = None  # one per worker process, set by _init_worker
+_worker: Worker | None = None  # one per process, made by _init_worker
 
 
-def _init_worker(threads: int) -> None:
-    import torch
-
+def _init_worker() -> None:
     global _worker
-    torch.set_num_threads(threads)
     _worker = Worker()
 
 
@@ -188,10 +182,17 @@ class BatchSummary:
     interrupted: bool
     manifest: Path
 
+    @property
+    def exit_status(self) -> int:
+        """130 interrupted, 3 when any object failed, else 0."""
+        return 130 if self.interrupted else 3 if self.failed else 0
+
 
 def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions = ExportOptions(),
-              workers: int = 1, units: str | None = None, progress: Callable | None = None) -> BatchSummary:
-    """Run (or resume) a batch; see the module docstring."""
+              workers: int = 1, units: str | None = None, progress: Callable | None = None,
+              cancel: CancelToken | None = None, executor: Executor | None = None) -> BatchSummary:
+    """Run (or resume) a batch; see the module docstring. ``executor`` defaults to a local
+    pool of ``workers`` processes; ``cancel`` stops the run between objects."""
     check_options(options)
     jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
@@ -199,8 +200,9 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "objects": {},
     }
+    executor = executor or local_executor(workers, _init_worker)
     manifest["input"] = str(Path(input_dir).resolve())
-    manifest["settings"] = {**source.describe(), **asdict(options), "workers": workers, "units": units}
+    manifest["settings"] = {**source.describe(), **asdict(options), "workers": executor.workers, "units": units}
     records = manifest["objects"]
     todo = []
     for job in jobs:
@@ -213,25 +215,24 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
 
     bar = progress(total=len(jobs), initial=skipped) if progress else None
     interrupted = False
-
-    def finish(job: BatchJob, record: ObjectRecord) -> None:
-        records[job.name] = asdict(record)
-        write_manifest(out_dir / MANIFEST, manifest)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"{job.name}: {record.status}")
-
+    job_of = functools.partial(run_job, out_dir=out_dir, source=source, options=options)
     try:
-        with StopRequest(signal.SIGINT) as stop:
-            if workers <= 1:
-                local = Worker()
-                for job in todo:
-                    stop.raise_if_requested()
-                    finish(job, run_job(job, out_dir, source, options, local))
-            else:
-                _run_pool(todo, workers, out_dir, source, options, finish, stop)
-    except KeyboardInterrupt:
+        for index, outcome in executor.map_unordered(job_of, todo, cancel):
+            job = todo[index]
+            if isinstance(outcome, Failure):
+                outcome = ObjectRecord(input=str(job.path), status="failed", error=outcome.error)
+            records[job.name] = asdict(outcome)
+            write_manifest(out_dir / MANIFEST, manifest)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"{job.name}: {outcome.status}")
+            if cancel is not None:
+                cancel.raise_if_cancelled()
+    except KeyboardInterrupt:   # Ctrl-C, or Cancelled
         interrupted = True
+        for job in todo:        # the objects stopped mid-way leave nothing behind
+            if job.name not in records:
+                shutil.rmtree(partial_folder(out_dir, job.name), ignore_errors=True)
         write_manifest(out_dir / MANIFEST, manifest)
     finally:
         if bar is not None:
@@ -239,45 +240,3 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     statuses = [records[j.name]["status"] for j in jobs if j.name in records]
     return BatchSummary(done=statuses.count("done") - skipped, failed=statuses.count("failed"), skipped=skipped,
                         interrupted=interrupted, manifest=out_dir / MANIFEST)
-
-
-def _run_pool(todo: list[BatchJob], workers: int, out_dir: Path, source: GraspSource, options: ExportOptions,
-              finish: Callable[[BatchJob, ObjectRecord], None], stop: StopRequest) -> None:
-    """The jobs in a process pool, at most ``workers`` in flight, so that a pool that breaks
-    (a worker died) takes only the jobs that were running. Those go again in a fresh pool,
-    each alone: a job that breaks a pool when alone has killed its worker itself."""
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    queue, crashes = list(todo), Counter()
-
-    def may_start(job: BatchJob, running: dict[Future, BatchJob]) -> bool:
-        if crashes[job.name] or any(crashes[other.name] for other in running.values()):
-            return not running
-        return len(running) < workers
-
-    while queue:
-        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(threads,)) as pool:
-            running: dict[Future, BatchJob] = {}
-            broken = False
-            try:
-                while (queue and not broken) or running:
-                    while queue and not broken and may_start(queue[0], running):
-                        job = queue.pop(0)
-                        running[pool.submit(run_job, job, out_dir, source, options)] = job
-                    finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                    for future in finished:
-                        job = running.pop(future)
-                        try:
-                            finish(job, future.result())
-                        except BrokenProcessPool:
-                            broken = True
-                            crashes[job.name] += 1
-                            if crashes[job.name] < MAX_CRASHES:
-                                queue.insert(0, job)
-                            else:
-                                finish(job, ObjectRecord(input=str(job.path), status="failed",
-                                                         error="the worker process died while exporting this object"))
-                    stop.raise_if_requested()
-            except KeyboardInterrupt:
-                for future in running:
-                    future.cancel()
-                raise

@@ -1,210 +1,155 @@
-"""The ``cgen-tool`` command line: thin commands over :mod:`cgen_tool.app.operators`."""
+"""The ``cgen-tool`` command line: one command per operator, made from its parameters.
+
+Each field of an operator's parameters dataclass becomes an option (or, with
+``argument=True``, a positional argument) with the field's default, help, choices and
+bounds; booleans become ``--x/--no-x`` switches. The command builds the parameters and
+runs the operator with a context whose progress bars are tqdm's, whose log prints, and
+whose cancel token Ctrl-C and ``kill PID`` set. Nothing heavy is imported to build the
+commands, so ``--help`` answers at once.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import os
+import signal
 import sys
-from collections.abc import Callable
+import types
+import typing
 from pathlib import Path
+from typing import Any
 
 import click
 
 from cgen_tool import __version__
-from cgen_tool.app import operators
+from cgen_tool.app.registry import Context, Operator, choices_of, registry
+from cgen_tool.core.cancel import cancel_on_signals
 from cgen_tool.core.errors import CgenError
-from cgen_tool.synth.store import synth_command
-from cgen_tool.synth.grab import grab_import_command
-from cgen_tool.learn.maps_build import maps_command
-from cgen_tool.objects.library import objects_command
-from cgen_tool.learn.training import train_command
-from cgen_tool.core.presets import preset_names
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def _field_type(hint: Any) -> tuple[type, bool]:
+    """(base type, optional) of a field's resolved annotation."""
+    args = typing.get_args(hint)
+    optional = type(None) in args
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in args if a is not type(None))
+    if typing.get_origin(hint) is tuple:
+        hint = typing.get_args(hint)[0]
+    return hint, optional
+
+
+def _help(spec: dataclasses.Field) -> str:
+    text = spec.metadata.get("help", "")
+    return text() if callable(text) else text
+
+
+def _click_type(spec: dataclasses.Field, base: type) -> Any:
+    meta = spec.metadata
+    known = choices_of(spec)
+    if known is not None:
+        return click.Choice(known)
+    if base is Path:
+        return click.Path(path_type=Path, file_okay=not meta.get("dir_only"))
+    if base in (int, float) and (meta.get("minimum") is not None or meta.get("maximum") is not None):
+        kind = click.IntRange if base is int else click.FloatRange
+        return kind(meta.get("minimum"), meta.get("maximum"))
+    return base
+
+
+def _parameter(spec: dataclasses.Field, hint: Any) -> click.Parameter:
+    meta = spec.metadata
+    base, _ = _field_type(hint)
+    required = spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING
+    default = None if required else spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
+    if meta.get("argument"):
+        return click.Argument([spec.name], type=_click_type(spec, base), metavar=spec.name.upper())
+    flags = list(meta.get("flags") or [f"--{spec.name.replace('_', '-')}"])
+    if base is bool and not meta.get("is_flag"):
+        long = next(f for f in flags if f.startswith("--"))
+        flags = [f"{long}/--no-{long[2:]}"]
+    options: dict[str, Any] = dict(help=_help(spec), show_default=not required and default not in (None, ()),
+                                   required=required)
+    if base is bool:
+        options.update(is_flag=True, default=default)
+    elif meta.get("flag_value") is not None:
+        options.update(type=_click_type(spec, base), is_flag=False, flag_value=meta["flag_value"], default=None)
+    else:
+        options.update(type=_click_type(spec, base), default=default, multiple=meta.get("multiple", False))
+    return click.Option([*flags, spec.name], **options)
+
+
+def _exit_status(result: Any) -> int:
+    return int(getattr(result, "exit_status", 0) or 0)
+
+
+def command(op: Operator) -> click.Command:
+    """The click command of one operator."""
+    def callback(**values: Any) -> None:
+        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
+        params = op.params(**values)
+        from tqdm import tqdm
+
+        ctx = Context(progress=lambda **kw: tqdm(dynamic_ncols=True, file=sys.stderr, **kw),
+                      log=click.echo, warn=lambda message: click.echo(message, err=True))
+        # `kill PID` stops a background run as cleanly as Ctrl-C: work stopped, files whole.
+        with cancel_on_signals(ctx.cancel, signal.SIGINT, signal.SIGTERM):
+            status = _exit_status(op(params, ctx))
+        if status:
+            sys.exit(status)
+
+    help_text = op.help or (op.run.__doc__ or "")
+    return OperatorCommand(op, callback=callback, help=help_text, short_help=help_text.split("\n\n")[0],
+                           context_settings={"help_option_names": ["-h", "--help"]})
+
+
+class OperatorCommand(click.Command):
+    """A command whose options are made from the operator's parameters when first needed:
+    listing the commands reads no preset folder and no plugin."""
+
+    def __init__(self, op: Operator, **kwargs: Any) -> None:
+        super().__init__(op.name, **kwargs)
+        self.operator = op
+        self._made = False
+
+    def get_params(self, ctx: click.Context) -> list[click.Parameter]:
+        if not self._made:
+            hints = typing.get_type_hints(self.operator.params)   # the annotations are strings
+            self.params = [_parameter(spec, hints[spec.name]) for spec in dataclasses.fields(self.operator.params)]
+            self._made = True
+        return super().get_params(ctx)
+
+
+class OperatorGroup(click.Group):
+    """The commands, made from the registry when first asked for."""
+
+    def _commands(self) -> dict[str, click.Command]:
+        if not self.commands:
+            for op in registry().values():
+                self.add_command(command(op))
+        return self.commands
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(self._commands())
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        return self._commands().get(name)
+
+
+@click.group(cls=OperatorGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cgen-tool")
 def cli() -> None:
     """Hand-object and hand-hand interactions on demand (ContactGen), with USD export
     and headless previews."""
 
 
-@cli.command()
-@click.option("--pose", "pose", default="relaxed", show_default=True,
-              help=f"Pose preset ({', '.join(preset_names('poses'))}) or a JSON pose file.")
-@click.option("--side", type=click.Choice(["right", "left"]), default="right", show_default=True)
-@click.option("--shape", default="average", show_default=True,
-              help=f"Hand-shape preset ({', '.join(preset_names('hands'))}).")
-@click.option("--hand", "hand_kind", type=click.Choice(["builtin", "mano"]), default="builtin", show_default=True,
-              help="The built-in MakeHuman-derived hand, or your own MANO model.")
-@click.option("--mano-dir", type=click.Path(path_type=Path), help="Folder with MANO_RIGHT.pkl / MANO_LEFT.pkl.")
-@click.option("--format", "formats", default="obj,ply,glb", show_default=True,
-              help="Comma-separated mesh formats to write.")
-@click.option("--preview/--no-preview", default=True, show_default=True, help="Also render a PNG preview.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/hand"), show_default=True)
-def hand(pose: str, side: str, shape: str, hand_kind: str, mano_dir: Path | None, formats: str,
-         preview: bool, out_dir: Path) -> None:
-    """Pose the hand from a preset or pose file and write meshes and a preview."""
-    model = operators.make_hand(side, hand_kind, mano_dir)
-    posed = operators.pose_hand(model, pose, shape)
-    stem = f"hand_{side}_{Path(pose).stem}"
-    fmts = tuple(f.strip().lower() for f in formats.split(",") if f.strip())
-    for path in operators.export_posed_hand(model, posed, out_dir, stem, fmts, preview):
-        click.echo(f"wrote {path}")
-
-
-@cli.command()
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/demo"), show_default=True)
-def demo(out_dir: Path) -> None:
-    """Run the pipeline on built-in inputs and write meshes and previews."""
-    from tqdm import tqdm
-
-    written = operators.run_demo(out_dir, progress=lambda jobs: tqdm(jobs, desc="demo", unit="hand"))
-    click.echo(f"wrote {len(written)} files under {out_dir} (overview: {out_dir / 'hands.png'})")
-
-
-@cli.command(name="eval")
-@click.argument("results_dir", type=click.Path(path_type=Path))
-@click.option("--simulate/--no-simulate", default=True, show_default=True,
-              help="Run the pybullet stability test (0.15 s and 1 s); slower.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path),
-              help="Where to write the metrics as JSON [default: RESULTS_DIR/eval.json].")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Objects measured at once, one process each.")
-def eval_command(results_dir: Path, simulate: bool, json_path: Path | None, workers: int) -> None:
-    """Measure the grasps in a results folder: penetration volume, contact ratio,
-    simulation displacement and diversity, per object and overall.
-
-    Each object's figures are cached (CGEN_TOOL_CACHE, default ~/.cache/cgen-tool) under
-    a key of its mesh and grasps, so an interrupted or repeated run measures only what changed."""
-    import json
-
-    from tqdm import tqdm
-
-    from cgen_tool.core.atomic import atomic_write
-    from cgen_tool.evaluate.report import evaluate_folder, format_table
-    from cgen_tool.core.paths import cache_dir
-
-    summary = evaluate_folder(results_dir, simulate, workers=workers, cache=cache_dir() / "evaluation",
-                              progress=lambda results, n: tqdm(results, total=n, desc="eval", unit="object"))
-    click.echo(format_table(summary))
-    json_path = json_path or results_dir / "eval.json"
-    with atomic_write(json_path, "w") as handle:
-        json.dump(summary, handle, indent=1)
-    click.echo(f"wrote {json_path}")
-
-
-def generation_options(command: Callable) -> Callable:
-    """The options `generate` and `batch` share."""
-    options = [
-        click.option("-n", "--samples", type=click.IntRange(1, 1000), default=20, show_default=True,
-                     help="Grasps per object."),
-        click.option("--side", type=click.Choice(["right", "left", "both"]), default="right", show_default=True,
-                     help="Which hand; 'both' alternates right and left samples."),
-        click.option("--seed", type=int, default=0, show_default=True),
-        click.option("--lock", type=click.Choice(["contact", "contact+part"]),
-                     help="Keep the first sample's contact (and part) code and vary the rest."),
-        click.option("--preset", type=click.Choice(preset_names("solver")), default="balanced", show_default=True,
-                     help="Solver quality."),
-        click.option("--candidates", type=click.FloatRange(min=1.0), default=3.0, show_default=True,
-                     help="Solve this many times the samples and keep the grasps that hold the object best "
-                          "in a drop test (1: keep every solved sample)."),
-        click.option("--model", "model_path", type=click.Path(path_type=Path),
-                     help="A trained model file [default: the shipped model]."),
-        click.option("--units", type=click.Choice(["m", "cm", "mm", "in"]), help="Units of the assets (default: detect)."),
-        click.option("--export-preset", default="blender", show_default=True,
-                     help=f"USD target ({', '.join(preset_names('export'))})."),
-        click.option("--stage-format", type=click.Choice(["usda", "usdc"]), default="usda", show_default=True),
-        click.option("--mesh-format", type=click.Choice(["obj", "ply", "glb"]), default="obj", show_default=True),
-        click.option("--previews/--no-previews", default=True, show_default=True, help="Render preview sheets."),
-        click.option("--turntable", is_flag=True, help="Also render a turntable GIF per object."),
-    ]
-    for option in reversed(options):
-        command = option(command)
-    return command
-
-
-def _export_options(export_preset, stage_format, mesh_format, previews, turntable):
-    from cgen_tool.results.folder import ExportOptions
-
-    return ExportOptions(export_preset=export_preset, stage_format=stage_format, mesh_format=mesh_format,
-                         previews=previews, turntable=turntable)
-
-
-@cli.command()
-@click.argument("object_path", metavar="OBJECT", type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/generate"), show_default=True)
-@generation_options
-def generate(object_path: Path, out_dir: Path, samples: int, side: str, seed: int, lock: str | None, preset: str,
-             candidates: float, model_path: Path | None, units: str | None, export_preset: str, stage_format: str,
-             mesh_format: str, previews: bool, turntable: bool) -> None:
-    """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
-    stage, meshes, parameters and previews under OUT/<object name>/."""
-    from cgen_tool.objects.loading import load_object
-    from cgen_tool.core.atomic import check_writable_dir
-    from cgen_tool.app.batch import Worker
-    from cgen_tool.generate.pipeline import GenerateRequest, generate_grasps, load_generator
-    from cgen_tool.results.folder import check_options, write_object_results
-    from cgen_tool.contact.solver import ContactSolver
-
-    options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
-    check_options(options)
-    check_writable_dir(out_dir)
-    loaded = load_object(object_path, units=units)
-    if loaded.note:
-        click.echo(f"{object_path}: {loaded.note}", err=True)
-    model = load_generator(model_path)
-    worker = Worker()
-    request = GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset, candidates=candidates)
-    grasps = generate_grasps(loaded.mesh, model, ContactSolver(worker.hand_for("right")), request)
-    folder = write_object_results(out_dir, object_path.stem, loaded.mesh, grasps, worker.hand_for, options)
-    click.echo(f"wrote {len(grasps)} grasps to {folder}")
-
-
-@cli.command()
-@click.argument("input_dir", type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Results folder.")
-@click.option("--source", "source_dir", type=click.Path(path_type=Path),
-              help="Export grasp parameter files (<name>.json or <name>/grasps.json) instead of generating.")
-@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
-@generation_options
-def batch(input_dir: Path, out_dir: Path, source_dir: Path | None, workers: int, samples: int, side: str, seed: int,
-          lock: str | None, preset: str, candidates: float, model_path: Path | None, units: str | None,
-          export_preset: str, stage_format: str, mesh_format: str, previews: bool, turntable: bool) -> None:
-    """Generate (or export) grasps for every object in INPUT_DIR: a USD stage, meshes,
-    parameters and previews per object, and a manifest. Resumes where a previous run stopped.
-
-    Exit status: 0 all done, 3 some objects failed (see the manifest), 130 interrupted."""
-    from tqdm import tqdm
-
-    from cgen_tool.app.batch import GenerateSource, ParamsSource, run_batch
-    from cgen_tool.generate.pipeline import GenerateRequest, load_generator
-
-    if source_dir is not None:
-        source = ParamsSource(source_dir)
-    else:
-        load_generator(model_path)  # fail now, not once per object, when there is no model
-        source = GenerateSource(GenerateRequest(samples=samples, side=side, seed=seed, lock=lock, preset=preset,
-                                                candidates=candidates), model_path)
-    options = _export_options(export_preset, stage_format, mesh_format, previews, turntable)
-    summary = run_batch(input_dir, out_dir, source, options, workers, units,
-                        progress=lambda **kw: tqdm(desc="batch", unit="object", **kw))
-    click.echo(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
-               f"manifest: {summary.manifest}")
-    if summary.interrupted:
-        click.echo("interrupted: run the same command again to finish", err=True)
-        sys.exit(130)
-    if summary.failed:
-        sys.exit(3)
-
-
-cli.add_command(objects_command)
-cli.add_command(train_command, name="train")
-cli.add_command(synth_command, name="synth")
-cli.add_command(grab_import_command, name="grab-import")
-cli.add_command(maps_command, name="maps")
-
-
 def main() -> None:
     """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback."""
+    # OpenMP threads that spin while they wait turn a busy laptop (a DCC app, a render, a second
+    # job) into a crawl: 20 grasps took 131 s instead of 24 s on two shared cores. Sleeping
+    # waits cost little when the cores are free. Set before torch starts its thread pool; the
+    # command line's choice, not the library's (importing cgen_tool changes nothing).
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # trimesh reports the fallbacks it recovers from as warnings with a traceback attached.
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:

@@ -27,13 +27,15 @@ import torch
 from cgen_tool.contact.maps import part_directions
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps, Grasp
-from cgen_tool.hand.asset import MIRROR, NUM_JOINTS, mirror_pose, parts_that_may_overlap
+from cgen_tool.core.hand_layout import MIRROR, NUM_JOINTS, mirror_pose
+from cgen_tool.hand.asset import parts_that_may_overlap
 from cgen_tool.hand.model import HandModel, HandPose
-from cgen_tool.learn.pointnet2 import farthest_point_sample
+from cgen_tool.core.sampling import farthest_point_sample
 from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
-from cgen_tool.core.presets import load_preset, pose_from_spec
+from cgen_tool.core.presets import load_preset
+from cgen_tool.hand.presets import pose_from_spec
 from cgen_tool.core.rotations import matrix_to_axis_angle
 
 

@@ -1,4 +1,5 @@
-"""The one exception type users see: a one-line message naming the input and the problem."""
+"""The one exception type users see (a one-line message naming the input and the problem), and
+the warning for failures the tool recovers from."""
 
 from __future__ import annotations
 
@@ -7,6 +8,12 @@ MAX_DETAIL = 160
 
 class CgenError(Exception):
     """A user-facing error; the CLI prints ``error: <message>`` and exits non-zero."""
+
+
+class CgenWarning(UserWarning):
+    """Something went wrong and the tool went on with a stated fallback (a simulation that
+    failed and counts as failed, a cache file that was unreadable and is rebuilt): never a
+    silent default."""
 
 
 def one_line(exc: BaseException) -> str:

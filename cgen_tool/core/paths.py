@@ -8,9 +8,17 @@ from pathlib import Path
 
 
 def project_root() -> Path:
-    """The folder holding ``model/`` and ``presets/``; ``CGEN_TOOL_ROOT`` overrides it."""
+    """The folder holding ``model/`` and ``presets/``; ``CGEN_TOOL_ROOT`` overrides it.
+
+    An installed wheel carries its copy of both in ``cgen_tool/data/`` (see ``pyproject.toml``),
+    which a source checkout, editable installs included, never has: there they are found at the
+    repository's top level, next to the ``cgen_tool`` package."""
     override = os.environ.get("CGEN_TOOL_ROOT")
-    return Path(override) if override else Path(__file__).resolve().parents[2]
+    if override:
+        return Path(override)
+    package = Path(__file__).resolve().parents[1]
+    packaged = package / "data"
+    return packaged if (packaged / "model").is_dir() else package.parent
 
 
 def model_dir() -> Path:

@@ -30,7 +30,8 @@ import scipy.sparse
 
 from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.core.geometry import unit
-from cgen_tool.hand.asset import JOINT_PARENTS, NUM_JOINTS, PART_NAMES, HandAsset, LinearShapes
+from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
+from cgen_tool.hand.asset import HandAsset, LinearShapes
 from cgen_tool.core.safe_pickle import DATA_GLOBALS, RefusedGlobal, RestrictedUnpickler
 
 MANO_FILES = {"right": "MANO_RIGHT.pkl", "left": "MANO_LEFT.pkl"}

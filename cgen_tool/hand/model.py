@@ -17,13 +17,13 @@ import torch
 
 from cgen_tool.hand import limits as joint_limits
 from cgen_tool.core.errors import CgenError
-from cgen_tool.hand.asset import JOINT_PARENTS, NUM_JOINTS, HandAsset, load_builtin_asset
+from cgen_tool.core.hand_layout import JOINT_PARENTS, MIRROR, NUM_JOINTS, POSE_DIM
+from cgen_tool.hand.asset import HandAsset, load_builtin_asset
 from cgen_tool.core.rotations import axis_angle_to_matrix
 
 if TYPE_CHECKING:
     from cgen_tool.core.types import Grasp
 
-POSE_DIM = 3 * NUM_JOINTS
 # Joints grouped by depth in the kinematic tree, so FK takes one batched product per level.
 _LEVELS = ((1, 4, 7, 10, 13), (2, 5, 8, 11, 14), (3, 6, 9, 12, 15))
 
@@ -184,3 +184,20 @@ def hands_by_side(right: HandModel) -> Callable[[str], HandModel]:
         return hands[side]
 
     return hand_for
+
+
+def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
+    """``grasp``'s hand, skinned (batch of one, no gradients): what exporters, previews and
+    metrics draw and measure."""
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=hand.dtype)[None]
+
+    with torch.no_grad():
+        return hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans))
+
+
+def right_hand_keypoints(posed: HandPose, side: str) -> np.ndarray:
+    """``[21, 3]`` keypoints of a one-hand ``posed``, a left hand mirrored: the diversity
+    metric compares hand poses as right hands, whichever hand made them."""
+    keypoints = posed.keypoints[0].numpy().astype(np.float64)
+    return keypoints @ MIRROR if side == "left" else keypoints

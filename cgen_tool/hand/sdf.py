@@ -36,7 +36,7 @@ import open3d as o3d
 import torch
 import torch.nn.functional as F
 
-from cgen_tool.hand.asset import JOINT_PARENTS, NUM_JOINTS
+from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS
 from cgen_tool.hand.model import HandModel, HandPose
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import inspect
+import warnings
 import zipfile
 
 import numpy as np
@@ -20,7 +21,7 @@ import torch
 
 from cgen_tool.hand import sdf as hand_sdf
 from cgen_tool.core.atomic import atomic_write
-from cgen_tool.core.errors import CgenError
+from cgen_tool.core.errors import CgenError, CgenWarning
 from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.sdf import PiecewiseHandSDF
 from cgen_tool.core.paths import cache_dir
@@ -41,14 +42,19 @@ def cached_hand_sdf(hand: HandModel, shape: torch.Tensor | None = None, **option
     """``PiecewiseHandSDF(hand, shape, **options)``, read from the cache when it is there."""
     path = cache_dir() / f"hand_sdf_{_key(hand, shape, options)}.npz"
     try:
+        if not path.exists():
+            raise FileNotFoundError(path)
         with np.load(path, allow_pickle=False) as data:
             state = {k: torch.as_tensor(data[k], device=hand.device) for k in data.files if k.startswith("t:")}
             state.update({k: data[k].item() for k in data.files if k.startswith("n:")})
         sdf = PiecewiseHandSDF.__new__(PiecewiseHandSDF)
         sdf.__dict__.update({k[2:]: v for k, v in state.items()}, hand=hand)
         return sdf
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+    except FileNotFoundError:
         pass
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        warnings.warn(f"{path}: unreadable hand SDF cache file ({exc.__class__.__name__}); building it again",
+                      CgenWarning)
     sdf = PiecewiseHandSDF(hand, shape, **options)
     state = {k: v for k, v in vars(sdf).items() if v is not hand}
     if all(isinstance(v, (torch.Tensor, int, float)) for v in state.values()):   # else not storable: skip
@@ -58,6 +64,6 @@ def cached_hand_sdf(hand: HandModel, shape: torch.Tensor | None = None, **option
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_write(path) as handle:
                 np.savez(handle, **arrays)
-        except (OSError, CgenError):   # CgenError: the cache folder is not writable
-            pass
+        except (OSError, CgenError) as exc:   # CgenError: the cache folder is not writable
+            warnings.warn(f"{path}: cannot cache the hand SDF ({exc}); it is rebuilt in each process", CgenWarning)
     return sdf

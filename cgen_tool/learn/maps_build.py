@@ -16,14 +16,14 @@ from typing import Iterator
 
 import zipfile
 
-import click
 import numpy as np
 import torch
 
 from cgen_tool.contact.maps import compute_maps
 from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.core.geometry import bounding_box_centre
-from cgen_tool.hand.model import POSE_DIM, HandModel
+from cgen_tool.core.hand_layout import POSE_DIM
+from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.sdf import PiecewiseHandSDF
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.learn.training import MapsCache
@@ -143,23 +143,3 @@ def validation_count(n_objects: int, val_fraction: float) -> int:
     if val_fraction <= 0 or n_objects < 2:
         return 0
     return min(max(1, round(val_fraction * n_objects)), n_objects - 1)
-
-
-@click.command(name="maps")
-@click.argument("dataset", type=click.Path(path_type=Path, exists=True, file_okay=False))
-@click.option("--out", "out_path", type=click.Path(path_type=Path, dir_okay=False), required=True,
-              help="The maps cache to write (.npz), for cgen-tool train --data.")
-@click.option("--val-fraction", type=click.FloatRange(0.0, 0.5), default=0.1, show_default=True,
-              help="Share of the objects held out for the validation loss.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the object split.")
-@click.option("--mano", "mano_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
-              help="Folder with MANO_RIGHT.pkl, for datasets from grab-import.")
-def maps_command(dataset: Path, out_path: Path, val_fraction: float, seed: int, mano_dir: Path | None) -> None:
-    """Compute the contact maps of a grasp dataset (cgen-tool synth or grab-import) for training."""
-    from cgen_tool.core.atomic import ensure_writable_dir
-
-    ensure_writable_dir(out_path.parent)
-    cache = build_maps_cache(dataset, out_path, val_fraction, seed, mano_dir=mano_dir, progress=True)
-    n_val = int((cache.split == "val").sum())
-    click.echo(f"{len(cache.split)} grasps on {int(cache.object_id.max()) + 1} objects "
-               f"({n_val} of them on held-out objects) -> {out_path}")

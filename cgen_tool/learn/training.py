@@ -55,7 +55,6 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-import click
 import numpy as np
 import torch
 
@@ -564,44 +563,3 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
     done = history[-1]["epoch"] if history else start_epoch
     return {"epoch": done, "best_val": best_val, "last": last_path,
             "best": best_path if best_path.exists() else None, "history": history}
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-@click.command(name="train")
-@click.option("--data", "data", type=click.Path(path_type=Path), required=True,
-              help="Maps cache: an .npz file or a folder of .npz shards.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
-              help="Folder for last.pt, best.pt and history.json.")
-@click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True,
-              help="Total epochs to reach (a resumed run trains the remainder).")
-@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True)
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True,
-              help="Adam learning rate.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--points", "n_points", type=click.IntRange(min=16), default=None,
-              help="Train on a random subset of this many points per example (e.g. 1024: faster).")
-@click.option("--kl-warmup", type=click.FloatRange(min=0), default=10.0, show_default=True,
-              help="Epochs over which the KL weight rises linearly from 0 to 0.05.")
-@click.option("--model", "preset", type=click.Choice(sorted(PRESETS)), default=None,
-              help="Model size for a fresh run [default: cpu; a resumed run keeps its own].")
-@click.option("--resume/--no-resume", default=True, show_default=True,
-              help="Continue from OUT/last.pt when it exists.")
-@click.option("--export", "export_path", type=click.Path(path_type=Path), default=None,
-              help="At the end, also write an inference model file from best.pt.")
-@click.option("--threads", type=click.IntRange(min=1), default=None,
-              help="CPU threads for torch [default: all cores; 1 is steadier on a busy machine].")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
-def train_command(data: Path, out_dir: Path, epochs: int, batch_size: int, lr: float, seed: int,
-                  n_points: int | None, kl_warmup: float, preset: str | None, resume: bool,
-                  export_path: Path | None, threads: int | None, progress: bool) -> None:
-    """Train the ContactGen CVAE on a maps cache, resuming from OUT/last.pt."""
-    config = PRESETS[preset]() if preset else None
-    result = train(data, out_dir, config, epochs, batch_size, lr, seed, resume,
-                   kl_warmup_epochs=kl_warmup, n_points=n_points, progress=progress, threads=threads,
-                   log=click.echo)
-    click.echo(f"trained {result['epoch']} epochs; checkpoints in {out_dir} (best validation loss {result['best_val']:.4g})")
-    if export_path is not None:
-        written = export_model(result["best"] or result["last"], export_path)
-        click.echo(f"wrote {written}")

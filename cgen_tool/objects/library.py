@@ -39,13 +39,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 import pybullet_data
 import trimesh
 
 from cgen_tool.objects.loading import load_object
-from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ObjectMesh
 
@@ -449,55 +447,3 @@ def spread_over_families(specs: list[ObjectSpec], n: int) -> list[ObjectSpec]:
         chosen += [q[depth] for q in queues if depth < len(q)][: n - len(chosen)]
         depth += 1
     return chosen
-
-
-# -- command line --------------------------------------------------------------------------
-
-@click.command("objects")
-@click.option("--list", "list_split", type=click.Choice(["train", "val", "all"]), is_flag=False, flag_value="all",
-              default=None, help="Print the number of objects per family (bare --list: both splits).")
-@click.option("--export", "export_dir", type=click.Path(path_type=Path, file_okay=False),
-              help="Write objects of --split as OBJ files, with a contact-sheet preview.")
-@click.option("--split", type=click.Choice(["train", "val"]), default="val", show_default=True,
-              help="Which split --export takes objects from.")
-@click.option("-n", "count", type=click.IntRange(min=1), default=8, show_default=True,
-              help="How many objects --export writes (spread over the families).")
-def objects_command(list_split: str | None, export_dir: Path | None, split: str, count: int) -> None:
-    """List or export the object library: training objects and held-out validation objects."""
-    if list_split is None and export_dir is None:
-        list_split = "all"
-    if list_split is not None:
-        for name in (["train", "val"] if list_split == "all" else [list_split]):
-            specs = library(name)
-            click.echo(f"{name}: {len(specs)} objects")
-            for family, n in family_counts(specs).items():
-                click.echo(f"  {family:<14} {n:>5}")
-    if export_dir is not None:
-        _export(export_dir, split, count)
-
-
-def _export(out_dir: Path, split: str, count: int) -> None:
-    """Write ``count`` objects of ``split`` as OBJ and, when the renderer loads, one PNG sheet of them."""
-    from exporters.mesh import write_mesh
-
-    ensure_writable_dir(out_dir)
-    specs = spread_over_families(library(split), count)
-    meshes = []
-    for spec in specs:
-        mesh = build_object(spec)
-        path = out_dir / f"{mesh.name}.obj"
-        write_mesh(path, mesh.vertices, mesh.faces)
-        meshes.append(mesh)
-        click.echo(f"wrote {path}")
-    try:
-        from cgen_tool.render import scene as render
-    except ImportError as exc:   # Open3D without its native libraries: meshes are still useful
-        click.echo(f"no preview: the renderer is unavailable ({exc})")
-        return
-    images = []
-    for mesh in meshes:
-        scene = render.Scene([render.RenderMesh(mesh.vertices, mesh.faces)])
-        images.append(scene.render(render.framing_camera(scene), width=320, height=240))
-    sheet = out_dir / f"objects_{split}.png"
-    render.write_png(sheet, render.contact_sheet(images, columns=4, labels=[m.name for m in meshes]))
-    click.echo(f"wrote {sheet}")

@@ -27,10 +27,11 @@ import numpy as np
 from cgen_tool.render import scene as render
 from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.errors import CgenError
-from cgen_tool.evaluate.report import GRASPS_FILE, OBJECT_FILE, posed_hand
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.model import HandModel, posed_hand
 
+OBJECT_FILE = "object.obj"
+GRASPS_FILE = "grasps.json"
 OBJECT_COLOR = (0.62, 0.66, 0.72)
 STAGE_FORMATS = ("usda", "usdc")
 PARTIAL_SUFFIX = ".partial"
@@ -50,11 +51,13 @@ class ExportOptions:
     previews: bool = True
     turntable: bool = False
     preview_size: tuple[int, int] = (320, 240)
+    exporters: tuple[str, ...] = ()     # plugin exporters by name (exporters.plugins), run after the built-in files
 
 
 def check_options(options: ExportOptions) -> None:
     """Fail before any work on an unknown preset or format."""
     from exporters.mesh import SUPPORTED_SUFFIXES
+    from exporters.plugins import load_exporter
 
     from cgen_tool.core.presets import load_preset
 
@@ -63,6 +66,8 @@ def check_options(options: ExportOptions) -> None:
     if options.stage_format not in STAGE_FORMATS:
         raise CgenError(f"unknown stage format '{options.stage_format}' (known: {', '.join(STAGE_FORMATS)})")
     load_preset("export", options.export_preset)
+    for name in options.exporters:
+        load_exporter(name)
 
 
 def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.RenderMesh]:
@@ -106,18 +111,24 @@ def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = 
     return render.contact_sheet(views, columns=2, labels=["contact map", "contact map (back)"])
 
 
+def partial_folder(out_dir: Path, name: str) -> Path:
+    """Where an object's results folder is assembled before it takes its name."""
+    return out_dir / f".{name}{PARTIAL_SUFFIX}"
+
+
 def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list[Grasp],
                          hand_for: Callable[[str], HandModel], options: ExportOptions = ExportOptions()) -> Path:
     """Write the whole results folder of one object (see module docstring); returns it."""
     from exporters.mesh import write_mesh
     from exporters.params import write_params
+    from exporters.plugins import load_exporter
     from exporters.usd import export_stage
 
     if not grasps:
         raise CgenError(f"{name}: no grasps to write")
     out_dir = ensure_writable_dir(out_dir)
     final = out_dir / name
-    partial = out_dir / f".{name}{PARTIAL_SUFFIX}"
+    partial = partial_folder(out_dir, name)
     replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
     for leftover in (partial, replaced):
         shutil.rmtree(leftover, ignore_errors=True)
@@ -139,6 +150,8 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
             frames = render.turntable(scene_meshes(obj, grasps[0], hand_for(grasps[0].side)), n_frames=36,
                                       width=options.preview_size[0], height=options.preview_size[1])
             render.write_gif(partial / "turntable.gif", frames, fps=12)
+        for exporter in options.exporters:
+            load_exporter(exporter)(partial, obj, grasps, hand_for)
         if final.exists():
             final.rename(replaced)
         partial.rename(final)

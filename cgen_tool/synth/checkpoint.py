@@ -28,18 +28,18 @@ Each shard holds
 
 from __future__ import annotations
 
-import concurrent.futures as cf
+import functools
 import json
-import multiprocessing
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
-from cgen_tool.synth.store import (FORMAT, build_mesh, differing_settings, read_manifest, read_object, write_manifest,
-                      write_object)
 from cgen_tool.core.errors import CgenError
+from cgen_tool.core.executor import Failure, local_executor
+from cgen_tool.synth.store import (FORMAT, build_mesh, differing_settings, read_manifest, read_object, write_manifest,
+                                   write_object)
 
 CHECKPOINT_FORMAT = "cgen-synth-checkpoint/1"
 
@@ -167,23 +167,19 @@ def restore_checkpoint(checkpoint_dir: Path, out_dir: Path, settings: dict[str, 
         from tqdm import tqdm
 
         bar = tqdm(total=len(missing), desc="restore", unit="object", dynamic_ncols=True, file=sys.stderr)
-    pool = None
+    # Meshes such as mugs take seconds to rebuild: a few thousand objects want both cores.
+    executor = local_executor(workers if len(missing) > 1 else 1)
     try:
-        if workers > 1 and len(missing) > 1:
-            # Meshes such as mugs take seconds to rebuild: a few thousand objects want both cores.
-            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-            rebuilt = pool.map(_rebuild, [out_dir] * len(missing), missing, chunksize=4)
-        else:
-            rebuilt = (_rebuild(out_dir, obj) for obj in missing)
-        for n, (obj, _) in enumerate(zip(missing, rebuilt), 1):
+        for n, (index, outcome) in enumerate(executor.map_unordered(functools.partial(_rebuild, out_dir), missing), 1):
+            obj = missing[index]
+            if isinstance(outcome, Failure):
+                raise CgenError(f"{checkpoint_dir}: cannot rebuild '{obj['name']}' from its checkpoint ({outcome.error})")
             manifest["objects"][obj["name"]] = obj["record"]
             if n % 50 == 0:
                 write_manifest(out_dir, manifest)   # an interrupted restore keeps what it rebuilt
             if bar is not None:
                 bar.update(1)
     finally:
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
         if bar is not None:
             bar.close()
         write_manifest(out_dir, manifest)

@@ -68,14 +68,12 @@ from __future__ import annotations
 
 import collections
 import json
-import sys
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-import click
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -434,35 +432,3 @@ def import_grab(grab_dir: Path, mano_dir: Path | None, out_dir: Path, settings: 
         json.dump(record, handle, indent=1)
         handle.write("\n")
     return summary
-
-
-# -- command ---------------------------------------------------------------------------------
-@click.command("grab-import")
-@click.argument("grab_dir", type=click.Path(path_type=Path))
-@click.option("--mano", "mano_dir", type=click.Path(path_type=Path), required=True,
-              help="Folder holding your MANO_RIGHT.pkl (GRAB's hands are MANO).")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path, file_okay=False), required=True,
-              help="Folder for one <object>.npz per object (the synthesis dataset's format).")
-@click.option("--stride", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Keep one frame in N (GRAB runs at 120 fps).")
-@click.option("--max-per-sequence", type=click.IntRange(min=0), default=20, show_default=True,
-              help="At most N grasps per sequence, spread evenly (0: no limit).")
-@click.option("--min-contact", type=click.IntRange(min=1), default=20, show_default=True,
-              help="Object vertices the right hand must touch for a frame to count as a grasp.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the object surface samples.")
-@click.option("--progress/--no-progress", default=True, show_default=True)
-def grab_import_command(grab_dir: Path, mano_dir: Path, out_dir: Path, stride: int, max_per_sequence: int,
-                        min_contact: int, seed: int, progress: bool) -> None:
-    """Import GRAB's right-hand grasps (GRAB_DIR: the folder holding grab/ and tools/) as
-    training objects in the object's own frame, with MANO parameters; build the maps
-    cache from OUT with the same MANO model."""
-    settings = ImportSettings(stride=stride, max_per_sequence=max_per_sequence or None, min_contact=min_contact,
-                              seed=seed)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = lambda xs: tqdm(xs, desc="grab-import", unit="sequence", dynamic_ncols=True, file=sys.stderr)  # noqa: E731
-    summary = import_grab(grab_dir, mano_dir, out_dir, settings, progress=bar)
-    click.echo(f"{summary.grasps} grasps on {len(summary.objects)} objects from {summary.sequences} sequences "
-               f"({len(summary.skipped_sequences)} without right-hand contact) in {out_dir}")

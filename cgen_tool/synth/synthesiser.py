@@ -44,18 +44,20 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from cgen_tool.measure import metrics
+from cgen_tool.measure import metrics, physics
 from cgen_tool.objects.loading import sample_surface
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import unit
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.asset import NUM_JOINTS, PART_NAMES, parts_that_may_overlap
+from cgen_tool.core.hand_layout import NUM_JOINTS, PART_NAMES
+from cgen_tool.hand.asset import parts_that_may_overlap
 from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.objects.sdf import DEFAULT_MARGIN, ObjectSDF
 from cgen_tool.core.paths import presets_dir
-from cgen_tool.core.presets import pose_from_spec, read_json
+from cgen_tool.core.presets import read_json
+from cgen_tool.hand.presets import pose_from_spec
 from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 APPROACHES = ("palm", "side", "top")
@@ -186,7 +188,7 @@ class SynthesisConfig:
     max_displacement_cm: float = 2.0
     sim_steps: int = 35
     sim_steps_long: int = 0         # also simulate this long (240 = 1 s, stricter) and score it; 0: off
-    gravity: tuple[float, float, float] = metrics.GRAVITY
+    gravity: tuple[float, float, float] = physics.GRAVITY
     pull_test: bool = True          # also hold the object against a pull out of the hand
     dedup_cm: float = 1.0
     penetration_volume: bool = True  # score accepted grasps with the metric (about 0.15 s each)
@@ -350,7 +352,7 @@ class Synthesiser:
         misfits: dict[int, int] = {}
         tried_here: dict[int, int] = {}
         tried_before = sum(stats.tried.values())
-        stability = metrics.DropTest(sdf.vertices, sdf.faces)
+        stability = physics.DropTest(sdf.vertices, sdf.faces)
         try:
             for round_ in range(cfg.max_rounds):
                 if len(kept) >= n_grasps or not eligible:
@@ -382,7 +384,7 @@ class Synthesiser:
         return kept
 
     def _accept(self, candidates: list[dict], n_grasps: int, kept: list, kept_keypoints: list, per_template: dict,
-                sdf: ObjectSDF, stability: metrics.DropTest, stats: SynthesisStats) -> None:
+                sdf: ObjectSDF, stability: physics.DropTest, stats: SynthesisStats) -> None:
         """Take candidates that passed the geometric filters, template by template (the template
         with the fewest grasps so far first, its best candidate first), until ``n_grasps``:
         drop near-duplicates, simulate, score the penetration volume."""

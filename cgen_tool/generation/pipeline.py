@@ -3,7 +3,7 @@
     object mesh -> 2048 surface points with normals (object-centred)
                 -> CVAE samples of (C, P, D)            [cgen_tool.learn.cvae]
                 -> contact solver per sample           [cgen_tool.contact.solver]
-                -> the ones that hold the object best   [cgen_tool.generate.selection]
+                -> the ones that hold the object best   [cgen_tool.generation.selection]
                 -> Grasp objects in the object's own frame
 
 Left hands are solved on the mirrored object and mirrored back (in the solver); a
@@ -28,7 +28,7 @@ from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
-from cgen_tool.generate.selection import keep_holding
+from cgen_tool.generation.selection import keep_holding
 from cgen_tool.contact.solver import ContactSolver
 
 DEFAULT_MODEL = "contactgen_cpu.pt"

@@ -7,49 +7,31 @@ A results folder holds one subfolder per object with ``grasps.json`` (parameters
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import hashlib
 import importlib.metadata
 import inspect
-import multiprocessing
 import sys
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
 import numpy as np
-import torch
 
 from cgen_tool.hand import asset as hand_asset
 from cgen_tool.hand import model as hand_model
-from cgen_tool.measure import metrics
-from cgen_tool.core import rotations
+from cgen_tool.measure import metrics, physics
+from cgen_tool.core import hand_layout, rotations
 from cgen_tool.core.atomic import atomic_write
-from cgen_tool.core.errors import CgenError
+from cgen_tool.core.cancel import CancelToken
+from cgen_tool.core.errors import CgenError, CgenWarning
+from cgen_tool.core.executor import Failure, in_order, local_executor
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.asset import BUILTIN_ASSET, MIRROR
-from cgen_tool.hand.model import HandModel, HandPose, hands_by_side
+from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
+from cgen_tool.hand.asset import BUILTIN_ASSET
+from cgen_tool.hand.model import HandModel, hands_by_side, posed_hand, right_hand_keypoints
 from cgen_tool.core.paths import model_dir
-
-OBJECT_FILE = "object.obj"
-GRASPS_FILE = "grasps.json"
-
-
-def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a, dtype=hand.dtype)[None]
-
-    with torch.no_grad():
-        return hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans))
-
-
-def right_hand_keypoints(posed: HandPose, side: str) -> np.ndarray:
-    """``[21, 3]`` keypoints of a one-hand ``posed``, a left hand mirrored: the diversity
-    metric compares hand poses as right hands, whichever hand made them."""
-    keypoints = posed.keypoints[0].numpy().astype(np.float64)
-    return keypoints @ MIRROR if side == "left" else keypoints
-
 
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                     simulate: bool = True) -> dict[str, object]:
@@ -60,7 +42,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     if simulate:
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
     keypoints = []
-    with metrics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+    with physics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
         for index, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             hand.check_fits(grasp, f"{obj.source or obj.name}: grasp {index}")
@@ -74,7 +56,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
             out["contact"].append(float(gap <= 0.0))
             out["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
             if simulate:
-                short, long = drop.displacement(verts, faces, (35, 240), metrics.GRAVITY)
+                short, long = drop.displacement(verts, faces, (35, 240), physics.GRAVITY)
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
             keypoints.append(right_hand_keypoints(posed, grasp.side))
@@ -88,7 +70,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
 
 # What the figures are computed by, besides each object's own mesh and grasps: a cached
 # result is reused only while all of these are unchanged.
-MEASURING_MODULES = (metrics, hand_model, hand_asset, rotations)
+MEASURING_MODULES = (metrics, physics, hand_model, hand_asset, hand_layout, rotations)
 MEASURING_LIBRARIES = ("numpy", "scipy", "torch", "open3d", "trimesh", "pybullet")
 
 Progress = Callable[[Iterable, "int | None"], Iterable]   # (results, how many) -> the same, with a progress bar
@@ -106,7 +88,7 @@ def _measuring_digest() -> bytes:
 
 def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
     digest = hashlib.sha256(base)
-    digest.update(repr((simulate, metrics.GRAVITY, len(grasps))).encode())
+    digest.update(repr((simulate, physics.GRAVITY, len(grasps))).encode())
     arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
     for grasp in grasps:
         digest.update(grasp.side.encode())
@@ -118,10 +100,15 @@ def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: boo
 
 
 def _read_result(path: Path) -> dict[str, object] | None:
+    """A stored result, or None: not stored yet, or unreadable (said, then measured again)."""
+    if not path.exists():
+        return None
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        warnings.warn(f"{path}: unreadable evaluation cache file ({exc.__class__.__name__}); measuring again",
+                      CgenWarning)
         return None
 
 
@@ -131,52 +118,53 @@ def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | 
     cannot be written is skipped). Run in the pool's workers, or here without one."""
     result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate)
     if path is not None:
-        with contextlib.suppress(OSError, CgenError):
+        try:
             with atomic_write(path) as handle:
                 np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
+        except (OSError, CgenError) as exc:
+            warnings.warn(f"{path}: cannot store the evaluation ({exc}); it will be measured again next time",
+                          CgenWarning)
     return result
 
 
+def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, Path | None]) -> dict[str, object]:
+    return _measure(*task)
+
+
 def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
-               cache: Path | None) -> Iterator[tuple[str, dict[str, object] | None]]:
+               cache: Path | None, cancel: CancelToken | None = None
+               ) -> Iterator[tuple[str, dict[str, object] | None]]:
     """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
-    without grasps): from ``cache`` where an earlier run stored it, else measured, by a
-    pool of ``workers`` one-thread processes when there are several."""
+    without grasps): from ``cache`` where an earlier run stored it, else measured, by
+    ``workers`` one-thread processes when there are several."""
     base = _measuring_digest() if cache is not None else b""
-    hand_for = hands_by_side(HandModel.builtin("right"))
-    pool = None
-    if workers > 1:
-        pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                      initializer=torch.set_num_threads, initargs=(1,))
-    pending: list[tuple[str, cf.Future | dict[str, object] | None]] = []
-    try:
-        for name, obj, grasps in items:
-            path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
-            stored = _read_result(path) if path is not None else None
-            if not grasps or stored is not None:
-                pending.append((name, stored))
-            elif pool is None:
-                pending.append((name, _measure(obj, grasps, simulate, path, hand_for)))
-            else:
-                pending.append((name, pool.submit(_measure, obj, grasps, simulate, path)))
-            # hand results on in order, as soon as the oldest is ready; wait once the pool is full
-            while pending and (not isinstance(pending[0][1], cf.Future) or pending[0][1].done()
-                               or len(pending) > 2 * workers):
-                yield _in_hand(*pending.pop(0))
-        while pending:
-            yield _in_hand(*pending.pop(0))
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-
-
-def _in_hand(name: str, work: cf.Future | dict[str, object] | None) -> tuple[str, dict[str, object] | None]:
-    return name, work.result() if isinstance(work, cf.Future) else work
+    items = list(items)
+    known: dict[int, dict[str, object] | None] = {}
+    tasks, index_of = [], []
+    for k, (name, obj, grasps) in enumerate(items):
+        path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
+        stored = _read_result(path) if path is not None else None
+        if not grasps or stored is not None:
+            known[k] = stored
+        else:
+            tasks.append((obj, grasps, simulate, path))
+            index_of.append(k)
+    executor = local_executor(workers, threads=1 if workers > 1 else None)
+    following = 0
+    for j, outcome in in_order(executor.map_unordered(_measure_task, tasks, cancel), len(tasks)):
+        if isinstance(outcome, Failure):
+            raise CgenError(f"{items[index_of[j]][0]}: measuring failed ({outcome.error})")
+        known[index_of[j]] = outcome
+        while following in known:
+            yield items[following][0], known.pop(following)
+            following += 1
+    for k in sorted(known):
+        yield items[k][0], known[k]
 
 
 def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
-                     workers: int = 1, cache: Path | None = None, progress: Progress | None = None
-                     ) -> dict[str, dict[str, float]]:
+                     workers: int = 1, cache: Path | None = None, progress: Progress | None = None,
+                     cancel: CancelToken | None = None) -> dict[str, dict[str, float]]:
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
     ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
@@ -188,7 +176,7 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     (the same validation grasps in two reports) costs nothing. ``progress`` sees each
     object as its measurements come in.
     """
-    results = _evaluated(items, simulate, workers, cache)
+    results = _evaluated(items, simulate, workers, cache, cancel)
     if progress is not None:
         results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
@@ -208,7 +196,7 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
 
 
 def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
-                    cache: Path | None = None) -> dict[str, dict[str, float]]:
+                    cache: Path | None = None, cancel: CancelToken | None = None) -> dict[str, dict[str, float]]:
     """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`)."""
     from exporters.params import read_params
 
@@ -225,7 +213,7 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
         for index, grasp in enumerate(grasps):
             hand_for(grasp.side).check_fits(grasp, f"{folder / GRASPS_FILE}: grasp {index}")
         items.append((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, grasps))
-    return evaluate_objects(items, simulate, workers, cache, progress)
+    return evaluate_objects(items, simulate, workers, cache, progress, cancel)
 
 
 # The entropy's ceiling, as the tables print it beside the pooled figure.

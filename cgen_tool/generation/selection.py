@@ -5,7 +5,7 @@ object slips out of: contacts all on one side, or touching without pressing. The
 synthesiser that made the training data rejects such hands with a drop test; generation
 does the same at the end, as a grasp planner would. It solves more candidates than were
 asked for and keeps those that best hold the object in the evaluation's drop test
-(:class:`cgen_tool.measure.metrics.DropTest`, gravity -y), weighed against how much of the hand
+(:class:`cgen_tool.measure.physics.DropTest`, gravity -y), weighed against how much of the hand
 the object sinks into (holding by penetrating is not holding).
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
@@ -21,8 +21,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cgen_tool.measure import metrics
-from cgen_tool.evaluate.report import posed_hand, right_hand_keypoints
+from cgen_tool.measure import metrics, physics
+from cgen_tool.hand.model import posed_hand, right_hand_keypoints
 from cgen_tool.core.forking import forked_map
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, HandPose
@@ -46,14 +46,14 @@ SPREAD_WEIGHT_PER_CM = 0.5
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                 processes: int | None = None) -> np.ndarray:
     """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
-    given each one ``posed`` (:func:`evaluation.posed_hand`), lower is better; each grasp
+    given each one ``posed`` (:func:`~cgen_tool.hand.model.posed_hand`), lower is better; each grasp
     gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
     inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
     (default: as many as torch has threads), since pybullet holds the interpreter while it
     steps (:func:`forking.forked_map`)."""
     faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
     hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
-    with metrics.DropTest(obj.vertices, obj.faces) as drop:
+    with physics.DropTest(obj.vertices, obj.faces) as drop:
         moved = forked_map(_dropped, hands, drop, processes)   # workers inherit the decomposed object
     for grasp, moved_cm, (v, f) in zip(grasps, moved, hands):
         try:
@@ -72,9 +72,9 @@ def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WE
                      for g in grasps])
 
 
-def _dropped(drop: metrics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
+def _dropped(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
     """Displacement (cm) of the object dropped into one ``(vertices, faces)`` hand."""
-    return drop.displacement(*hand, (35,), metrics.GRAVITY)[0]
+    return drop.displacement(*hand, (35,), physics.GRAVITY)[0]
 
 
 def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:

@@ -1,0 +1,106 @@
+"""The Python API behind ``import cgen_tool``: the operators, called as functions.
+
+    >>> import cgen_tool
+    >>> result = cgen_tool.generate("mug.obj", samples=20, side="right", seed=0)   # doctest: +SKIP
+    >>> len(result.grasps), result.grasps[0].side                                  # doctest: +SKIP
+    (20, 'right')
+    >>> result.write("out/mug", preset="blender")                                  # doctest: +SKIP
+    PosixPath('out/mug')
+
+Everything here runs in this process, quietly (no progress bars, no prints); pass a
+:class:`~cgen_tool.app.registry.Context` to watch progress or cancel from another thread.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cgen_tool.app.registry import Context, Operator, registry
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.objects.loading import load_object as _load
+
+__all__ = ["generate", "GenerateResult", "evaluate", "load_object", "operators"]
+
+
+def operators() -> dict[str, Operator]:
+    """Every operator by name (the built-in ones and those plugins install)."""
+    return registry()
+
+
+def load_object(path: str | os.PathLike, units: str | None = None) -> ObjectMesh:
+    """An object asset (OBJ, PLY, STL, OFF, GLB/GLTF, USD) in metres; ``units`` when the
+    file does not say (default: detected from its size)."""
+    return _load(Path(path), units=units).mesh
+
+
+@dataclass
+class GenerateResult:
+    """Grasps generated on one object, not yet written anywhere."""
+
+    object: ObjectMesh
+    grasps: list[Grasp]
+    _hands: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def hand_for(self, side: str) -> Any:
+        """The hand model of one side (the built-in hand), made once."""
+        from cgen_tool.hand.model import HandModel, hands_by_side
+
+        if "for" not in self._hands:
+            self._hands["for"] = hands_by_side(HandModel.builtin("right"))
+        return self._hands["for"](side)
+
+    def write(self, folder: str | os.PathLike, preset: str = "blender", stage_format: str = "usda",
+              mesh_format: str = "obj", previews: bool = True, exporters: tuple[str, ...] = ()) -> Path:
+        """Write the results folder (``stage.usda``, ``grasps.json``, ``object.obj``, hand
+        meshes, previews) at ``folder``, whole or not at all; returns it."""
+        from cgen_tool.results.folder import ExportOptions, check_options, write_object_results
+
+        folder = Path(folder)
+        options = ExportOptions(export_preset=preset, stage_format=stage_format, mesh_format=mesh_format,
+                                previews=previews, exporters=tuple(exporters))
+        check_options(options)
+        written = write_object_results(folder.parent if str(folder.parent) else Path("."), folder.name,
+                                       self.object, self.grasps, self.hand_for, options)
+        return written
+
+
+def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: str = "right", seed: int = 0,
+             preset: str = "balanced", candidates: float = 3.0, lock: str | None = None,
+             model: str | os.PathLike | None = None, units: str | None = None,
+             ctx: Context | None = None) -> GenerateResult:
+    """Grasps on ``object`` (a file or an :class:`ObjectMesh`), as ``cgen-tool generate``
+    makes them: ``samples`` of them, ``side`` right, left or both, reproducible by ``seed``."""
+    from cgen_tool.app.operators.generate import GenerateParams
+    from cgen_tool.app.registry import check
+    from cgen_tool.contact.solver import ContactSolver
+    from cgen_tool.generation.pipeline import generate_grasps, load_generator
+
+    params = GenerateParams(object=Path("<memory>") if isinstance(object, ObjectMesh) else Path(object),
+                            samples=samples, side=side, seed=seed, preset=preset, candidates=candidates,
+                            lock=lock, model=Path(model) if model else None, units=units)
+    check(params)
+    mesh = object if isinstance(object, ObjectMesh) else load_object(object, units)
+    result = GenerateResult(mesh, [])
+    solver = ContactSolver(result.hand_for("right"))
+    result.grasps = generate_grasps(mesh, load_generator(params.model), solver, params.request())
+    (ctx or Context()).cancel.raise_if_cancelled()
+    return result
+
+
+def evaluate(results: str | os.PathLike | GenerateResult, simulate: bool = True, workers: int = 1
+             ) -> dict[str, dict[str, float]]:
+    """The literature's metrics (penetration, contact, drop-test displacement, diversity):
+    over a results folder of ``generate``/``batch``, or over a :class:`GenerateResult`."""
+    from cgen_tool.evaluation.report import evaluate_folder, evaluate_objects
+
+    if isinstance(results, GenerateResult):
+        if not results.grasps:
+            raise CgenError("no grasps to evaluate")
+        return evaluate_objects([(results.object.name, results.object, results.grasps)], simulate, workers)
+    return evaluate_folder(Path(results), simulate, workers=workers)
+
+

@@ -1,0 +1,128 @@
+"""``generate`` (one object) and ``batch`` (a folder of objects): grasps to results folders."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.core.presets import preset_names
+
+if TYPE_CHECKING:
+    from cgen_tool.app.batch import BatchSummary
+    from cgen_tool.generation.pipeline import GenerateRequest
+    from cgen_tool.results.folder import ExportOptions
+
+
+def _exporter_names() -> list[str]:
+    from exporters.plugins import exporter_names
+
+    return exporter_names()
+
+
+@dataclass(kw_only=True)
+class GenerationParams:
+    """What ``generate`` and ``batch`` share: the request and the files to write."""
+
+    samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
+    side: str = param("right", "Which hand; 'both' alternates right and left samples.",
+                      choices=("right", "left", "both"))
+    seed: int = param(0, "Seed of the samples.")
+    lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
+                             choices=("contact", "contact+part"))
+    preset: str = param("balanced", "Solver quality.", choices=lambda: preset_names("solver"))
+    candidates: float = param(3.0, "Solve this many times the samples and keep the grasps that hold the object "
+                                   "best in a drop test (1: keep every solved sample).", minimum=1.0)
+    model: Path | None = param(None, "A trained model file [default: the shipped model].")
+    units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
+    export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
+    stage_format: str = param("usda", "USD stage file format.", choices=("usda", "usdc"))
+    mesh_format: str = param("obj", "Posed hand mesh format.", choices=("obj", "ply", "glb"))
+    previews: bool = param(True, "Render preview sheets.")
+    turntable: bool = param(False, "Also render a turntable GIF per object.", is_flag=True)
+    exporter: tuple[str, ...] = param((), lambda: "Also run this installed exporter (repeat for more; installed: "
+                                      f"{', '.join(_exporter_names()) or 'none'}).", multiple=True)
+
+    def request(self) -> GenerateRequest:
+        from cgen_tool.generation.pipeline import GenerateRequest
+
+        return GenerateRequest(samples=self.samples, side=self.side, seed=self.seed, lock=self.lock,
+                               preset=self.preset, candidates=self.candidates)
+
+    def export_options(self) -> ExportOptions:
+        from cgen_tool.results.folder import ExportOptions
+
+        return ExportOptions(export_preset=self.export_preset, stage_format=self.stage_format,
+                             mesh_format=self.mesh_format, previews=self.previews, turntable=self.turntable,
+                             exporters=tuple(self.exporter))
+
+
+@dataclass(kw_only=True)
+class GenerateParams(GenerationParams):
+    object: Path = param(help="The object: OBJ, PLY, STL, OFF, GLB/GLTF or USD.", argument=True)
+    out: Path = param(Path("out/generate"), "Output folder; results go to OUT/<object name>/.")
+
+
+@dataclass
+class GenerateResult:
+    folder: Path
+    grasps: list[Any]
+
+
+@operator("generate", GenerateParams)
+def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
+    """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
+    stage, meshes, parameters and previews under OUT/<object name>/."""
+    from cgen_tool.app.batch import Worker
+    from cgen_tool.contact.solver import ContactSolver
+    from cgen_tool.core.atomic import check_writable_dir
+    from cgen_tool.generation.pipeline import generate_grasps, load_generator
+    from cgen_tool.objects.loading import load_object
+    from cgen_tool.results.folder import check_options, write_object_results
+
+    options = params.export_options()
+    check_options(options)
+    check_writable_dir(params.out)
+    loaded = load_object(params.object, units=params.units)
+    if loaded.note:
+        ctx.warn(f"{params.object}: {loaded.note}")
+    model = load_generator(params.model)
+    worker = Worker()
+    grasps = generate_grasps(loaded.mesh, model, ContactSolver(worker.hand_for("right")), params.request())
+    ctx.cancel.raise_if_cancelled()
+    folder = write_object_results(params.out, Path(params.object).stem, loaded.mesh, grasps, worker.hand_for, options)
+    ctx.log(f"wrote {len(grasps)} grasps to {folder}")
+    return GenerateResult(folder, grasps)
+
+
+@dataclass(kw_only=True)
+class BatchParams(GenerationParams):
+    input_dir: Path = param(help="Folder of object files.", argument=True)
+    out: Path = param(help="Results folder.")
+    source: Path | None = param(None, "Export grasp parameter files (<name>.json or <name>/grasps.json) "
+                                      "instead of generating.")
+    workers: int = param(2, "Objects at once, one process each.", minimum=1, maximum=64)
+
+
+@operator("batch", BatchParams)
+def batch(params: BatchParams, ctx: Context) -> BatchSummary:
+    """Generate (or export) grasps for every object in INPUT_DIR: a USD stage, meshes,
+    parameters and previews per object, and a manifest. Resumes where a previous run stopped.
+
+    Exit status: 0 all done, 3 some objects failed (see the manifest), 130 interrupted."""
+    from cgen_tool.app.batch import GenerateSource, ParamsSource, run_batch
+    from cgen_tool.generation.pipeline import load_generator
+
+    if params.source is not None:
+        source = ParamsSource(params.source)
+    else:
+        load_generator(params.model)  # fail now, not once per object, when there is no model
+        source = GenerateSource(params.request(), params.model)
+    summary = run_batch(params.input_dir, params.out, source, params.export_options(), params.workers, params.units,
+                        progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel)
+    ctx.log(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
+            f"manifest: {summary.manifest}")
+    if summary.interrupted:
+        ctx.warn("interrupted: run the same command again to finish")
+    return summary

@@ -1,0 +1,187 @@
+"""The drop test: does a static hand hold an object under gravity (pybullet)?
+
+ObMan/GraspTTA's simulation protocol (docs/architecture.md links it to the metric
+definitions): the hand a static concave mesh, the object a convex decomposition falling
+into it. A simulation that fails counts as :data:`FAILED_SIMULATION_CM`, as in the
+papers, and says why: :attr:`DropTest.failure` and a :class:`CgenWarning`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from cgen_tool.core.errors import CgenWarning
+from cgen_tool.measure.metrics import M_TO_CM
+
+FAILED_SIMULATION_CM = 10.0
+GRAVITY = (0.0, -9.8, 0.0)   # m/s²: the scene frame is Y-up
+# V-HACD as built into pybullet voxelises with at least 64 cells across the shortest side
+# of the bounding box, whatever its `resolution` (which can only raise the count): a 3 cm
+# thick torus took 10 s. The object is therefore decomposed with its bounding box
+# stretched to a cube of this side (metres), at most 64³ voxels and about a second, and
+# the hulls are scaled back by pybullet (an axis scaling keeps a convex hull convex).
+_VHACD_BOX_M = 0.1
+_VHACD_RESOLUTION = 10_000  # the smallest V-HACD accepts: never adds voxels
+
+
+def _pybullet() -> Any:
+    """pybullet, imported on first use: its import prints a build-time banner on stderr,
+    which would break the one-line errors of every command that merely imports this module."""
+    import pybullet
+
+    return pybullet
+
+
+@contextlib.contextmanager
+def silenced_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to /dev/null (V-HACD prints its progress from C)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class DropTest:
+    """The simulation test for one object, decomposed into convex parts once, so that each
+    hand tested against it costs only the stepping (see :func:`simulation_displacement`
+    for the protocol). Use as a context manager, or call :meth:`close`."""
+
+    def __init__(self, object_vertices: np.ndarray, object_faces: np.ndarray):
+        self._dir = tempfile.TemporaryDirectory(prefix="cgen_sim_")
+        self.decomposed: str | None = None
+        self.failure: str | None = None     # why the last simulation counted as failed, if it did
+        try:
+            self._decompose(object_vertices, object_faces)
+        except BaseException:
+            self._dir.cleanup()
+            raise
+
+    def _decompose(self, object_vertices: np.ndarray, object_faces: np.ndarray) -> None:
+        """The object centred on its centre of mass and split into convex parts, in the temporary folder."""
+        mesh = trimesh.Trimesh(np.asarray(object_vertices, np.float64), np.asarray(object_faces, np.int64), process=True)
+        if len(mesh.faces) == 0:
+            return
+        # The body's origin is put at the centre of mass, so its base position is the COM.
+        self.com = np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=np.float64)
+        centred = np.asarray(mesh.vertices) - self.com
+        self.scale = np.ptp(centred, axis=0) / _VHACD_BOX_M
+        if np.any(self.scale <= 0.0):
+            return                                  # flat: no volume to simulate
+        source, target = Path(self._dir.name) / "object.obj", Path(self._dir.name) / "object_vhacd.obj"
+        lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in centred / self.scale]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(mesh.faces)]
+        source.write_text("\n".join(lines) + "\n")
+        pybullet = _pybullet()
+        client = pybullet.connect(pybullet.DIRECT)
+        try:
+            with silenced_stdout():
+                pybullet.vhacd(str(source), str(target), str(Path(self._dir.name) / "vhacd.log"),
+                               resolution=_VHACD_RESOLUTION, physicsClientId=client)
+            if target.exists() and target.stat().st_size > 0:
+                self.decomposed = str(target)
+            else:
+                self.failure = "V-HACD wrote no convex decomposition of the object"
+                warnings.warn(f"{self.failure}; every drop test on it counts as {FAILED_SIMULATION_CM:g} cm",
+                              CgenWarning)
+        finally:
+            pybullet.disconnect(physicsClientId=client)
+
+    def __enter__(self) -> "DropTest":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._dir.cleanup()
+
+    def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray, steps: Sequence[int] = (35,),
+                     gravity: tuple[float, float, float] = GRAVITY,
+                     stop_above: float = float("inf")) -> list[float]:
+        """Displacement (cm) of the centre of mass after each horizon in ``steps`` (ascending,
+        in 1/240 s steps); once one exceeds ``stop_above`` the later ones read NaN. A failed
+        simulation reads :data:`FAILED_SIMULATION_CM` at every horizon."""
+        if self.decomposed is None:
+            self.failure = self.failure or "the object has no volume to simulate"
+            return [FAILED_SIMULATION_CM] * len(steps)
+        pybullet = _pybullet()
+        client = pybullet.connect(pybullet.DIRECT)
+        try:
+            pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
+                                               physicsClientId=client)
+            pybullet.setGravity(*gravity, physicsClientId=client)
+            shape = pybullet.createCollisionShape(
+                pybullet.GEOM_MESH, vertices=np.asarray(hand_vertices, np.float64).tolist(),
+                indices=np.asarray(hand_faces, np.int64).reshape(-1).tolist(),
+                flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
+            hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
+            pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
+            object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
+                                                         meshScale=self.scale.tolist(), physicsClientId=client)
+            body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=object_shape,
+                                            basePosition=self.com.tolist(), physicsClientId=client)
+            pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
+            start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+            out, done = [], 0
+            for horizon in steps:
+                if out and out[-1] > stop_above:
+                    out.append(float("nan"))
+                    continue
+                for _ in range(horizon - done):
+                    pybullet.stepSimulation(physicsClientId=client)
+                done = horizon
+                end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+                out.append(float(np.linalg.norm(end - start) * M_TO_CM))
+            return out
+        except Exception as exc:   # pybullet's own errors: a hand mesh it cannot take
+            self.failure = f"{exc.__class__.__name__}: {exc}"
+            warnings.warn(f"drop test failed ({self.failure}); counted as {FAILED_SIMULATION_CM:g} cm", CgenWarning)
+            return [FAILED_SIMULATION_CM] * len(steps)
+        finally:
+            pybullet.disconnect(physicsClientId=client)
+
+
+def simulation_displacement(
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    steps: int = 35,
+    gravity: tuple[float, float, float] = GRAVITY,
+) -> float:
+    """How far the object's centre of mass moves when dropped into the static hand, in cm.
+
+    ObMan/GraspTTA protocol, in pybullet's DIRECT mode (a private physics client per
+    call, closed afterwards): 150 solver iterations, time step 1/240 s, ``gravity`` in
+    m/s² (default 9.8 along -y, the scene's down axis). The hand is static (mass
+    0), a concave triangle mesh, lateral friction 3, restitution 0. The object is
+    dynamic, decomposed into convex parts by V-HACD (temporary files), mass 1 kg,
+    lateral friction 3, restitution 0.5. After ``steps`` steps (35 ≈ 0.146 s, the
+    papers' horizon; 240 = 1 s, stricter) the metric is the distance between the
+    object's initial and final centre of mass. A simulation that fails (or an object
+    with no volume) counts as 10 cm, as in the papers. To test many hands against one
+    object, use :class:`DropTest` directly.
+
+    Args:
+        hand_vertices: ``[Vh, 3]`` metres. hand_faces: ``[Fh, 3]``.
+        object_vertices: ``[Vo, 3]`` metres. object_faces: ``[Fo, 3]``.
+        steps: number of 1/240 s steps.
+        gravity: gravity vector, m/s².
+    """
+    with DropTest(object_vertices, object_faces) as test:
+        return test.displacement(hand_vertices, hand_faces, (steps,), gravity)[0]
