@@ -54,8 +54,9 @@ def generation_key(model: Path, request: GenerateRequest) -> str:
     digest = hashlib.sha256(Path(model).read_bytes())
     digest.update(repr(request).encode())
     package = Path(cgen_tool.__file__).parent
-    for path in sorted(package.glob("*.py")) + sorted(presets_dir().rglob("*.json")) + [model_dir() / BUILTIN_ASSET]:
-        digest.update(path.name.encode())
+    code = sorted(package.rglob("*.py")) + sorted((package.parent / "exporters").rglob("*.py"))
+    for path in code + sorted(presets_dir().rglob("*.json")) + [model_dir() / BUILTIN_ASSET]:
+        digest.update(path.name.encode())   # every module of every subpackage: the key follows the code
         digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
