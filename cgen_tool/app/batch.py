@@ -211,6 +211,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
         else:
             todo.append(job)
     skipped = len(jobs) - len(todo)
+    had_folder = {job.name for job in todo if (out_dir / job.name).exists()}   # kept whatever happens
     write_manifest(out_dir / MANIFEST, manifest)
 
     bar = progress(total=len(jobs), initial=skipped) if progress else None
@@ -230,9 +231,11 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
                 cancel.raise_if_cancelled()
     except KeyboardInterrupt:   # Ctrl-C, or Cancelled
         interrupted = True
-        for job in todo:        # the objects stopped mid-way leave nothing behind
+        for job in todo:        # objects stopped mid-way, or finished after the cancel, leave nothing behind
             if job.name not in records:
                 shutil.rmtree(partial_folder(out_dir, job.name), ignore_errors=True)
+                if job.name not in had_folder:
+                    shutil.rmtree(out_dir / job.name, ignore_errors=True)
         write_manifest(out_dir / MANIFEST, manifest)
     finally:
         if bar is not None:
