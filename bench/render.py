@@ -1,6 +1,6 @@
 """Time the headless preview renderer on a typical hand + object frame.
 
-The target (DESIGN.md, Headless previews) is 200 ms per 640x480 frame on a 2-core CPU
+The target (docs/architecture.md, section 8) is 200 ms per 640x480 frame on a 2-core CPU
 for the hand (~3k triangles) and a 10k-triangle object, scene construction included,
 since a batch run renders each grasp once. The reference measured in the same run is
 Open3D casting the frame's rays at the same meshes and nothing else: the ratio to it is

@@ -46,7 +46,7 @@ from cgen_tool.evaluation import report as evaluation
 from cgen_tool.generation import selection
 from cgen_tool.generation.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
 from cgen_tool.core.types import Grasp
-from cgen_tool.hand.model import HandModel, hands_by_side, posed_hand
+from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.paths import cache_dir
 from cgen_tool.contact.solver import ContactSolver
 
@@ -104,7 +104,7 @@ def main() -> None:
     for name, mesh, reference in chosen_objects(dataset.object_grasps(args.validation, KEEP), args.objects,
                                                 args.per_family):
         grasps = solved_candidates(mesh, args.work, name, model, solver, args.solved)
-        posed = [posed_hand(g, hand_for(g.side)) for g in grasps]
+        posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
         selection.hold_scores(mesh, grasps, posed, hand_for)
         scores = {p: selection.weighed_hold(grasps, p) for p in args.penetration_weights}
         pools.append((name, mesh, grasps, scores, selection.pose_features(grasps, posed), reference))

@@ -7,18 +7,20 @@
     >>> result.write("out/mug", preset="blender")                                  # doctest: +SKIP
     PosixPath('out/mug')
 
-Everything here runs in this process, quietly (no progress bars, no prints); pass a
-:class:`~cgen_tool.app.registry.Context` to watch progress or cancel from another thread.
+Everything here runs in this process, quietly (no progress bars, no prints). To watch
+progress or cancel from another thread, run an operator with your own
+:class:`~cgen_tool.app.registry.Context`: ``cgen_tool.operators()["batch"](params, ctx)``.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, Operator, registry
+from cgen_tool.app.registry import Operator, registry
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.objects.loading import load_object as _load
@@ -43,15 +45,7 @@ class GenerateResult:
 
     object: ObjectMesh
     grasps: list[Grasp]
-    _hands: dict[str, Any] = field(default_factory=dict, repr=False)
-
-    def hand_for(self, side: str) -> Any:
-        """The hand model of one side (the built-in hand), made once."""
-        from cgen_tool.hand.model import HandModel, hands_by_side
-
-        if "for" not in self._hands:
-            self._hands["for"] = hands_by_side(HandModel.builtin("right"))
-        return self._hands["for"](side)
+    hand_for: Callable[[str], Any] = field(repr=False)   # the hands they were made with
 
     def write(self, folder: str | os.PathLike, preset: str = "blender", stage_format: str = "usda",
               mesh_format: str = "obj", previews: bool = True, exporters: tuple[str, ...] = ()) -> Path:
@@ -63,32 +57,25 @@ class GenerateResult:
         options = ExportOptions(export_preset=preset, stage_format=stage_format, mesh_format=mesh_format,
                                 previews=previews, exporters=tuple(exporters))
         check_options(options)
-        written = write_object_results(folder.parent if str(folder.parent) else Path("."), folder.name,
-                                       self.object, self.grasps, self.hand_for, options)
-        return written
+        return write_object_results(folder.parent, folder.name, self.object, self.grasps, self.hand_for, options)
 
 
 def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: str = "right", seed: int = 0,
              preset: str = "balanced", candidates: float = 3.0, lock: str | None = None,
-             model: str | os.PathLike | None = None, units: str | None = None,
-             ctx: Context | None = None) -> GenerateResult:
+             model: str | os.PathLike | None = None, units: str | None = None) -> GenerateResult:
     """Grasps on ``object`` (a file or an :class:`ObjectMesh`), as ``cgen-tool generate``
     makes them: ``samples`` of them, ``side`` right, left or both, reproducible by ``seed``."""
     from cgen_tool.app.operators.generate import GenerateParams
     from cgen_tool.app.registry import check
-    from cgen_tool.contact.solver import ContactSolver
-    from cgen_tool.generation.pipeline import generate_grasps, load_generator
+    from cgen_tool.generation.pipeline import Generator
 
     params = GenerateParams(object=Path("<memory>") if isinstance(object, ObjectMesh) else Path(object),
                             samples=samples, side=side, seed=seed, preset=preset, candidates=candidates,
                             lock=lock, model=Path(model) if model else None, units=units)
     check(params)
     mesh = object if isinstance(object, ObjectMesh) else load_object(object, units)
-    result = GenerateResult(mesh, [])
-    solver = ContactSolver(result.hand_for("right"))
-    result.grasps = generate_grasps(mesh, load_generator(params.model), solver, params.request())
-    (ctx or Context()).cancel.raise_if_cancelled()
-    return result
+    generator = Generator.load(params.model)
+    return GenerateResult(mesh, generator(mesh, params.request()), generator.hand_for)
 
 
 def evaluate(results: str | os.PathLike | GenerateResult, simulate: bool = True, workers: int = 1

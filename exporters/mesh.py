@@ -122,14 +122,10 @@ def _rgba8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
 def export_scene_glb(folder: Path, obj, grasps, hand_for) -> list[Path]:
     """The ``scene-glb`` exporter (:mod:`exporters.plugins`): the object and every posed hand
     as named nodes of one ``scene.glb``, registered to each other."""
-    import torch
-
     meshes: dict[str, MeshArrays] = {"object": (obj.vertices, obj.faces, None)}
     for k, grasp in enumerate(grasps):
         hand = hand_for(grasp.side)
-        as_tensor = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
-        with torch.no_grad():
-            posed = hand.skin(as_tensor(grasp.pose), as_tensor(grasp.shape), as_tensor(grasp.trans))
+        posed = hand.skin_grasp(grasp)
         meshes[f"hand_{k:03d}_{grasp.side}"] = (posed.vertices[0].numpy(), hand.faces.numpy(), None)
     path = Path(folder) / "scene.glb"
     write_scene_glb(path, meshes)

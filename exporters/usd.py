@@ -1,6 +1,6 @@
 """Animation-ready USD stages: the object, skinned hands (UsdSkel) and one animation per grasp.
 
-What a stage holds (the export contract in DESIGN.md)::
+What a stage holds (the export contract: docs/architecture.md, section 8)::
 
     /Root                      Xform, the defaultPrim
       Looks/ObjectMaterial     UsdPreviewSurface coloured by the object's displayColor

@@ -41,8 +41,8 @@ import numpy as np
 import torch
 import trimesh
 
-from cgen_tool.grasp import Grasp, ObjectMesh
-from cgen_tool.hand_model import HandModel
+from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel
 from exporters.usd import export_stage
 
 folder, preset, side = Path(sys.argv[1]), sys.argv[2], sys.argv[3]

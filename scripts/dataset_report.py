@@ -11,7 +11,7 @@ counts, acceptance per template, the rejection reasons and the distributions of 
 stored quality scores. With ``--validation``, a second dataset (synthesised on held-out
 objects) is measured with the literature's definitions (:mod:`cgen_tool.measure.metrics`:
 penetration volume, contact ratio, simulation displacement with gravity along -y,
-diversity), as DESIGN.md's Evaluation section describes.
+diversity), as docs/architecture.md (section 8) describes.
 """
 
 from __future__ import annotations

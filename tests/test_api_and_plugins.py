@@ -53,6 +53,20 @@ def test_the_readme_example_runs(tmp_path, monkeypatch):
     assert overall["contact_2mm"] >= 0.5 and 0.0 <= overall["penetration_volume"] < 5.0
 
 
+@pytest.mark.parametrize("values, needle", [
+    ({"samples": 0}, "--samples: 0 must be between 1 and 1000"),
+    ({"side": "up"}, "--side: 'up' is not one of right, left, both"),
+    ({"preset": "slow"}, "--preset: 'slow' is not one of balanced, best, fast"),
+    ({"candidates": float("nan")}, "--candidates: nan must be at least 1.0"),
+])
+def test_the_api_checks_parameters_before_any_work(values, needle, tmp_path):
+    import cgen_tool
+
+    with pytest.raises(cgen_tool.CgenError) as caught:
+        cgen_tool.generate(tmp_path / "no such file.obj", **values)
+    assert str(caught.value) == needle
+
+
 PLUGIN = '''
 """A studio's plugin: one exporter, one operator."""
 from dataclasses import dataclass

@@ -13,7 +13,7 @@ from cli_run import assert_one_line_error, run_cli
 from cgen_tool.evaluation import report as evaluation
 from cgen_tool.measure import metrics
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.model import HandModel, posed_hand, right_hand_keypoints
+from cgen_tool.hand.model import HandModel, right_hand_keypoints
 from cgen_tool.hand.presets import load_pose
 from exporters.mesh import write_mesh
 from exporters.params import write_params
@@ -155,8 +155,8 @@ def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
     as_right = Grasp("right", pose, right.default_shape()[0].numpy().astype(np.float64), trans)
     as_left = Grasp("left", mirror_pose(pose), as_right.shape, trans @ MIRROR)
     left = right.mirrored()
-    kept = right_hand_keypoints(posed_hand(as_right, right), "right")
-    mirrored = right_hand_keypoints(posed_hand(as_left, left), "left")
-    raw_left = posed_hand(as_left, left).keypoints[0].numpy()
+    kept = right_hand_keypoints(right.skin_grasp(as_right), "right")
+    mirrored = right_hand_keypoints(left.skin_grasp(as_left), "left")
+    raw_left = left.skin_grasp(as_left).keypoints[0].numpy()
     np.testing.assert_allclose(mirrored, kept, atol=1e-5)
     assert np.abs(raw_left - kept).max() > 0.01     # unmirrored, the two differ by centimetres

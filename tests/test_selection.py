@@ -7,7 +7,6 @@ import pytest
 import trimesh
 
 from cgen_tool.generation import selection
-from cgen_tool.hand.model import posed_hand
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 
@@ -60,7 +59,7 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
 def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypatch, hands):
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)   # forked workers inherit the stand-in
     grasps = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.10, 0.01, 0.05, 0.02, 0.03)]
-    posed = [posed_hand(g, hands[g.side]) for g in grasps]
+    posed = [hands[g.side].skin_grasp(g) for g in grasps]
     serial = selection.hold_scores(box(), grasps, posed, hands.get, processes=1)
     np.testing.assert_allclose(serial, [10, 1, 5, 2, 3], atol=1e-4)
     np.testing.assert_array_equal(selection.hold_scores(box(), grasps, posed, hands.get, processes=2), serial)
@@ -88,7 +87,7 @@ def test_a_different_hand_beats_a_near_copy_of_a_kept_one(monkeypatch, hands):
     far = 0.5
     best, copy = (hand_centred_at(hands, [0.0, y, far]) for y in (0.010, 0.011))    # 1.0 and 1.1 cm
     other = flexed(hand_centred_at(hands, [0.0, 0.015, far]), 40.0)                  # about 1.5 cm
-    features = selection.pose_features([best, copy, other], [posed_hand(g, hands[g.side]) for g in (best, copy, other)])
+    features = selection.pose_features([best, copy, other], [hands[g.side].skin_grasp(g) for g in (best, copy, other)])
     apart = float(np.linalg.norm(features[2] - features[0]))
     assert float(np.linalg.norm(features[1] - features[0])) < 1e-6 < 2.0 < apart  # same pose; a bent one, cm apart
     assert selection.keep_holding(box(), [best, copy, other], 2, hands.get, spread_weight=0.0) == [best, copy]

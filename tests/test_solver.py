@@ -136,7 +136,6 @@ def test_bad_maps_are_rejected(hand, solver):
 
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
-    from cgen_tool.hand.model import posed_hand
     from cgen_tool.generation.pipeline import load_generator, object_points, sample_maps
     from cgen_tool.core.types import ObjectMesh
     from cgen_tool.hand.model import hands_by_side
@@ -150,7 +149,7 @@ def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
     side_hand = hands_by_side(hand)(side)
 
     def deepest_mm(grasps) -> float:
-        return max(float(-sdf(posed_hand(g, side_hand).vertices).min()) for g in grasps) * 1000.0
+        return max(float(-sdf(side_hand.skin_grasp(g).vertices).min()) for g in grasps) * 1000.0
 
     without = deepest_mm(solver.solve(maps, side, "fast", 0))
     given = deepest_mm(solver.solve(maps, side, "fast", 0, object_sdf=sdf))

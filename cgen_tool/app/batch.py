@@ -26,14 +26,13 @@ import numpy as np
 
 from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.errors import CgenError
-from cgen_tool.generation.pipeline import GenerateRequest, default_model_path, generate_grasps, load_generator
+from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_model_path
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.executor import Executor, Failure, local_executor
 from cgen_tool.core.manifest import read_manifest, write_manifest
 from cgen_tool.results.folder import ExportOptions, check_options, partial_folder, write_object_results
-from cgen_tool.contact.solver import ContactSolver
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
@@ -78,9 +77,8 @@ class GenerateSource:
         return {"source": "generate", "model": str(self.model_path or default_model_path()), **asdict(self.request)}
 
     def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]:
-        model = worker.cached(("model", self.model_path), lambda: load_generator(self.model_path))
-        solver = worker.cached("solver", lambda: ContactSolver(worker.hand_for("right")))
-        return generate_grasps(obj, model, solver, self.request)
+        generate = worker.cached(("generator", self.model_path), lambda: Generator.load(self.model_path, worker.hand_for))
+        return generate(obj, self.request)
 
 
 @dataclass(frozen=True)

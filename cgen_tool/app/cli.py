@@ -28,15 +28,13 @@ from cgen_tool.core.cancel import cancel_on_signals
 from cgen_tool.core.errors import CgenError
 
 
-def _field_type(hint: Any) -> tuple[type, bool]:
-    """(base type, optional) of a field's resolved annotation."""
-    args = typing.get_args(hint)
-    optional = type(None) in args
+def _base_type(hint: Any) -> type:
+    """A field's type without ``| None`` and, for a tuple of values, its item type."""
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        hint = next(a for a in args if a is not type(None))
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
     if typing.get_origin(hint) is tuple:
         hint = typing.get_args(hint)[0]
-    return hint, optional
+    return hint
 
 
 def _help(spec: dataclasses.Field) -> str:
@@ -59,7 +57,7 @@ def _click_type(spec: dataclasses.Field, base: type) -> Any:
 
 def _parameter(spec: dataclasses.Field, hint: Any) -> click.Parameter:
     meta = spec.metadata
-    base, _ = _field_type(hint)
+    base = _base_type(hint)
     required = spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING
     default = None if required else spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
     if meta.get("argument"):
@@ -79,14 +77,9 @@ def _parameter(spec: dataclasses.Field, hint: Any) -> click.Parameter:
     return click.Option([*flags, spec.name], **options)
 
 
-def _exit_status(result: Any) -> int:
-    return int(getattr(result, "exit_status", 0) or 0)
-
-
 def command(op: Operator) -> click.Command:
     """The click command of one operator."""
     def callback(**values: Any) -> None:
-        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
         params = op.params(**values)
         from tqdm import tqdm
 
@@ -94,7 +87,7 @@ def command(op: Operator) -> click.Command:
                       log=click.echo, warn=lambda message: click.echo(message, err=True))
         # `kill PID` stops a background run as cleanly as Ctrl-C: work stopped, files whole.
         with cancel_on_signals(ctx.cancel, signal.SIGINT, signal.SIGTERM):
-            status = _exit_status(op(params, ctx))
+            status = getattr(op(params, ctx), "exit_status", 0)
         if status:
             sys.exit(status)
 

@@ -43,9 +43,7 @@ def param(default: Any = dataclasses.MISSING, help: str = "", *, flags: Sequence
                 argument=argument, multiple=multiple, flag_value=flag_value, is_flag=is_flag, dir_only=dir_only)
     if default is dataclasses.MISSING:
         return field(metadata=meta)
-    if isinstance(default, (list, dict, set)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
+    return field(default=default, metadata=meta)   # immutable defaults only: tuples, not lists
 
 
 def choices_of(spec: dataclasses.Field) -> list[str] | None:
@@ -150,9 +148,3 @@ def registry() -> dict[str, Operator]:
         found.setdefault(value.name, value)
     return found
 
-
-def get(name: str) -> Operator:
-    operators = registry()
-    if name not in operators:
-        raise CgenError(f"unknown operator '{name}' (known: {', '.join(operators)})")
-    return operators[name]

@@ -30,7 +30,7 @@ from cgen_tool.core.executor import Failure, in_order, local_executor
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
 from cgen_tool.hand.asset import BUILTIN_ASSET
-from cgen_tool.hand.model import HandModel, hands_by_side, posed_hand, right_hand_keypoints
+from cgen_tool.hand.model import HandModel, hands_by_side, right_hand_keypoints
 from cgen_tool.core.paths import model_dir
 
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
@@ -46,7 +46,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
         for index, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             hand.check_fits(grasp, f"{obj.source or obj.name}: grasp {index}")
-            posed = posed_hand(grasp, hand)
+            posed = hand.skin_grasp(grasp)
             verts, faces = posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy()
             try:
                 out["penetration_volume"].append(metrics.penetration_volume(verts, faces, obj.vertices, obj.faces))
@@ -238,7 +238,7 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-# Literature figures (ContactGen on GRAB, DESIGN.md) beside which our figures are printed.
+# Literature figures (ContactGen on GRAB, from the paper) beside which our figures are printed.
 PAPER = {"penetration_volume": 2.72, "contact": 0.96, "simulation_displacement": 2.16,
          "entropy_pooled": 2.88, "cluster_size_pooled": 4.11}
 

@@ -25,7 +25,7 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import bounding_box_centre
 from cgen_tool.core.forking import default_processes, forked_map
 from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
-from cgen_tool.hand.model import hands_by_side
+from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.selection import keep_holding
@@ -102,9 +102,10 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
     return [grasp for solved in forked_map(_solve_share, shares, solve, workers) for grasp in solved]
 
 
-def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver,
-                    request: GenerateRequest) -> list[Grasp]:
-    """Sample maps, solve a hand for each, and return grasps in the object's frame."""
+def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
+                    hand_for: Callable[[str], HandModel] | None = None) -> list[Grasp]:
+    """Sample maps, solve a hand for each, and return grasps in the object's frame.
+    ``hand_for`` (default: the solver's hand and its mirror) poses the candidates it keeps."""
     if request.side not in SIDES:
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
     if request.samples < 1:
@@ -120,7 +121,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
     kept: dict[str, Iterator[Grasp]] = {}
-    hand_for = hands_by_side(solver.hand)
+    hand_for = hand_for or hands_by_side(solver.hand)
     for side in ("right", "left"):
         chosen = [m for m, s in zip(maps, sides) if s == side]
         if not chosen:
@@ -132,3 +133,26 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
     return [g for g in in_order if g is not None]
+
+
+@dataclass
+class Generator:
+    """A model and a solver, loaded once and used for many objects: how every front end
+    (``generate``, ``batch``'s workers, the demo, the Python API) generates."""
+
+    model: ContactGenCVAE
+    solver: ContactSolver
+    hand_for: Callable[[str], HandModel] | None = None   # the grasps' hands (default: the solver's and its mirror)
+
+    def __post_init__(self) -> None:
+        self.hand_for = self.hand_for or hands_by_side(self.solver.hand)
+
+    @classmethod
+    def load(cls, model_path: Path | None = None, hand_for: Callable[[str], HandModel] | None = None) -> "Generator":
+        """The model at ``model_path`` (default: the shipped one) and a solver for
+        ``hand_for("right")`` (default: the built-in hand)."""
+        hand_for = hand_for or hands_by_side(HandModel.builtin("right"))
+        return cls(load_generator(model_path), ContactSolver(hand_for("right")), hand_for)
+
+    def __call__(self, obj: ObjectMesh, request: GenerateRequest) -> list[Grasp]:
+        return generate_grasps(obj, self.model, self.solver, request, self.hand_for)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 
 from cgen_tool.measure import metrics, physics
-from cgen_tool.hand.model import posed_hand, right_hand_keypoints
+from cgen_tool.hand.model import right_hand_keypoints
 from cgen_tool.core.forking import forked_map
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, HandPose
@@ -46,7 +46,7 @@ SPREAD_WEIGHT_PER_CM = 0.5
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                 processes: int | None = None) -> np.ndarray:
     """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
-    given each one ``posed`` (:func:`~cgen_tool.hand.model.posed_hand`), lower is better; each grasp
+    given each one ``posed`` (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp
     gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
     inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
     (default: as many as torch has threads), since pybullet holds the interpreter while it
@@ -104,6 +104,6 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     in their original order; all of them when there are no more than ``keep``."""
     if keep >= len(grasps):
         return list(grasps)
-    posed = [posed_hand(g, hand_for(g.side)) for g in grasps]
+    posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
     chosen = spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep, spread_weight)
     return [grasps[i] for i in np.sort(chosen)]

@@ -108,6 +108,15 @@ class HandModel:
         dv, dj = self.asset.shape_space.offsets(shape)
         return self.rest_vertices + dv.to(self.dtype), self.rest_joints + dj.to(self.dtype)
 
+    def skin_grasp(self, grasp: Grasp) -> HandPose:
+        """``grasp``'s hand, skinned (batch of one, no gradients): what exporters, previews and
+        metrics draw and measure."""
+        def batch(values: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(values, dtype=self.dtype)[None]
+
+        with torch.no_grad():
+            return self.skin(batch(grasp.pose), batch(grasp.shape), batch(grasp.trans))
+
     def skin(self, pose: torch.Tensor, shape: torch.Tensor | None = None, trans: torch.Tensor | None = None) -> HandPose:
         """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` (or ``[1, S]`` for all) or None, ``trans [B, 3]`` or None."""
         if pose.ndim != 2 or pose.shape[1] != POSE_DIM:
@@ -184,16 +193,6 @@ def hands_by_side(right: HandModel) -> Callable[[str], HandModel]:
         return hands[side]
 
     return hand_for
-
-
-def posed_hand(grasp: Grasp, hand: HandModel) -> HandPose:
-    """``grasp``'s hand, skinned (batch of one, no gradients): what exporters, previews and
-    metrics draw and measure."""
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a, dtype=hand.dtype)[None]
-
-    with torch.no_grad():
-        return hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans))
 
 
 def right_hand_keypoints(posed: HandPose, side: str) -> np.ndarray:

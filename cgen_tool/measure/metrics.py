@@ -1,4 +1,4 @@
-"""Grasp quality metrics with the literature's definitions (see DESIGN.md, "Evaluation").
+"""Grasp quality metrics with the literature's definitions (docs/architecture.md, section 8).
 
 Everything here is a pure function of numpy arrays: vertices ``[V, 3]`` in metres and
 triangle faces ``[F, 3]`` (integer vertex indices). Results are in the units the

@@ -28,7 +28,7 @@ from cgen_tool.render import scene as render
 from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp, ObjectMesh
-from cgen_tool.hand.model import HandModel, posed_hand
+from cgen_tool.hand.model import HandModel
 
 OBJECT_FILE = "object.obj"
 GRASPS_FILE = "grasps.json"
@@ -71,7 +71,7 @@ def check_options(options: ExportOptions) -> None:
 
 
 def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.RenderMesh]:
-    posed = posed_hand(grasp, hand)
+    posed = hand.skin_grasp(grasp)
     return [
         render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR),
         render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=render.SKIN_COLOR),
@@ -140,7 +140,7 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
         for k, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",
-                       posed_hand(grasp, hand).vertices[0].numpy(), hand.faces.numpy())
+                       hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy())
         if options.previews:
             render.write_png(partial / "preview.png", preview_sheet(obj, grasps, hand_for, options.preview_size))
             contact = contact_image(obj, grasps)

@@ -23,16 +23,15 @@ class DemoParams:
 
 def demo_generate(out_dir: Path, hands: dict[str, HandModel], samples: int = 8) -> Path:
     """Generate grasps on the bundled demo object with the shipped model; the results folder."""
-    from cgen_tool.contact.solver import ContactSolver
-    from cgen_tool.generation.pipeline import GenerateRequest, generate_grasps, load_generator
+    from cgen_tool.generation.pipeline import GenerateRequest, Generator
     from cgen_tool.objects.library import build_object, library
     from cgen_tool.results.folder import write_object_results
 
     spec = next(s for s in library("val") if s.name == DEMO_OBJECT)
     obj = build_object(spec)
     request = GenerateRequest(samples=samples, side="both", seed=0, preset="balanced")
-    grasps = generate_grasps(obj, load_generator(), ContactSolver(hands["right"]), request)
-    return write_object_results(out_dir, "mug", obj, grasps, hands.__getitem__)
+    generate = Generator.load(hand_for=hands.__getitem__)
+    return write_object_results(out_dir, "mug", obj, generate(obj, request), generate.hand_for)
 
 
 @operator("demo", DemoParams)

@@ -74,10 +74,8 @@ class GenerateResult:
 def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
     stage, meshes, parameters and previews under OUT/<object name>/."""
-    from cgen_tool.app.batch import Worker
-    from cgen_tool.contact.solver import ContactSolver
     from cgen_tool.core.atomic import check_writable_dir
-    from cgen_tool.generation.pipeline import generate_grasps, load_generator
+    from cgen_tool.generation.pipeline import Generator
     from cgen_tool.objects.loading import load_object
     from cgen_tool.results.folder import check_options, write_object_results
 
@@ -87,11 +85,10 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     loaded = load_object(params.object, units=params.units)
     if loaded.note:
         ctx.warn(f"{params.object}: {loaded.note}")
-    model = load_generator(params.model)
-    worker = Worker()
-    grasps = generate_grasps(loaded.mesh, model, ContactSolver(worker.hand_for("right")), params.request())
+    generate = Generator.load(params.model)
+    grasps = generate(loaded.mesh, params.request())
     ctx.cancel.raise_if_cancelled()
-    folder = write_object_results(params.out, Path(params.object).stem, loaded.mesh, grasps, worker.hand_for, options)
+    folder = write_object_results(params.out, Path(params.object).stem, loaded.mesh, grasps, generate.hand_for, options)
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
 
