@@ -31,12 +31,10 @@ import trimesh
 
 from cgen_tool.generation import pipeline as generation
 from cgen_tool.objects.loading import load_object
-from cgen_tool.app.batch import Worker
-from cgen_tool.generation.pipeline import GenerateRequest, generate_grasps, load_generator
+from cgen_tool.generation.pipeline import GenerateRequest, Generator
 from cgen_tool.objects.library import build_object, library
 from cgen_tool.app.operators.demo import DEMO_OBJECT
 from cgen_tool.results.folder import ExportOptions, write_object_results
-from cgen_tool.contact.solver import ContactSolver
 
 TARGET_S = 30.0
 STAGES = ("load", "sample maps", "solve", "select", "write")
@@ -85,14 +83,12 @@ class Run:
 
 def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: float) -> Run:
     """One `generate` run, timed per stage; the solve and the selection are wrapped so that
-    sampling, solving and selecting, all inside :func:`generate_grasps`, are told apart
+    sampling, solving and selecting, all inside one :class:`Generator` call, are told apart
     without copying it."""
     run = Run()
     t = clock()
     loaded = load_object(asset)
-    model = load_generator()
-    worker = Worker()
-    solver = ContactSolver(worker.hand_for("right"))
+    generate = Generator.load()
     loaded_at = clock()
     run.add("load", t, loaded_at)
 
@@ -118,11 +114,11 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
     generation.solve_split, generation.keep_holding = timed_solve, timed_select
     request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
     try:
-        grasps = generate_grasps(loaded.mesh, model, solver, request)
+        grasps = generate(loaded.mesh, request)
     finally:
         generation.solve_split, generation.keep_holding = solve_split, keep_holding
     t = clock()
-    write_object_results(out_dir, asset.stem, loaded.mesh, grasps, worker.hand_for, ExportOptions())
+    write_object_results(out_dir, asset.stem, loaded.mesh, grasps, generate.hand_for, ExportOptions())
     run.add("write", t, clock())
     assert len(grasps) == samples
     return run
