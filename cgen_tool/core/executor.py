@@ -150,8 +150,12 @@ class LocalPool:
             try:
                 while (queue and not broken) or running:
                     while queue and not broken and may_start(queue[0], running):
-                        index = queue.pop(0)
-                        running[pool.submit(function, tasks[index])] = index
+                        try:
+                            running[pool.submit(function, tasks[queue[0]])] = queue[0]
+                        except BrokenProcessPool:   # a worker died since the last wait: its task is found below
+                            broken = True
+                            break
+                        queue.pop(0)
                     finished, _ = wait(running, timeout=POLL_S, return_when=FIRST_COMPLETED)
                     if cancel is not None:
                         cancel.raise_if_cancelled()
