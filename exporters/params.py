@@ -27,7 +27,7 @@ from typing import Any
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp
-from cgen_tool.core.hand_layout import POSE_DIM
+from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
 from cgen_tool.core.presets import finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"
@@ -43,9 +43,9 @@ def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
     return {
         "side": grasp.side,
         "hand": grasp.hand,
-        "pose": finite_numbers(grasp.pose, f"{where}: pose", POSE_DIM).tolist(),
-        "shape": finite_numbers(grasp.shape, f"{where}: shape").tolist(),
-        "trans": finite_numbers(grasp.trans, f"{where}: trans", 3).tolist(),
+        "pose": finite_numbers(grasp.pose, f"{where}: pose", POSE_DIM, MAX_ANGLE_RAD).tolist(),
+        "shape": finite_numbers(grasp.shape, f"{where}: shape", bound=MAX_SHAPE).tolist(),
+        "trans": finite_numbers(grasp.trans, f"{where}: trans", 3, MAX_TRANSLATION_M).tolist(),
         "scores": {str(k): (float(v) if math.isfinite(float(v)) else None) for k, v in grasp.scores.items()},
     }
 
@@ -107,9 +107,9 @@ def _grasp_from_record(record: Any, where: str) -> Grasp:
         raise CgenError(f"{where}: hand must be a name such as 'builtin' or 'mano'")
     return Grasp(
         side=record["side"],
-        pose=finite_numbers(record["pose"], f"{where}: pose", POSE_DIM),
-        shape=finite_numbers(record["shape"], f"{where}: shape"),
-        trans=finite_numbers(record["trans"], f"{where}: trans", 3),
+        pose=finite_numbers(record["pose"], f"{where}: pose", POSE_DIM, MAX_ANGLE_RAD),
+        shape=finite_numbers(record["shape"], f"{where}: shape", bound=MAX_SHAPE),
+        trans=finite_numbers(record["trans"], f"{where}: trans", 3, MAX_TRANSLATION_M),
         hand=hand,
         scores=_scores(record.get("scores", {}), where),
     )

@@ -101,7 +101,7 @@ def test_a_dying_worker_costs_only_its_object(tmp_path):
     ("[1, 2]", "batch manifest file must hold a JSON object"),
     ('{"format": "cgen-tool.batch"}', "not a cgen-tool batch manifest"),
     ("{not json", "batch manifest file is not valid JSON"),
-    (None, "cannot read the batch manifest file"),
+    (None, "is a folder, not a batch manifest file"),
 ])
 def test_a_bad_manifest_stops_the_batch_and_is_left_alone(tmp_path, content, needle):
     inputs, params = make_inputs(tmp_path, 1, corrupt=False)

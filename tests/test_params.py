@@ -115,5 +115,5 @@ def test_unreadable_files(tmp_path, content, message):
 
 
 def test_a_folder_is_not_a_grasp_file(tmp_path):
-    with pytest.raises(CgenError, match="cannot read the grasp parameters file"):
+    with pytest.raises(CgenError, match="is a folder, not a grasp parameters file"):
         read_params(tmp_path)

@@ -31,8 +31,10 @@ from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.executor import Executor, Failure, local_executor
+from cgen_tool.core.lock import output_lock
 from cgen_tool.core.manifest import read_manifest, write_manifest
-from cgen_tool.results.folder import ExportOptions, check_options, partial_folder, write_object_results
+from cgen_tool.results.folder import (ExportOptions, check_options, check_output_name, is_results_folder,
+                                     partial_folder, write_object_results)
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
@@ -188,12 +190,23 @@ class BatchSummary:
 
 def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions = ExportOptions(),
               workers: int = 1, units: str | None = None, progress: Callable | None = None,
-              cancel: CancelToken | None = None, executor: Executor | None = None) -> BatchSummary:
+              cancel: CancelToken | None = None, executor: Executor | None = None, wait: bool = False,
+              log: Callable[[str], None] | None = None) -> BatchSummary:
     """Run (or resume) a batch; see the module docstring. ``executor`` defaults to a local
-    pool of ``workers`` processes; ``cancel`` stops the run between objects."""
+    pool of ``workers`` processes; ``cancel`` stops the run between objects. The results
+    folder is locked for the run (:mod:`cgen_tool.core.lock`): another run on it makes this
+    one fail at once, or, with ``wait``, wait for it (``log`` says so) and then resume."""
     check_options(options)
     jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
+    with output_lock(out_dir, inside=True, wait=wait, on_wait=log):
+        return _run_batch(jobs, Path(input_dir), out_dir, source, options, workers, units, progress, cancel,
+                          executor)
+
+
+def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions,
+               workers: int, units: str | None, progress: Callable | None, cancel: CancelToken | None,
+               executor: Executor | None) -> BatchSummary:
     manifest = read_manifest(out_dir / MANIFEST, MANIFEST_FORMAT, "batch") or {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "objects": {},
@@ -202,13 +215,20 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     manifest["input"] = str(Path(input_dir).resolve())
     manifest["settings"] = {**source.describe(), **asdict(options), "workers": executor.workers, "units": units}
     records = manifest["objects"]
-    todo = []
+    todo, skipped = [], 0
     for job in jobs:
-        if (out_dir / job.name).is_dir() and records.get(job.name, {}).get("status", "done") == "done":
-            records.setdefault(job.name, asdict(ObjectRecord(input=str(job.path), status="done")))
+        try:
+            check_output_name(job.name, str(job.path))
+        except CgenError as exc:
+            records[job.name] = asdict(ObjectRecord(input=str(job.path), status="failed", error=str(exc)))
+            continue
+        # Done means recorded done with its folder there: a folder no manifest line vouches
+        # for (a run killed between the two) is made again.
+        if records.get(job.name, {}).get("status") == "done" and is_results_folder(out_dir / job.name):
+            skipped += 1
         else:
+            records.pop(job.name, None)
             todo.append(job)
-    skipped = len(jobs) - len(todo)
     had_folder = {job.name for job in todo if (out_dir / job.name).exists()}   # kept whatever happens
     write_manifest(out_dir / MANIFEST, manifest)
 

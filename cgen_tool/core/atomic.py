@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -53,6 +54,21 @@ def check_writable_dir(path: str | os.PathLike) -> Path:
     return folder
 
 
+def check_replaceable_file(path: Path) -> None:
+    """Refuse an output path that holds anything but a regular file: renaming over a device
+    (``--json /dev/full``), a folder, a socket or a link would replace the user's thing."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise CgenError(f"{path}: cannot write here ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a link" if stat.S_ISLNK(mode)
+                else "a device or special file")
+        raise CgenError(f"{path}: is {kind}, not a file to write; choose another output path")
+
+
 @contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     """Open a temporary file beside ``path``; on success fsync it and rename it over ``path``.
@@ -64,6 +80,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
     target = Path(path)
+    check_replaceable_file(target)
     folder = ensure_writable_dir(target.parent)
     temp = folder / f".{target.name}.{secrets.token_hex(4)}.tmp"
     try:

@@ -32,3 +32,8 @@ def mirror_pose(pose: np.ndarray) -> np.ndarray:
 
 
 POSE_DIM = 3 * NUM_JOINTS   # global rotation + 15 finger joints, axis-angle (radians)
+# What a pose file may hold. Far beyond any real grasp, and far below the values whose squares
+# overflow float32 in the skinning (a rotation of 1e20 rad skins to NaN).
+MAX_ANGLE_RAD = 100.0        # an axis-angle's size: sixteen turns
+MAX_TRANSLATION_M = 100.0    # the hand's root from the object's origin
+MAX_SHAPE = 100.0            # a shape coefficient (MANO's betas lie within about ±5)

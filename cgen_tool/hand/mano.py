@@ -172,6 +172,8 @@ def _read_mano(path: Path) -> dict[str, np.ndarray]:
 
     n = sizes["V"]
     faces = arrays["f"]
+    if len(faces) < 4:   # a closed surface has at least four triangles; a faceless hand exports nothing visible
+        raise CgenError(f"{path}: f holds {len(faces)} faces; a MANO hand mesh has 1538")
     if faces.min(initial=0) < 0 or faces.max(initial=0) >= n:
         raise CgenError(f"{path}: f refers to vertices outside 0..{n - 1}")
     kintree = arrays["kintree_table"]

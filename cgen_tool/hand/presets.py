@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.hand_layout import PART_NAMES, POSE_DIM
+from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, PART_NAMES, POSE_DIM
 from cgen_tool.core.presets import finite_numbers, load_preset, read_json
 from cgen_tool.hand.limits import JOINT_KIND
 from cgen_tool.hand.model import HandModel
@@ -24,7 +24,7 @@ from cgen_tool.hand.model import HandModel
 def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.Tensor:
     """A ``[1, 48]`` pose from a preset or pose-file dictionary (see module docstring)."""
     if "pose" in spec:
-        values = finite_numbers(spec["pose"], f"{source}: pose (MANO layout)", POSE_DIM)
+        values = finite_numbers(spec["pose"], f"{source}: pose (MANO layout)", POSE_DIM, MAX_ANGLE_RAD)
         return torch.as_tensor(values, dtype=hand.dtype)[None]
 
     joints = spec.get("joints", {})
@@ -35,12 +35,14 @@ def pose_from_spec(spec: dict[str, Any], hand: HandModel, source: str) -> torch.
         raise CgenError(f"{source}: unknown joint names {sorted(unknown)} (expected {', '.join(PART_NAMES[1:])})")
     angles = np.zeros((15, 3))
     for j, name in enumerate(PART_NAMES[1:]):
-        angles[j] = np.radians(finite_numbers(joints.get(name, [0.0, 0.0, 0.0]), f"{source}: joint '{name}' (degrees)", 3))
+        angles[j] = np.radians(finite_numbers(joints.get(name, [0.0, 0.0, 0.0]), f"{source}: joint '{name}' (degrees)", 3,
+                                                np.degrees(MAX_ANGLE_RAD)))
         if JOINT_KIND[j] != "thumb_cmc":
             angles[j, 0] -= hand.asset.rest_flexion[j + 1]
     if hand.side == "left":
         angles[:, 1:] *= -1  # mirrored frames flip abduction and twist
-    glob = np.radians(finite_numbers(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), f"{source}: global_rotation_deg", 3))
+    glob = np.radians(finite_numbers(spec.get("global_rotation_deg", [0.0, 0.0, 0.0]), f"{source}: global_rotation_deg", 3,
+                                     np.degrees(MAX_ANGLE_RAD)))
     t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
     return hand.pose_from_angles(t(glob), t(angles))
 
@@ -59,7 +61,7 @@ def load_hand_shape(name: str, hand: HandModel) -> torch.Tensor:
     source = f"hand preset '{name}'"
     names = hand.asset.shape_space.names
     if hand.asset.name == "mano":
-        betas = finite_numbers(spec.get("mano_betas", [0.0] * len(names)), f"{source}: mano_betas", len(names))
+        betas = finite_numbers(spec.get("mano_betas", [0.0] * len(names)), f"{source}: mano_betas", len(names), MAX_SHAPE)
         return torch.as_tensor(betas, dtype=hand.dtype)[None]
     pheno = spec.get("phenotype", {})
     if not isinstance(pheno, dict):

@@ -422,7 +422,7 @@ def evaluate(model: ContactGenCVAE, dataset: MapsDataset, batch_size: int, seed:
 def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, config: CVAEConfig | None = None,
           epochs: int = 50, batch_size: int = 32, lr: float = 1e-3, seed: int = 0, resume: bool = True, *,
           kl_warmup_epochs: float = 10.0, n_points: int | None = None, progress: bool = True,
-          threads: int | None = None, log: Callable[[str], None] | None = None) -> dict:
+          threads: int | None = None, log: Callable[[str], None] | None = None, wait: bool = False) -> dict:
     """Train (or continue training) a CVAE on a maps cache; checkpoints go to ``out_dir``.
 
     ``config``: the model; ``None`` means the default CPU config for a fresh run and the
@@ -431,19 +431,20 @@ def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, conf
     ``kl_warmup_epochs``: length of the linear KL warm-up. ``n_points``: train on random
     subsets of this many points per example. ``threads``: torch CPU threads for the run
     (restored afterwards; 1 is steadier on a machine shared with other jobs). ``log``: a
-    callable for one-line messages (default: tqdm.write). Returns
+    callable for one-line messages (default: tqdm.write). ``out_dir`` is locked for the run
+    (:mod:`cgen_tool.core.lock`; ``wait``: wait for another run on it rather than fail). Returns
     ``{"epoch", "best_val", "last", "best", "history"}``.
     """
-    if threads is None:
-        return _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume,
-                      kl_warmup_epochs, n_points, progress, log)
+    from cgen_tool.core.lock import output_lock
+
     before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        return _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume,
-                      kl_warmup_epochs, n_points, progress, log)
-    finally:
-        torch.set_num_threads(before)
+    with output_lock(Path(out_dir), inside=True, wait=wait, on_wait=log):
+        torch.set_num_threads(threads or before)
+        try:
+            return _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume,
+                          kl_warmup_epochs, n_points, progress, log)
+        finally:
+            torch.set_num_threads(before)
 
 
 def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warmup_epochs, n_points,

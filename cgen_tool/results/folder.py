@@ -12,7 +12,12 @@ The folder is assembled under a temporary name and renamed when complete, so a f
 with the final name is always whole: resuming a batch skips it, and an interrupted
 object leaves nothing behind but its temporary folder, removed on the next run. An
 earlier folder of the same name is moved aside before the new one takes its name, and
-put back if that fails, so it is replaced whole or kept whole.
+put back if that fails, so it is replaced whole or kept whole; only a results folder
+(one holding a cgen-tool ``grasps.json``) is ever replaced: a user's file, a foreign
+folder, a device or a link at that name is an error, and is left as it was.
+
+Nothing is published that a user could not use: the object and every posed hand must be
+finite, and each hand within reach of the object (:func:`check_publishable`).
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ REPLACED_SUFFIX = ".replaced"
 # Preview views: orbit azimuths of the two preferred views (opposite sides), and their elevation.
 PREVIEW_AZIMUTHS = (35.0, 215.0)
 PREVIEW_ELEVATION = 25.0
+# How far from the object's bounding box a hand may be and still be published (metres).
+MAX_REACH_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,71 @@ def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = 
     return render.contact_sheet(views, columns=2, labels=["contact map", "contact map (back)"])
 
 
+def output_name(path: str | Path) -> str:
+    """The results-folder name of an object file: its stem, if that can name a folder of its own."""
+    return check_output_name(Path(path).stem, str(path))
+
+
+def check_output_name(name: str, source: str) -> str:
+    """``name`` if it names a folder of its own in the output: not empty, ``.``, ``..``, hidden
+    (the tool's temporary names are hidden) or a path."""
+    if not name or name.startswith(".") or "/" in name or "\0" in name:
+        raise CgenError(f"{source}: '{name}' cannot name a results folder; rename the file")
+    return name
+
+
+def is_results_folder(path: Path) -> bool:
+    """Whether ``path`` is a real folder holding a cgen-tool grasp file: one the tool wrote."""
+    from exporters.params import FORMAT
+
+    grasps = path / GRASPS_FILE
+    if path.is_symlink() or not path.is_dir() or grasps.is_symlink() or not grasps.is_file():
+        return False
+    try:
+        with grasps.open("rb") as handle:
+            return f'"format": "{FORMAT}"'.encode() in handle.read(256)
+    except OSError:
+        return False
+
+
+def _check_replaceable(path: Path) -> None:
+    """Refuse to move aside anything at ``path`` but a results folder of the tool's own."""
+    if (path.exists() or path.is_symlink()) and not is_results_folder(path):
+        kind = ("a link" if path.is_symlink() else "a folder that is not a cgen-tool results folder"
+                if path.is_dir() else "a file" if path.is_file() else "a device or special file")
+        raise CgenError(f"{path}: is {kind}; it is left as it is: move it away or choose another --out")
+
+
+def _remove_leftover(path: Path) -> None:
+    """Remove a temporary folder of an earlier, interrupted run (ours: a real folder)."""
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        raise CgenError(f"{path}: is not a folder cgen-tool made; move it away")
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def check_publishable(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> None:
+    """One-line :class:`CgenError` unless the object and every posed hand are finite and
+    each hand is within reach of the object (:data:`MAX_REACH_M` beyond its bounding box,
+    or twice its size for a large object): NaNs from a degenerate pose and a hand
+    kilometres away are caught here, before any file is written."""
+    vertices = np.asarray(obj.vertices, dtype=np.float64)
+    if not np.isfinite(vertices).all():
+        raise CgenError(f"{obj.source or obj.name}: the object has NaN or infinite vertices")
+    low, high = vertices.min(0), vertices.max(0)
+    reach = max(MAX_REACH_M, 2.0 * float(np.linalg.norm(high - low)))
+    for k, grasp in enumerate(grasps):
+        hand = hand_for(grasp.side)
+        if hand.faces.numel() == 0:
+            raise CgenError(f"grasp {k}: the {grasp.side} hand model has no faces")
+        posed = hand.skin_grasp(grasp).vertices[0].double().numpy()
+        if not np.isfinite(posed).all():
+            raise CgenError(f"grasp {k}: the posed hand has NaN or infinite vertices (pose or shape out of range)")
+        gap = np.maximum(0.0, np.maximum(posed.min(0) - high, low - posed.max(0)))
+        if float(np.linalg.norm(gap)) > reach:
+            raise CgenError(f"grasp {k}: the hand is {np.linalg.norm(gap):.3g} m from the object "
+                            f"(at most {reach:.3g} m); check the grasp's translation and the object's units")
+
+
 def partial_folder(out_dir: Path, name: str) -> Path:
     """Where an object's results folder is assembled before it takes its name."""
     return out_dir / f".{name}{PARTIAL_SUFFIX}"
@@ -126,12 +198,15 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
 
     if not grasps:
         raise CgenError(f"{name}: no grasps to write")
+    check_output_name(name, name)
+    check_publishable(obj, grasps, hand_for)
     out_dir = ensure_writable_dir(out_dir)
     final = out_dir / name
+    _check_replaceable(final)
     partial = partial_folder(out_dir, name)
     replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
     for leftover in (partial, replaced):
-        shutil.rmtree(leftover, ignore_errors=True)
+        _remove_leftover(leftover)
     partial.mkdir()
     try:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)

@@ -25,6 +25,7 @@ from cgen_tool.core.atomic import ensure_writable_dir
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.executor import Executor, Failure, local_executor
+from cgen_tool.core.lock import output_lock
 from cgen_tool.synth.store import (FORMAT, N_POINTS, build_mesh, differing_settings, object_seed, read_manifest,
                                    write_manifest, write_object)
 
@@ -116,7 +117,8 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
                        retry_failed: bool = False, progress: bool | Callable[..., Any] = True,
                        log: Callable[[str], None] | None = None, command: str | None = None,
                        checkpoint: Path | None = None, checkpoint_every: int = 50,
-                       cancel: CancelToken | None = None, executor: Executor | None = None) -> dict[str, Any]:
+                       cancel: CancelToken | None = None, executor: Executor | None = None,
+                       wait: bool = False) -> dict[str, Any]:
     """Synthesise ``per_object`` grasps on each object into ``out_dir``; resumes a previous run.
 
     Returns the manifest. ``config`` overrides :class:`~cgen_tool.synth.synthesiser.SynthesisConfig`
@@ -126,11 +128,23 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     restored first, and a shard is saved every ``checkpoint_every`` finished objects and
     at the end. ``progress``: True for a progress bar on stderr, or a factory of bars
     (``progress(total=, desc=, unit=)``, as tqdm). ``cancel`` stops the run between objects;
-    ``executor`` defaults to a local pool of ``workers`` one-thread processes.
+    ``executor`` defaults to a local pool of ``workers`` one-thread processes. The folder is
+    locked for the run (:mod:`cgen_tool.core.lock`): another run on it makes this one fail
+    at once, or, with ``wait``, wait for it and then resume.
     """
+    out_dir = ensure_writable_dir(out_dir)
+    with output_lock(out_dir, inside=True, wait=wait, command=command, on_wait=log):
+        return _synthesise(out_dir, objects, per_object, seed, workers, templates, config, retry_failed, progress,
+                           log, command, checkpoint, checkpoint_every, cancel, executor)
+
+
+def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, seed: int, workers: int,
+                templates: list[str] | None, config: dict[str, Any] | None, retry_failed: bool,
+                progress: bool | Callable[..., Any], log: Callable[[str], None] | None, command: str | None,
+                checkpoint: Path | None, checkpoint_every: int, cancel: CancelToken | None,
+                executor: Executor | None) -> dict[str, Any]:
     from cgen_tool.synth.synthesiser import SynthesisConfig, template_names
 
-    out_dir = ensure_writable_dir(out_dir)
     known = {f.name for f in fields(SynthesisConfig)}
     unknown = set(config or {}) - known
     if unknown:

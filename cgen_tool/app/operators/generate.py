@@ -43,6 +43,8 @@ class GenerationParams:
     turntable: bool = param(False, "Also render a turntable GIF per object.", is_flag=True)
     exporter: tuple[str, ...] = param((), lambda: "Also run this installed exporter (repeat for more; installed: "
                                       f"{', '.join(_exporter_names()) or 'none'}).", multiple=True)
+    wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
+                              "failing at once.", is_flag=True)
 
     def request(self) -> GenerateRequest:
         from cgen_tool.generation.pipeline import GenerateRequest
@@ -74,21 +76,25 @@ class GenerateResult:
 def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
     stage, meshes, parameters and previews under OUT/<object name>/."""
-    from cgen_tool.core.atomic import check_writable_dir
+    from cgen_tool.core.atomic import check_writable_dir, ensure_writable_dir
+    from cgen_tool.core.lock import output_lock
     from cgen_tool.generation.pipeline import Generator
     from cgen_tool.objects.loading import load_object
-    from cgen_tool.results.folder import check_options, write_object_results
+    from cgen_tool.results.folder import check_options, output_name, write_object_results
 
     options = params.export_options()
     check_options(options)
+    name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units)
     if loaded.note:
         ctx.warn(f"{params.object}: {loaded.note}")
     generate = Generator.load(params.model)
-    grasps = generate(loaded.mesh, params.request())
-    ctx.cancel.raise_if_cancelled()
-    folder = write_object_results(params.out, Path(params.object).stem, loaded.mesh, grasps, generate.hand_for, options)
+    out = ensure_writable_dir(params.out)
+    with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
+        grasps = generate(loaded.mesh, params.request())
+        ctx.cancel.raise_if_cancelled()
+        folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
 
@@ -117,7 +123,8 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
         load_generator(params.model)  # fail now, not once per object, when there is no model
         source = GenerateSource(params.request(), params.model)
     summary = run_batch(params.input_dir, params.out, source, params.export_options(), params.workers, params.units,
-                        progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel)
+                        progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel,
+                        wait=params.wait, log=ctx.warn)
     ctx.log(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
             f"manifest: {summary.manifest}")
     if summary.interrupted:

@@ -29,6 +29,8 @@ class SynthParams:
                                           "object): restored into --out first, then saved every --checkpoint-every "
                                           "objects, so a run spans checkouts.", dir_only=True)
     checkpoint_every: int = param(50, "Finished objects per checkpoint shard.", minimum=1)
+    wait: bool = param(False, "When another run is writing OUT, wait for it to finish instead of failing at once.",
+                       is_flag=True)
 
     def validate(self) -> None:
         if not self.objects:
@@ -60,7 +62,7 @@ def synth(params: SynthParams, ctx: Context) -> dict[str, Any]:
                                   workers=params.workers, templates=names, config=config,
                                   retry_failed=params.retry_failed, log=ctx.warn, checkpoint=params.checkpoint,
                                   checkpoint_every=params.checkpoint_every, command=command,
-                                  progress=ctx.progress, cancel=ctx.cancel)
+                                  progress=ctx.progress, cancel=ctx.cancel, wait=params.wait)
     totals = manifest["totals"]
     minutes = (time.perf_counter() - started) / 60.0
     ctx.log(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} grasps "

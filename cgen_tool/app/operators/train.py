@@ -29,6 +29,8 @@ class TrainParams:
     threads: int | None = param(None, "CPU threads for torch [default: all cores; 1 is steadier on a busy "
                                       "machine].", minimum=1)
     progress: bool = param(True, "Show a progress bar.")
+    wait: bool = param(False, "When another run is writing OUT, wait for it to finish instead of failing at once.",
+                       is_flag=True)
 
 
 @operator("train", TrainParams)
@@ -39,7 +41,8 @@ def train(params: TrainParams, ctx: Context) -> dict[str, Any]:
     config = PRESETS[params.model]() if params.model else None
     result = train_model(params.data, params.out, config, params.epochs, params.batch_size, params.lr, params.seed,
                          params.resume, kl_warmup_epochs=params.kl_warmup, n_points=params.points,
-                         progress=params.progress, threads=params.threads, log=ctx.log)
+                         progress=params.progress, threads=params.threads, log=ctx.log,
+                         wait=params.wait)
     ctx.log(f"trained {result['epoch']} epochs; checkpoints in {params.out} "
             f"(best validation loss {result['best_val']:.4g})")
     if params.export is not None:
