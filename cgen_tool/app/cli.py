@@ -25,7 +25,7 @@ import click
 from cgen_tool import __version__
 from cgen_tool.app.registry import Context, Operator, choices_of, registry
 from cgen_tool.core.cancel import cancel_on_signals
-from cgen_tool.core.errors import CgenError
+from cgen_tool.core.errors import CgenError, one_line
 
 
 def _base_type(hint: Any) -> type:
@@ -93,7 +93,7 @@ def command(op: Operator) -> click.Command:
 
     help_text = op.help or (op.run.__doc__ or "")
     return OperatorCommand(op, callback=callback, help=help_text, short_help=help_text.split("\n\n")[0],
-                           context_settings={"help_option_names": ["-h", "--help"]})
+                           epilog=EXIT_STATUSES, context_settings={"help_option_names": ["-h", "--help"]})
 
 
 class OperatorCommand(click.Command):
@@ -133,11 +133,34 @@ class OperatorGroup(click.Group):
 @click.version_option(__version__, prog_name="cgen-tool")
 def cli() -> None:
     """Hand-object and hand-hand interactions on demand (ContactGen), with USD export
-    and headless previews."""
+    and headless previews.
+
+    Exit status: 0 all done; 1 an error; 2 a usage error; 3 some objects failed; 130
+    interrupted."""
+
+
+EXIT_STATUSES = """Exit status: 0 all done; 1 an error (one line on stderr: error: FILE: what is wrong);
+2 a usage error (an unknown option or a bad value); 3 some objects failed (each recorded, the
+others done); 130 interrupted (Ctrl-C or kill: finished work is kept, rerun to go on)."""
+
+
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: Any = None, line: str | None = None) -> None:
+    """Warnings as one line a user reads (``warning: ...``), without the source line Python adds."""
+    text = " ".join(str(message).split())
+    click.echo(f"warning: {text}", err=True)
+
+
+def _usage_line(exc: click.UsageError) -> str:
+    command = exc.ctx.command_path if exc.ctx is not None else "cgen-tool"
+    return f"error: {' '.join(exc.format_message().split())} (see '{command} --help')"
 
 
 def main() -> None:
-    """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback."""
+    """Entry point: user errors become one line on stderr and a non-zero exit, never a traceback.
+
+    Set CGEN_TOOL_DEBUG=1 to see the traceback of an unexpected error (a bug to report)."""
+    import warnings
     # OpenMP threads that spin while they wait turn a busy laptop (a DCC app, a render, a second
     # job) into a crawl: 20 grasps took 131 s instead of 24 s on two shared cores. Sleeping
     # waits cost little when the cores are free. Set before torch starts its thread pool; the
@@ -145,20 +168,40 @@ def main() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # trimesh reports the fallbacks it recovers from as warnings with a traceback attached.
     logging.getLogger("trimesh").setLevel(logging.ERROR)
+    warnings.showwarning = _one_line_warning
+    # numpy's "invalid value in divide" and the like are noise to a user: outputs are checked
+    # for NaNs before they are written, and a NaN result is an error of its own.
+    warnings.filterwarnings("ignore", category=RuntimeWarning, module="numpy")
+    debug = os.environ.get("CGEN_TOOL_DEBUG") not in (None, "", "0")
     try:
         cli.main(prog_name="cgen-tool", standalone_mode=False)
     except CgenError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {' '.join(str(exc).split())}", err=True)
         sys.exit(1)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)
+    except click.UsageError as exc:
+        click.echo(_usage_line(exc), err=True)
+        sys.exit(2)
     except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
+        click.echo(f"error: {' '.join(exc.format_message().split())}", err=True)
+        sys.exit(exc.exit_code or 1)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
         sys.exit(130)
+    except OSError as exc:   # disk full, read-only, a bad name: the file and the cause, not a traceback
+        if debug:
+            raise
+        where = exc.filename or "output"
+        click.echo(f"error: {where}: {exc.strerror or one_line(exc)}", err=True)
+        sys.exit(1)
+    except (Exception, RecursionError) as exc:
+        if debug:
+            raise
+        click.echo(f"error: internal error ({one_line(exc)}); please report it, with the traceback "
+                   "that CGEN_TOOL_DEBUG=1 shows", err=True)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

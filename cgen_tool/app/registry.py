@@ -46,6 +46,16 @@ def param(default: Any = dataclasses.MISSING, help: str = "", *, flags: Sequence
     return field(default=default, metadata=meta)   # immutable defaults only: tuples, not lists
 
 
+# Seeds reach numpy, torch and Python's hash-free derivations; numpy's legacy generators take
+# at most 32 bits, so that is every seed's range (a negative or a 70-bit seed was a traceback).
+MAX_SEED = 2**32 - 1
+
+
+def seed_param(help: str) -> Any:
+    """A ``--seed`` field: 0 by default, 0 to :data:`MAX_SEED`."""
+    return param(0, help, minimum=0, maximum=MAX_SEED)
+
+
 def choices_of(spec: dataclasses.Field) -> list[str] | None:
     choices = spec.metadata.get("choices")
     return list(choices() if callable(choices) else choices) if choices is not None else None

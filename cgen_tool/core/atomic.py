@@ -93,6 +93,10 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(temp, target)
+    except OSError as exc:   # disk full, quota, a read-only remount: the old file stays whole
+        temp.unlink(missing_ok=True)
+        raise CgenError(f"{target}: cannot write the file ({exc.strerror or exc}); any earlier file is "
+                        "kept as it was") from None
     except BaseException:
         temp.unlink(missing_ok=True)
         raise

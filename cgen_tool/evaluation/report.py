@@ -132,11 +132,12 @@ def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, Path | None]) -> di
 
 
 def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
-               cache: Path | None, cancel: CancelToken | None = None
+               cache: Path | None, cancel: CancelToken | None = None, failures: dict[str, str] | None = None
                ) -> Iterator[tuple[str, dict[str, object] | None]]:
     """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
-    without grasps): from ``cache`` where an earlier run stored it, else measured, by
-    ``workers`` one-thread processes when there are several."""
+    without grasps, or one whose measuring failed and is recorded in ``failures``): from
+    ``cache`` where an earlier run stored it, else measured, by ``workers`` one-thread
+    processes when there are several."""
     base = _measuring_digest() if cache is not None else b""
     items = list(items)
     known: dict[int, dict[str, object] | None] = {}
@@ -153,7 +154,11 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
     following = 0
     for j, outcome in in_order(executor.map_unordered(_measure_task, tasks, cancel), len(tasks)):
         if isinstance(outcome, Failure):
-            raise CgenError(f"{items[index_of[j]][0]}: measuring failed ({outcome.error})")
+            message = f"{items[index_of[j]][0]}: measuring failed ({outcome.error})"
+            if failures is None:
+                raise CgenError(message)
+            failures[items[index_of[j]][0]] = message
+            outcome = None
         known[index_of[j]] = outcome
         while following in known:
             yield items[following][0], known.pop(following)
@@ -164,7 +169,8 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
 
 def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
                      workers: int = 1, cache: Path | None = None, progress: Progress | None = None,
-                     cancel: CancelToken | None = None) -> dict[str, dict[str, float]]:
+                     cancel: CancelToken | None = None, failures: dict[str, str] | None = None
+                     ) -> dict[str, dict[str, float]]:
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
     ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
@@ -174,9 +180,11 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     object's measurements are stored there, keyed by its mesh, its grasps and the code
     and hand that measured them, so an interrupted evaluation resumes and a repeated one
     (the same validation grasps in two reports) costs nothing. ``progress`` sees each
-    object as its measurements come in.
+    object as its measurements come in. With ``failures``, an object whose measuring fails
+    is recorded there (name: one-line error) and the others are measured; without, it
+    stops the evaluation.
     """
-    results = _evaluated(items, simulate, workers, cache, cancel)
+    results = _evaluated(items, simulate, workers, cache, cancel, failures)
     if progress is not None:
         results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
@@ -187,7 +195,7 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
         pooled.append(result.pop("keypoints"))
         per_object[name] = result
     if not per_object:
-        raise CgenError("no grasps to evaluate")
+        raise CgenError(next(iter(failures.values())) if failures else "no grasps to evaluate")
     summary = metrics.summarise(per_object)
     diverse = metrics.informative_diversity(np.concatenate(pooled))
     if diverse is not None:
@@ -196,8 +204,13 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
 
 
 def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
-                    cache: Path | None = None, cancel: CancelToken | None = None) -> dict[str, dict[str, float]]:
-    """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`)."""
+                    cache: Path | None = None, cancel: CancelToken | None = None,
+                    failures: dict[str, str] | None = None) -> dict[str, dict[str, float]]:
+    """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`).
+
+    With ``failures``, an object folder that cannot be read (a corrupt mesh or grasp file,
+    grasps of another hand) is recorded there and the rest are measured; without, the
+    first such folder stops the evaluation before any measuring."""
     from exporters.params import read_params
 
     from cgen_tool.objects.loading import load_object
@@ -208,12 +221,19 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
         raise CgenError(f"{results_dir}: no object folders with {GRASPS_FILE} to evaluate")
     hand_for = hands_by_side(HandModel.builtin("right"))
     items = []
-    for folder in folders:   # all read and checked first, so a bad file stops eval before any measuring
-        grasps = read_params(folder / GRASPS_FILE)
-        for index, grasp in enumerate(grasps):
-            hand_for(grasp.side).check_fits(grasp, f"{folder / GRASPS_FILE}: grasp {index}")
-        items.append((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, grasps))
-    return evaluate_objects(items, simulate, workers, cache, progress, cancel)
+    for folder in folders:   # all read and checked first, so a bad file is found before any measuring
+        try:
+            grasps = read_params(folder / GRASPS_FILE)
+            for index, grasp in enumerate(grasps):
+                hand_for(grasp.side).check_fits(grasp, f"{folder / GRASPS_FILE}: grasp {index}")
+            items.append((folder.name, load_object(folder / OBJECT_FILE, units="m").mesh, grasps))
+        except CgenError as exc:
+            if failures is None:
+                raise
+            failures[folder.name] = str(exc)
+    if not items:
+        raise CgenError(next(iter(failures.values())) if failures else f"{results_dir}: nothing to evaluate")
+    return evaluate_objects(items, simulate, workers, cache, progress, cancel, failures)
 
 
 # The entropy's ceiling, as the tables print it beside the pooled figure.

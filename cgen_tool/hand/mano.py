@@ -369,6 +369,8 @@ def load_mano_asset(mano_dir: Path, side: str) -> HandAsset:
     mano_dir = Path(mano_dir)
     path = mano_dir / MANO_FILES[side]
     right_path = mano_dir / MANO_FILES["right"]
+    if mano_dir.is_file():
+        raise CgenError(f"{mano_dir}: is a file; --mano-dir takes the folder that holds {MANO_FILES['right']}")
     if not mano_dir.is_dir():
         raise CgenError(f"{path}: the MANO folder {mano_dir} does not exist")
     if not path.is_file():

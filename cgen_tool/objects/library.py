@@ -348,7 +348,7 @@ def build_object(spec: ObjectSpec) -> ObjectMesh:
         if spec.seed is None:
             raise CgenError(f"{spec.name}: a library entry needs a seed or a path")
         return make_object(spec.family, spec.seed)
-    loaded = load_object(spec.path, units="m")
+    loaded = load_object(spec.path, units="m", check_size=spec.extent is None)
     mesh = trimesh.Trimesh(loaded.mesh.vertices, loaded.mesh.faces, process=False)
     factor = 1.0
     if spec.extent is not None:

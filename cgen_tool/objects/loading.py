@@ -44,6 +44,9 @@ SUPPORTED_SUFFIXES = TRIMESH_SUFFIXES + USD_SUFFIXES
 # ten times too big; the nearest-ratio rule reads up to ~38 as cm and above as mm.
 PLAUSIBLE_EXTENT_M = (0.01, 1.0)
 TYPICAL_EXTENT_M = 0.12
+# Outside this a hand cannot grasp the object at all (a 1 km object made the contact map
+# empty, a 0.5 mm one made nonsense): an error naming the file and the units, not a warning.
+GRASPABLE_EXTENT_M = (0.001, 10.0)
 DETECTABLE_UNITS = ("m", "cm", "mm")
 # Below this ratio of smallest to largest bounding-box side the asset is flat: no
 # volume to grasp, and inside tests are meaningless.
@@ -67,11 +70,14 @@ class LoadedObject:
     is_watertight: bool
 
 
-def load_object(path: str | os.PathLike, units: str | None = None, max_faces: int = 1_000_000) -> LoadedObject:
+def load_object(path: str | os.PathLike, units: str | None = None, max_faces: int = 1_000_000,
+                check_size: bool = True) -> LoadedObject:
     """Read an object asset into metres; raise :class:`CgenError` naming the file on bad input.
 
     ``units`` is one of ``m``, ``cm``, ``mm``, ``in``, or None to use the file's own
-    declaration (USD) or else the size rule of :func:`detect_units`.
+    declaration (USD) or else the size rule of :func:`detect_units`. An object no hand can
+    grasp in those units (:data:`GRASPABLE_EXTENT_M`) is an error unless ``check_size`` is
+    off (for a caller that rescales it, as the object library does).
     """
     path = Path(path)
     if units is not None and units not in UNITS:
@@ -104,6 +110,15 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
         scale, detected = UNITS[unit_name], True
         notes.append(unit_note)
 
+    size_m = extent * scale
+    low, high = GRASPABLE_EXTENT_M
+    read_as = f"read in {unit_name}" + (" (the stage's metersPerUnit)" if declared is not None and units is None else "")
+    if check_size and not (low <= size_m <= high):
+        raise CgenError(f"{path}: the object is {size_m:.3g} m across {read_as}; a hand grasps objects of "
+                        f"{low * 1000:g} mm to {high:g} m: check the units (--units)")
+    if check_size and not detected and not (PLAUSIBLE_EXTENT_M[0] <= size_m <= PLAUSIBLE_EXTENT_M[1]):
+        notes.append(f"warning: the object is {size_m * 100:.3g} cm across {read_as}, unusual for a hand-held "
+                     "object; check the units")
     mesh = _cleaned(path, vertices * scale, faces)
     watertight = bool(mesh.is_watertight)
     if watertight:

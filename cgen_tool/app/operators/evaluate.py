@@ -16,8 +16,18 @@ class EvalParams:
     workers: int = param(1, "Objects measured at once, one process each.", minimum=1)
 
 
+@dataclass
+class EvalResult:
+    summary: dict[str, dict[str, float]]    # per object, and "overall"
+    failed: dict[str, str]                  # objects that could not be measured: one-line errors
+
+    @property
+    def exit_status(self) -> int:
+        return 3 if self.failed else 0
+
+
 @operator("eval", EvalParams)
-def evaluate(params: EvalParams, ctx: Context) -> dict[str, dict[str, float]]:
+def evaluate(params: EvalParams, ctx: Context) -> EvalResult:
     """Measure the grasps in a results folder: penetration volume, contact ratio,
     simulation displacement and diversity, per object and overall.
 
@@ -25,7 +35,8 @@ def evaluate(params: EvalParams, ctx: Context) -> dict[str, dict[str, float]]:
     a key of its mesh and grasps, so an interrupted or repeated run measures only what changed."""
     import json
 
-    from cgen_tool.core.atomic import atomic_write
+    from cgen_tool.core.atomic import atomic_write, check_replaceable_file
+    from cgen_tool.core.errors import CgenError
     from cgen_tool.core.paths import cache_dir
     from cgen_tool.evaluation.report import evaluate_folder, format_table
 
@@ -38,11 +49,20 @@ def evaluate(params: EvalParams, ctx: Context) -> dict[str, dict[str, float]]:
         finally:
             bar.close()
 
-    summary = evaluate_folder(params.results_dir, params.simulate, workers=params.workers,
-                              cache=cache_dir() / "evaluation", progress=watched, cancel=ctx.cancel)
-    ctx.log(format_table(summary))
     json_path = params.json or Path(params.results_dir) / "eval.json"
+    check_replaceable_file(json_path)
+    failed: dict[str, str] = {}
+    summary = evaluate_folder(params.results_dir, params.simulate, workers=params.workers,
+                              cache=cache_dir() / "evaluation", progress=watched, cancel=ctx.cancel, failures=failed)
+    ctx.log(format_table(summary))
+    for message in failed.values():
+        ctx.warn(f"failed: {message}")
+    document = {**summary, **({"failed": failed} if failed else {})}
+    try:
+        text = json.dumps(document, indent=1, allow_nan=False)
+    except ValueError:
+        raise CgenError(f"{params.results_dir}: a metric came out NaN or infinite; nothing written") from None
     with atomic_write(json_path, "w") as handle:
-        json.dump(summary, handle, indent=1)
-    ctx.log(f"wrote {json_path}")
-    return summary
+        handle.write(text + "\n")
+    ctx.log(f"wrote {json_path}" + (f"; {len(failed)} objects failed" if failed else ""))
+    return EvalResult(summary, failed)

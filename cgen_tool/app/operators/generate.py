@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, operator, param, seed_param
 from cgen_tool.core.presets import preset_names
 
 if TYPE_CHECKING:
@@ -28,12 +28,13 @@ class GenerationParams:
     samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
     side: str = param("right", "Which hand; 'both' alternates right and left samples.",
                       choices=("right", "left", "both"))
-    seed: int = param(0, "Seed of the samples.")
+    seed: int = seed_param("Seed of the samples.")
     lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
                              choices=("contact", "contact+part"))
     preset: str = param("balanced", "Solver quality.", choices=lambda: preset_names("solver"))
     candidates: float = param(3.0, "Solve this many times the samples and keep the grasps that hold the object "
-                                   "best in a drop test (1: keep every solved sample).", minimum=1.0)
+                                   "best in a drop test (1: keep every solved sample).", minimum=1.0,
+                              maximum=20.0)
     model: Path | None = param(None, "A trained model file [default: the shipped model].")
     units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
@@ -111,9 +112,8 @@ class BatchParams(GenerationParams):
 @operator("batch", BatchParams)
 def batch(params: BatchParams, ctx: Context) -> BatchSummary:
     """Generate (or export) grasps for every object in INPUT_DIR: a USD stage, meshes,
-    parameters and previews per object, and a manifest. Resumes where a previous run stopped.
-
-    Exit status: 0 all done, 3 some objects failed (see the manifest), 130 interrupted."""
+    parameters and previews per object, and a manifest. Resumes where a previous run stopped;
+    objects that fail are recorded in the manifest (exit status 3) while the rest go on."""
     from cgen_tool.app.batch import GenerateSource, ParamsSource, run_batch
     from cgen_tool.generation.pipeline import load_generator
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, operator, param, seed_param
 
 
 @dataclass(kw_only=True)
@@ -19,7 +19,7 @@ class GrabImportParams:
     max_per_sequence: int = param(20, "At most N grasps per sequence, spread evenly (0: no limit).", minimum=0)
     min_contact: int = param(20, "Object vertices the right hand must touch for a frame to count as a grasp.",
                              minimum=1)
-    seed: int = param(0, "Seed of the object surface samples.")
+    seed: int = seed_param("Seed of the object surface samples.")
     progress: bool = param(True, "Show a progress bar.")
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, operator, param, seed_param
 
 
 @dataclass(kw_only=True)
@@ -15,7 +15,7 @@ class MapsParams:
     out: Path = param(help="The maps cache to write (.npz), for cgen-tool train --data.")
     val_fraction: float = param(0.1, "Share of the objects held out for the validation loss.",
                                 minimum=0.0, maximum=0.5)
-    seed: int = param(0, "Seed of the object split.")
+    seed: int = seed_param("Seed of the object split.")
     mano: Path | None = param(None, "Folder with MANO_RIGHT.pkl, for datasets from grab-import.", dir_only=True)
 
 

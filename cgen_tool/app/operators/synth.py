@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, operator, param, seed_param
 from cgen_tool.core.errors import CgenError
 
 
@@ -20,7 +20,7 @@ class SynthParams:
                                      multiple=True)
     per_object: int = param(20, "Grasps to synthesise on each object.", minimum=1)
     workers: int = param(2, "Worker processes (one torch thread each).", minimum=1)
-    seed: int = param(0, "Seed of the run (each object's own seed derives from it and its name).")
+    seed: int = seed_param("Seed of the run (each object's own seed derives from it and its name).")
     templates: str | None = param(None, "Comma-separated grasp templates (default: all in presets/grasps/).")
     batch: int | None = param(None, "Hypotheses optimised together per object.", minimum=1)
     long_sim: bool = param(False, "Also simulate 1 s and store that displacement (about 0.5 s more per grasp).")
@@ -37,8 +37,18 @@ class SynthParams:
             raise CgenError("--objects named no objects")
 
 
+@dataclass
+class SynthResult:
+    manifest: dict[str, Any]   # the dataset's manifest.json, as written
+
+    @property
+    def exit_status(self) -> int:
+        """3 when any object of the dataset failed (recorded in the manifest), as for batch."""
+        return 3 if self.manifest["totals"]["failed"] else 0
+
+
 @operator("synth", SynthParams)
-def synth(params: SynthParams, ctx: Context) -> dict[str, Any]:
+def synth(params: SynthParams, ctx: Context) -> SynthResult:
     """Synthesise a training set: taxonomy templates closed onto objects, filtered for
     penetration, contact and stability; resumable, one object's failure never stops the rest."""
     from cgen_tool.synth.runner import synthesise_dataset
@@ -67,4 +77,4 @@ def synth(params: SynthParams, ctx: Context) -> dict[str, Any]:
     minutes = (time.perf_counter() - started) / 60.0
     ctx.log(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} grasps "
             f"in {params.out} ({minutes:.1f} min this run)")
-    return manifest
+    return SynthResult(manifest)

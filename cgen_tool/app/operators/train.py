@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, operator, param, seed_param
 
 MODEL_SIZES = ("cpu", "paper", "tiny")
 
@@ -18,7 +18,7 @@ class TrainParams:
     epochs: int = param(50, "Total epochs to reach (a resumed run trains the remainder).", minimum=1)
     batch_size: int = param(32, "Examples per optimisation step.", minimum=1)
     lr: float = param(1e-3, "Adam learning rate.", minimum=1e-12)
-    seed: int = param(0, "Seed of the initialisation and the batches.")
+    seed: int = seed_param("Seed of the initialisation and the batches.")
     points: int | None = param(None, "Train on a random subset of this many points per example (e.g. 1024: "
                                      "faster).", minimum=16)
     kl_warmup: float = param(10.0, "Epochs over which the KL weight rises linearly from 0 to 0.05.", minimum=0.0)
