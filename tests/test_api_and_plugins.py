@@ -57,7 +57,7 @@ def test_the_readme_example_runs(tmp_path, monkeypatch):
     ({"samples": 0}, "--samples: 0 must be between 1 and 1000"),
     ({"side": "up"}, "--side: 'up' is not one of right, left, both"),
     ({"preset": "slow"}, "--preset: 'slow' is not one of balanced, best, fast"),
-    ({"candidates": float("nan")}, "--candidates: nan must be at least 1.0"),
+    ({"candidates": float("nan")}, "--candidates: nan must be between 1.0 and 20.0"),
 ])
 def test_the_api_checks_parameters_before_any_work(values, needle, tmp_path):
     import cgen_tool

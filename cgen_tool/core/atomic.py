@@ -59,10 +59,8 @@ def check_replaceable_file(path: Path) -> None:
     (``--json /dev/full``), a folder, a socket or a link would replace the user's thing."""
     try:
         mode = os.lstat(path).st_mode
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):   # nothing there (a bad folder is the folder check's to name)
         return
-    except OSError as exc:
-        raise CgenError(f"{path}: cannot write here ({exc.strerror or exc})") from None
     if not stat.S_ISREG(mode):
         kind = ("a folder" if stat.S_ISDIR(mode) else "a link" if stat.S_ISLNK(mode)
                 else "a device or special file")

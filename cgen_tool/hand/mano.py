@@ -172,10 +172,10 @@ def _read_mano(path: Path) -> dict[str, np.ndarray]:
 
     n = sizes["V"]
     faces = arrays["f"]
-    if len(faces) < 4:   # a closed surface has at least four triangles; a faceless hand exports nothing visible
-        raise CgenError(f"{path}: f holds {len(faces)} faces; a MANO hand mesh has 1538")
     if faces.min(initial=0) < 0 or faces.max(initial=0) >= n:
         raise CgenError(f"{path}: f refers to vertices outside 0..{n - 1}")
+    if len(faces) < 4:   # a closed surface has at least four triangles; a faceless hand exports nothing visible
+        raise CgenError(f"{path}: f holds {len(faces)} faces; a MANO hand mesh has 1538")
     kintree = arrays["kintree_table"]
     if not (np.array_equal(kintree[1], np.arange(NUM_JOINTS)) and tuple(kintree[0, 1:]) == JOINT_PARENTS[1:]):
         raise CgenError(f"{path}: kintree_table is not MANO's hand skeleton (parents of joints 1..15 "

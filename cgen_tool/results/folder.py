@@ -230,10 +230,12 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
         if final.exists():
             final.rename(replaced)
         partial.rename(final)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(partial, ignore_errors=True)
         if replaced.exists() and not final.exists():
             replaced.rename(final)
+        if isinstance(exc, CgenError):   # name the file the user will look for, not the temporary folder
+            raise CgenError(str(exc).replace(str(partial), str(final))) from None
         raise
     shutil.rmtree(replaced, ignore_errors=True)
     return final

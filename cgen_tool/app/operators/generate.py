@@ -88,11 +88,11 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units)
-    if loaded.note:
-        ctx.warn(f"{params.object}: {loaded.note}")
     generate = Generator.load(params.model)
     out = ensure_writable_dir(params.out)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
+        if loaded.note:
+            ctx.warn(f"{params.object}: {loaded.note}")
         grasps = generate(loaded.mesh, params.request())
         ctx.cancel.raise_if_cancelled()
         folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)

@@ -66,6 +66,7 @@ def preview_images(meshes: list[RenderMesh], side: str = "right", width: int = 6
 def export_posed_hand(hand: HandModel, posed: HandPose, out_dir: Path, stem: str,
                       formats: tuple[str, ...] = MESH_FORMATS, preview: bool = True) -> list[Path]:
     """Write the posed hand as meshes and a two-view PNG preview; returns the written paths."""
+    import numpy as np
     from exporters.mesh import write_mesh
 
     from cgen_tool.core.atomic import ensure_writable_dir
@@ -74,9 +75,11 @@ def export_posed_hand(hand: HandModel, posed: HandPose, out_dir: Path, stem: str
     unknown = set(formats) - set(MESH_FORMATS)
     if unknown:
         raise CgenError(f"unknown mesh format(s) {sorted(unknown)} (known: {', '.join(MESH_FORMATS)})")
-    out_dir = ensure_writable_dir(out_dir)
     vertices = posed.vertices[0].detach().cpu().numpy()
     faces = hand.faces.cpu().numpy()
+    if not np.isfinite(vertices).all() or len(faces) == 0:
+        raise CgenError(f"{stem}: the posed hand has NaN or infinite vertices, or no faces; nothing written")
+    out_dir = ensure_writable_dir(out_dir)
     written = []
     for fmt in formats:
         path = out_dir / f"{stem}.{fmt}"
