@@ -10,7 +10,7 @@ TORCH   := torch==2.13.0
 # Shared libraries Open3D loads, and the Debian packages that provide them.
 SYSLIBS := libGL.so.1:libgl1 libEGL.so.1:libegl1 libgomp.so.1:libgomp1 libusb-1.0.so.0:libusb-1.0-0
 
-.PHONY: demo test test-blender bench sysdeps hand-asset dataset model clean
+.PHONY: demo test fuzz test-blender bench sysdeps hand-asset dataset model clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,10 @@ demo: $(STAMP) sysdeps
 
 test: $(STAMP) sysdeps
 	$(PY) -m pytest
+
+# The fuzz suite with ten times the examples `make test` runs (about ten minutes).
+fuzz: $(STAMP) sysdeps
+	CGEN_FUZZ_PROFILE=fuzz $(PY) -m pytest tests/test_fuzz.py -p no:warnings --hypothesis-show-statistics
 
 # Imports an exported stage with Blender's own USD importer (bpy 4.2 in .venv-blender).
 test-blender: $(STAMP) sysdeps

@@ -79,6 +79,14 @@ HandSource = Callable[[str], "HandModel"] | Mapping[str, "HandModel"]
 # -- settings -----------------------------------------------------------------------------
 
 
+# What an export target may ask for: a micrometre to a kilometre per unit (a stage in units of
+# 1e-300 m overflows every point to infinity), and timelines a DCC can scrub (a billion
+# approach frames is a file that never finishes).
+METERS_PER_UNIT_RANGE = (1e-6, 1e3)
+MAX_FPS = 1000.0
+MAX_FRAMES = 10_000
+
+
 @dataclass(frozen=True)
 class ExportSettings:
     """A resolved export target: units, up axis and timeline."""
@@ -133,12 +141,13 @@ def resolve_settings(preset: str | Mapping[str, Any], fps: float | None = None,
         raise CgenError(f"{source}: {exc}") from exc
     if settings.up_axis not in ("Y", "Z"):
         raise CgenError(f"{source}: upAxis must be 'Y' or 'Z', got {settings.up_axis!r}")
-    if not (np.isfinite(settings.meters_per_unit) and settings.meters_per_unit > 0):
-        raise CgenError(f"{source}: metersPerUnit must be a positive number")
-    if not (np.isfinite(settings.fps) and settings.fps > 0):
-        raise CgenError(f"{source}: fps must be a positive number")
-    if settings.approach_frames < 1 or settings.hold_frames < 0:
-        raise CgenError(f"{source}: approach_frames must be >= 1 and hold_frames >= 0")
+    low, high = METERS_PER_UNIT_RANGE
+    if not (np.isfinite(settings.meters_per_unit) and low <= settings.meters_per_unit <= high):
+        raise CgenError(f"{source}: metersPerUnit must be a number from {low:g} to {high:g}")
+    if not (np.isfinite(settings.fps) and 0 < settings.fps <= MAX_FPS):
+        raise CgenError(f"{source}: fps must be a number above 0 and at most {MAX_FPS:g}")
+    if not (1 <= settings.approach_frames <= MAX_FRAMES and 0 <= settings.hold_frames <= MAX_FRAMES):
+        raise CgenError(f"{source}: approach_frames must be 1 to {MAX_FRAMES} and hold_frames 0 to {MAX_FRAMES}")
     return settings
 
 

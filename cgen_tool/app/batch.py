@@ -25,7 +25,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from cgen_tool.core.atomic import ensure_writable_dir
-from cgen_tool.core.errors import CgenError
+from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_model_path
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
@@ -168,7 +168,7 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
         return ObjectRecord(input=str(job.path), status="failed", error=str(exc),
                             seconds=round(time.perf_counter() - start, 3))
     except Exception as exc:  # a bug or an unexpected file: record it, keep the batch going
-        return ObjectRecord(input=str(job.path), status="failed", error=f"{exc.__class__.__name__}: {exc}",
+        return ObjectRecord(input=str(job.path), status="failed", error=f"internal error ({one_line(exc)})",
                             seconds=round(time.perf_counter() - start, 3))
 
 

@@ -172,6 +172,7 @@ def check_publishable(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[
     reach = max(MAX_REACH_M, 2.0 * float(np.linalg.norm(high - low)))
     for k, grasp in enumerate(grasps):
         hand = hand_for(grasp.side)
+        hand.check_fits(grasp, f"grasp {k}")
         if hand.faces.numel() == 0:
             raise CgenError(f"grasp {k}: the {grasp.side} hand model has no faces")
         posed = hand.skin_grasp(grasp).vertices[0].double().numpy()
