@@ -51,13 +51,15 @@ class GenerateResult:
               mesh_format: str = "obj", previews: bool = True, exporters: tuple[str, ...] = ()) -> Path:
         """Write the results folder (``stage.usda``, ``grasps.json``, ``object.obj``, hand
         meshes, previews) at ``folder``, whole or not at all; returns it."""
+        from cgen_tool.core.lock import output_lock
         from cgen_tool.results.folder import ExportOptions, check_options, write_object_results
 
         folder = Path(folder)
         options = ExportOptions(export_preset=preset, stage_format=stage_format, mesh_format=mesh_format,
                                 previews=previews, exporters=tuple(exporters))
         check_options(options)
-        return write_object_results(folder.parent, folder.name, self.object, self.grasps, self.hand_for, options)
+        with output_lock(folder, inside=False):
+            return write_object_results(folder.parent, folder.name, self.object, self.grasps, self.hand_for, options)
 
 
 def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: str = "right", seed: int = 0,

@@ -426,3 +426,21 @@ def test_sigint_to_the_batch_main_process_stops_its_workers(tmp_path):
     folders = {p.name for p in out.iterdir() if p.is_dir()}
     assert folders == {name for name, r in records.items() if r["status"] == "done"}
     assert all(records[name]["grasps"] == 2 for name in folders)
+
+
+def test_usd_diagnostics_are_folded_into_one_warning_line(monkeypatch, capsys, tmp_path):
+    stage = tmp_path / "refbad.usda"
+    stage.write_text('#usda 1.0\n(\n    metersPerUnit = 0.01\n)\ndef Mesh "box" (\n    references = @./missing.usda@\n)\n'
+                     "{\n    int[] faceVertexCounts = [3, 3, 3, 3]\n"
+                     "    int[] faceVertexIndices = [0, 1, 2, 0, 1, 3, 0, 2, 3, 1, 2, 3]\n"
+                     "    point3f[] points = [(0, 0, 0), (6, 0, 0), (0, 6, 0), (0, 0, 6)]\n}\n")
+    from cgen_tool.core.errors import CgenWarning
+    from cgen_tool.objects.loading import load_object
+
+    with pytest.warns(CgenWarning) as caught:
+        loaded = load_object(stage)
+    assert loaded.units == "cm"
+    messages = [str(w.message) for w in caught]
+    assert messages == [f"{stage}: In </box>: Could not open asset @{tmp_path}/missing.usda@ for reference "
+                        f"introduced by @{stage}@</box>."]
+    assert "stage.cpp" not in capsys.readouterr().err

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from cgen_tool.core.errors import CgenError, one_line
+from cgen_tool.core.errors import CgenError, folded_native_warnings, one_line
 from cgen_tool.core.types import ObjectMesh
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -207,7 +207,8 @@ def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float
     from pxr import Usd, UsdGeom
 
     try:
-        stage = Usd.Stage.Open(str(path))
+        with folded_native_warnings(str(path)):
+            stage = Usd.Stage.Open(str(path))
     except Exception as exc:   # pxr raises Tf.ErrorException with a multi-line message
         raise CgenError(f"{path}: cannot read USD stage ({one_line(exc)})") from exc
     if stage is None:
