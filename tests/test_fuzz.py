@@ -266,7 +266,7 @@ def grasp_documents(draw, base: dict) -> dict | object:
     document = json.loads(json.dumps(base))
     for key in draw(st.lists(st.sampled_from(["format", "version", "layout", "grasps"]), max_size=1)):
         document[key] = draw(json_values)
-    if isinstance(document.get("grasps"), list) and document["grasps"]:
+    if isinstance(document.get("grasps"), list) and document["grasps"] and isinstance(document["grasps"][0], dict):
         record = document["grasps"][0]
         fields = {"side": st.sampled_from(["right", "left", "both", "", 1, None]),
                   "hand": st.sampled_from(["builtin", "mano", 3, None]),
@@ -277,7 +277,7 @@ def grasp_documents(draw, base: dict) -> dict | object:
                   "scores": st.dictionaries(st.text(max_size=4), json_values, max_size=3)}
         for name in draw(st.lists(st.sampled_from(sorted(fields)), max_size=3, unique=True)):
             record[name] = draw(fields[name])
-        if draw(st.booleans()):
+        if record and draw(st.booleans()):
             record.pop(draw(st.sampled_from(sorted(record))))
     return document
 

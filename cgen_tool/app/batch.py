@@ -158,9 +158,11 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
         loaded = load_object(job.path, units=job.units)
         grasps = source.grasps(loaded.mesh, job.name, worker)
         folder = write_object_results(out_dir, job.name, loaded.mesh, grasps, worker.hand_for, options)
-        scores = {}
+        scores = {}   # the mean of each score over the grasps that have it (a NaN score is "not measured")
         for key in sorted({k for g in grasps for k in g.scores}):
-            scores[key] = float(np.mean([g.scores[key] for g in grasps if key in g.scores]))
+            values = [float(g.scores[key]) for g in grasps if key in g.scores and np.isfinite(g.scores[key])]
+            if values:
+                scores[key] = float(np.mean(values))
         return ObjectRecord(input=str(job.path), status="done", grasps=len(grasps), scores=scores,
                             outputs=sorted(p.name for p in folder.iterdir()), units_note=loaded.note,
                             seconds=round(time.perf_counter() - start, 3))

@@ -30,6 +30,9 @@ def read_manifest(path: Path, format: str, what: str) -> dict[str, Any] | None:
 def write_manifest(path: Path, manifest: dict[str, Any]) -> None:
     """Stamp ``manifest`` with the time and write it atomically."""
     manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    try:
+        text = json.dumps(manifest, indent=1, allow_nan=False)   # a NaN would make it unreadable to strict readers
+    except ValueError as exc:
+        raise CgenError(f"{path}: the manifest holds a NaN or infinite value ({exc}); not written") from None
     with atomic_write(path, "w") as handle:
-        json.dump(manifest, handle, indent=1)
-        handle.write("\n")
+        handle.write(text + "\n")
