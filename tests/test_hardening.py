@@ -110,23 +110,45 @@ def test_the_lock_is_released_on_an_error_and_refuses_links_and_devices(tmp_path
 
 
 def test_two_concurrent_batches_on_one_out_complete_every_object_exactly_once(tmp_path):
-    inputs, params = make_inputs(tmp_path, 4, corrupt=False)
+    inputs, params = make_inputs(tmp_path, 6, corrupt=False)
     out = tmp_path / "out"
-    args = ("batch", str(inputs), "--out", str(out), "--source", str(params), *EXPORT_ONLY, "--wait")
+    args = ("batch", str(inputs), "--out", str(out), "--source", str(params), "--workers", "1", "--previews", "--wait")
     first, second = cgen(*args), cgen(*args)
     results = [p.communicate(timeout=300) for p in (first, second)]
     assert (first.returncode, second.returncode) == (0, 0), results
+    # whichever took the folder first did all six objects; the other then found them done
     logs = sorted(stdout for stdout, _ in results)
-    # one run did all four objects, the other waited for it and found them done
-    assert "0 done, 4 already done, 0 failed" in logs[0] and "4 done, 0 already done, 0 failed" in logs[1], logs
-    assert any("waiting for PID" in stderr for _, stderr in results)
+    assert "0 done, 6 already done, 0 failed" in logs[0] and "6 done, 0 already done, 0 failed" in logs[1], logs
     records = json.loads((out / "manifest.json").read_text())["objects"]
-    assert sorted(records) == [f"obj{k:02d}" for k in range(4)]
+    assert sorted(records) == [f"obj{k:02d}" for k in range(6)]
     for name, record in records.items():
         assert record["status"] == "done" and record["grasps"] == 2
         assert {"grasps.json", "object.obj", "stage.usda"} <= set(record["outputs"])
         assert is_results_folder(out / name)
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "obj00", "obj01", "obj02", "obj03"]
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] + [f"obj{k:02d}" for k in range(6)]
+
+
+def test_with_wait_a_second_run_waits_for_the_holder_then_resumes(tmp_path):
+    inputs, params = make_inputs(tmp_path, 2, corrupt=False)
+    out = tmp_path / "out"
+    holder = hold_lock(out, inside=True)
+    log = tmp_path / "stderr.txt"
+    with log.open("w") as stderr:
+        waiting = subprocess.Popen([sys.executable, "-m", "cgen_tool.app.cli", "batch", str(inputs), "--out", str(out),
+                                    "--source", str(params), *EXPORT_ONLY, "--wait"], stdout=subprocess.PIPE,
+                                   stderr=stderr, text=True)
+        deadline = time.monotonic() + 120
+        while f"waiting for PID {holder.pid}" not in log.read_text() and time.monotonic() < deadline:
+            assert waiting.poll() is None, log.read_text()
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert waiting.poll() is None and not (out / "manifest.json").exists()   # still waiting, nothing written
+        holder.kill()
+        holder.wait()
+        stdout, _ = waiting.communicate(timeout=120)
+    assert waiting.returncode == 0, log.read_text()
+    assert "2 done, 0 already done, 0 failed" in stdout
+    assert is_results_folder(out / "obj00") and is_results_folder(out / "obj01")
 
 
 def test_a_folder_no_manifest_line_vouches_for_is_made_again(tmp_path, monkeypatch, capsys):

@@ -33,8 +33,8 @@ from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.executor import Executor, Failure, local_executor
 from cgen_tool.core.lock import output_lock
 from cgen_tool.core.manifest import read_manifest, write_manifest
-from cgen_tool.results.folder import (ExportOptions, check_options, check_output_name, is_results_folder,
-                                     partial_folder, write_object_results)
+from cgen_tool.results.folder import (ExportOptions, check_options, check_output_name, check_replaceable,
+                                     is_results_folder, partial_folder, write_object_results)
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
@@ -155,6 +155,7 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
     worker = worker or _worker or Worker()
     start = time.perf_counter()
     try:
+        check_replaceable(out_dir / job.name)
         loaded = load_object(job.path, units=job.units)
         grasps = source.grasps(loaded.mesh, job.name, worker)
         folder = write_object_results(out_dir, job.name, loaded.mesh, grasps, worker.hand_for, options)

@@ -144,6 +144,10 @@ EXIT_STATUSES = """Exit status: 0 all done; 1 an error (one line on stderr: erro
 others done); 130 interrupted (Ctrl-C or kill: finished work is kept, rerun to go on)."""
 
 
+# numpy's floating-point complaints, attributed to whichever module did the arithmetic.
+NUMPY_NOISE = r"(invalid value|divide by zero|overflow|underflow) encountered|Mean of empty slice|Degrees of freedom"
+
+
 def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                       file: Any = None, line: str | None = None) -> None:
     """Warnings as one line a user reads (``warning: ...``), without the source line Python adds."""
@@ -171,7 +175,7 @@ def main() -> None:
     warnings.showwarning = _one_line_warning
     # numpy's "invalid value in divide" and the like are noise to a user: outputs are checked
     # for NaNs before they are written, and a NaN result is an error of its own.
-    warnings.filterwarnings("ignore", category=RuntimeWarning, module="numpy")
+    warnings.filterwarnings("ignore", category=RuntimeWarning, message=NUMPY_NOISE)
     debug = os.environ.get("CGEN_TOOL_DEBUG") not in (None, "", "0")
     try:
         cli.main(prog_name="cgen-tool", standalone_mode=False)
@@ -196,7 +200,7 @@ def main() -> None:
         where = exc.filename or "output"
         click.echo(f"error: {where}: {exc.strerror or one_line(exc)}", err=True)
         sys.exit(1)
-    except (Exception, RecursionError) as exc:
+    except Exception as exc:
         if debug:
             raise
         click.echo(f"error: internal error ({one_line(exc)}); please report it, with the traceback "

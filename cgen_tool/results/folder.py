@@ -145,8 +145,9 @@ def is_results_folder(path: Path) -> bool:
         return False
 
 
-def _check_replaceable(path: Path) -> None:
-    """Refuse to move aside anything at ``path`` but a results folder of the tool's own."""
+def check_replaceable(path: Path) -> None:
+    """Refuse to move aside anything at ``path`` but a results folder of the tool's own (before
+    the work that would go into it, and again before the rename)."""
     if (path.exists() or path.is_symlink()) and not is_results_folder(path):
         kind = ("a link" if path.is_symlink() else "a folder that is not a cgen-tool results folder"
                 if path.is_dir() else "a file" if path.is_file() else "a device or special file")
@@ -203,7 +204,7 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
     check_publishable(obj, grasps, hand_for)
     out_dir = ensure_writable_dir(out_dir)
     final = out_dir / name
-    _check_replaceable(final)
+    check_replaceable(final)
     partial = partial_folder(out_dir, name)
     replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
     for leftover in (partial, replaced):

@@ -81,7 +81,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     from cgen_tool.core.lock import output_lock
     from cgen_tool.generation.pipeline import Generator
     from cgen_tool.objects.loading import load_object
-    from cgen_tool.results.folder import check_options, output_name, write_object_results
+    from cgen_tool.results.folder import check_options, check_replaceable, output_name, write_object_results
 
     options = params.export_options()
     check_options(options)
@@ -91,6 +91,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     generate = Generator.load(params.model)
     out = ensure_writable_dir(params.out)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
+        check_replaceable(out / name)
         if loaded.note:
             ctx.warn(f"{params.object}: {loaded.note}")
         grasps = generate(loaded.mesh, params.request())
