@@ -15,8 +15,10 @@ failed object in ``manifest.json`` (rewritten atomically after each), so
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import shutil
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,11 +32,11 @@ from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_mo
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.cancel import CancelToken
-from cgen_tool.core.executor import Executor, Failure, local_executor
+from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, close_executor
 from cgen_tool.core.lock import output_lock
 from cgen_tool.core.manifest import read_manifest, write_manifest
 from cgen_tool.results.folder import (ExportOptions, check_options, check_output_name, check_replaceable,
-                                     is_results_folder, partial_folder, write_object_results)
+                                     is_results_folder, partial_folder, publish_files, write_object_results)
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cgen-tool.batch"
@@ -43,9 +45,12 @@ MANIFEST_VERSION = 1
 
 class GraspSource(Protocol):
     """Where a batch gets its grasps for an object. Must pickle (it travels to workers);
-    heavy state (models, solvers) goes in the worker's cache, built once per process."""
+    heavy state (models, solvers) goes in the worker's cache, built once per process.
+    ``files()`` are what a worker without this machine's files needs (sent once each)."""
 
     def describe(self) -> dict[str, Any]: ...
+
+    def files(self) -> dict[str, bytes]: ...
 
     def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]: ...
 
@@ -58,6 +63,9 @@ class ParamsSource:
 
     def describe(self) -> dict[str, Any]:
         return {"source": "params", "folder": str(self.folder)}
+
+    def files(self) -> dict[str, bytes]:
+        return {}
 
     def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]:
         from exporters.params import read_params
@@ -78,9 +86,38 @@ class GenerateSource:
     def describe(self) -> dict[str, Any]:
         return {"source": "generate", "model": str(self.model_path or default_model_path()), **asdict(self.request)}
 
+    def files(self) -> dict[str, bytes]:
+        """The model file, for workers that cannot read this machine's files."""
+        path = Path(self.model_path or default_model_path())
+        try:
+            return {"model": path.read_bytes()}
+        except OSError as exc:
+            raise CgenError(f"{path}: cannot read the model file ({exc.strerror or exc})") from None
+
     def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]:
-        generate = worker.cached(("generator", self.model_path), lambda: Generator.load(self.model_path, worker.hand_for))
+        model = worker.shipped.get("model", self.model_path)
+        generate = worker.cached(("generator", model), lambda: Generator.load(model, worker.hand_for))
         return generate(obj, self.request)
+
+
+@dataclass(frozen=True)
+class GivenGrasps:
+    """Grasps read on the driver, sent with the job (parameter files on a cluster), or why
+    they could not be read (raised after the object is loaded, as a local run would)."""
+
+    given: tuple[Grasp, ...]
+    error: str = ""
+
+    def describe(self) -> dict[str, Any]:
+        return {"source": "given"}
+
+    def files(self) -> dict[str, bytes]:
+        return {}
+
+    def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]:
+        if self.error:
+            raise CgenError(self.error)
+        return list(self.given)
 
 
 @dataclass(frozen=True)
@@ -88,6 +125,19 @@ class BatchJob:
     name: str
     path: Path
     units: str | None
+    input: str | None = None     # the path to record, where ``path`` is a worker's copy of it
+
+
+@dataclass(frozen=True)
+class ShippedJob:
+    """A job for a worker that cannot read this machine's files: the object file's bytes,
+    and, for parameter files, the grasps read here."""
+
+    name: str
+    input: str          # the object file's path on the driver, for the manifest
+    data: bytes
+    units: str | None
+    source: GraspSource | None = None   # None: the batch's own source
 
 
 @dataclass
@@ -127,8 +177,9 @@ class Worker:
     """What one worker process keeps between its jobs: hand models and whatever its
     grasp source caches (a model, a solver with its SDF grids)."""
 
-    def __init__(self) -> None:
+    def __init__(self, shipped: dict[str, Path] | None = None) -> None:
         self._cache: dict[Any, Any] = {}
+        self.shipped = shipped or {}       # files sent by the driver, by name ("model"), as local copies
 
     def cached(self, key: Any, build: Callable[[], Any]) -> Any:
         if key not in self._cache:
@@ -142,9 +193,16 @@ class Worker:
 _worker: Worker | None = None  # one per process, made by _init_worker
 
 
-def _init_worker() -> None:
+def _init_worker(shipped: dict[str, bytes] | None = None) -> None:
+    """A worker's start: the files the driver sent (``GraspSource.files()``) saved locally."""
     global _worker
-    _worker = Worker()
+    local: dict[str, Path] = {}
+    if shipped:
+        folder = Path(tempfile.mkdtemp(prefix="cgen-tool-worker-"))
+        for name, data in shipped.items():
+            (folder / name).write_bytes(data)
+            local[name] = folder / name
+    _worker = Worker(local)
 
 
 def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOptions,
@@ -153,29 +211,74 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
     from cgen_tool.objects.loading import load_object
 
     worker = worker or _worker or Worker()
+    shown = job.input or str(job.path)
     start = time.perf_counter()
     try:
         check_replaceable(out_dir / job.name)
         loaded = load_object(job.path, units=job.units)
-        grasps = source.grasps(loaded.mesh, job.name, worker)
-        folder = write_object_results(out_dir, job.name, loaded.mesh, grasps, worker.hand_for, options)
+        mesh = dataclasses.replace(loaded.mesh, source=shown)
+        grasps = source.grasps(mesh, job.name, worker)
+        folder = write_object_results(out_dir, job.name, mesh, grasps, worker.hand_for, options)
         scores = {}   # the mean of each score over the grasps that have it (a NaN score is "not measured")
         for key in sorted({k for g in grasps for k in g.scores}):
             values = [float(g.scores[key]) for g in grasps if key in g.scores and np.isfinite(g.scores[key])]
             if values:
                 scores[key] = float(np.mean(values))
-        return ObjectRecord(input=str(job.path), status="done", grasps=len(grasps), scores=scores,
-                            outputs=sorted(p.name for p in folder.iterdir()), units_note=loaded.note,
+        return ObjectRecord(input=shown, status="done", grasps=len(grasps), scores=scores,
+                            outputs=sorted(p.name for p in folder.iterdir()),
+                            units_note=loaded.note.replace(str(job.path), shown),
                             seconds=round(time.perf_counter() - start, 3))
     except CgenError as exc:
-        return ObjectRecord(input=str(job.path), status="failed", error=str(exc),
+        return ObjectRecord(input=shown, status="failed", error=str(exc).replace(str(job.path), shown),
                             seconds=round(time.perf_counter() - start, 3))
     except Exception as exc:  # a bug or an unexpected file: record it, keep the batch going
-        return ObjectRecord(input=str(job.path), status="failed", error=f"internal error ({one_line(exc)})",
+        return ObjectRecord(input=shown, status="failed", error=f"internal error ({one_line(exc)})",
                             seconds=round(time.perf_counter() - start, 3))
+
+
+def run_shipped_job(job: ShippedJob, source: GraspSource, options: ExportOptions,
+                    worker: Worker | None = None) -> tuple[ObjectRecord, dict[str, bytes]]:
+    """:func:`run_job` where the driver's files are out of reach: the object is written to a
+    temporary folder, and the results folder comes back as ``{relative path: bytes}``."""
+    with tempfile.TemporaryDirectory(prefix="cgen-tool-job-") as temp:
+        path = Path(temp) / "in" / f"{job.name}{Path(job.input).suffix}"
+        path.parent.mkdir()
+        path.write_bytes(job.data)
+        record = run_job(BatchJob(job.name, path, job.units, job.input), Path(temp) / "out", job.source or source,
+                         options, worker)
+        folder = Path(temp) / "out" / job.name
+        files = ({str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+                 if record.status == "done" else {})
+    return record, files
+
+
+def _shipped(job: BatchJob, source: GraspSource) -> ShippedJob:
+    """The job with its inputs read here; a :class:`CgenError` names what cannot be read."""
+    try:
+        data = job.path.read_bytes()
+    except OSError as exc:
+        raise CgenError(f"{job.path}: cannot read the object file ({exc.strerror or exc})") from None
+    given = None
+    if isinstance(source, ParamsSource):
+        try:
+            given = GivenGrasps(tuple(source.grasps(None, job.name, Worker())))
+        except CgenError as exc:
+            given = GivenGrasps((), str(exc))
+    return ShippedJob(job.name, str(job.path), data, job.units, given)
 
 
 # -- main side ------------------------------------------------------------------------
+
+def _published(out_dir: Path, job: BatchJob, record: ObjectRecord, files: dict[str, bytes]) -> ObjectRecord:
+    """A shipped job's results folder written here, whole or not at all; its record says which."""
+    if record.status != "done":
+        return record
+    try:
+        publish_files(out_dir, job.name, files)
+    except CgenError as exc:
+        return dataclasses.replace(record, status="failed", error=str(exc), outputs=[], grasps=0, scores={})
+    return record
+
 
 @dataclass
 class BatchSummary:
@@ -193,28 +296,37 @@ class BatchSummary:
 
 def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions = ExportOptions(),
               workers: int = 1, units: str | None = None, progress: Callable | None = None,
-              cancel: CancelToken | None = None, executor: Executor | None = None, wait: bool = False,
-              log: Callable[[str], None] | None = None) -> BatchSummary:
-    """Run (or resume) a batch; see the module docstring. ``executor`` defaults to a local
-    pool of ``workers`` processes; ``cancel`` stops the run between objects. The results
-    folder is locked for the run (:mod:`cgen_tool.core.lock`): another run on it makes this
-    one fail at once, or, with ``wait``, wait for it (``log`` says so) and then resume."""
+              cancel: CancelToken | None = None, executor: Executor | ExecutorChoice | None = None,
+              wait: bool = False, log: Callable[[str], None] | None = None) -> BatchSummary:
+    """Run (or resume) a batch; see the module docstring. ``executor`` is an executor, or a
+    choice of one (a local pool of ``workers`` processes by default, or Ray: then the
+    model goes to the workers once, each object's file goes with its task and its results
+    folder comes back, and this process writes everything). ``cancel`` stops the run
+    between objects. The results folder is locked for the run (:mod:`cgen_tool.core.lock`):
+    another run on it makes this one fail at once, or, with ``wait``, wait for it (``log``
+    says so) and then resume."""
     check_options(options)
     jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
     with output_lock(out_dir, inside=True, wait=wait, on_wait=log):
-        return _run_batch(jobs, Path(input_dir), out_dir, source, options, workers, units, progress, cancel,
-                          executor)
+        choice = (executor or ExecutorChoice()) if isinstance(executor, ExecutorChoice) or executor is None else None
+        if choice is not None:
+            executor = choice.build(workers, _init_worker, (source.files() if choice.kind != "local" else None,))
+        try:
+            return _run_batch(jobs, Path(input_dir), out_dir, source, options, workers, units, progress, cancel,
+                              executor)
+        finally:
+            if choice is not None:
+                close_executor(executor)
 
 
 def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions,
                workers: int, units: str | None, progress: Callable | None, cancel: CancelToken | None,
-               executor: Executor | None) -> BatchSummary:
+               executor: Executor) -> BatchSummary:
     manifest = read_manifest(out_dir / MANIFEST, MANIFEST_FORMAT, "batch") or {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "objects": {},
     }
-    executor = executor or local_executor(workers, _init_worker)
     manifest["input"] = str(Path(input_dir).resolve())
     manifest["settings"] = {**source.describe(), **asdict(options), "workers": executor.workers, "units": units}
     records = manifest["objects"]
@@ -233,16 +345,30 @@ def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: Gra
             records.pop(job.name, None)
             todo.append(job)
     had_folder = {job.name for job in todo if (out_dir / job.name).exists()}   # kept whatever happens
+    if executor.shares_files:
+        tasks: list[Any] = todo
+        job_of = functools.partial(run_job, out_dir=out_dir, source=source, options=options)
+    else:   # a cluster: inputs travel with the tasks, results folders come back to be written here
+        tasks, shippable = [], []
+        for job in todo:
+            try:
+                tasks.append(_shipped(job, source))
+                shippable.append(job)
+            except CgenError as exc:
+                records[job.name] = asdict(ObjectRecord(input=str(job.path), status="failed", error=str(exc)))
+        todo = shippable
+        job_of = functools.partial(run_shipped_job, source=source, options=options)
     write_manifest(out_dir / MANIFEST, manifest)
 
     bar = progress(total=len(jobs), initial=skipped) if progress else None
     interrupted = False
-    job_of = functools.partial(run_job, out_dir=out_dir, source=source, options=options)
     try:
-        for index, outcome in executor.map_unordered(job_of, todo, cancel):
+        for index, outcome in executor.map_unordered(job_of, tasks, cancel):
             job = todo[index]
             if isinstance(outcome, Failure):
                 outcome = ObjectRecord(input=str(job.path), status="failed", error=outcome.error)
+            elif not executor.shares_files:
+                outcome = _published(out_dir, job, *outcome)
             records[job.name] = asdict(outcome)
             write_manifest(out_dir / MANIFEST, manifest)
             if bar is not None:

@@ -56,6 +56,7 @@ class Failure:
 
 class Executor(Protocol):
     workers: int
+    shares_files: bool     # whether tasks see the caller's files (a local pool) or not (a cluster)
 
     def map_unordered(self, function: Callable[[Task], Any], tasks: Sequence[Task],
                       cancel: CancelToken | None = None) -> Iterator[tuple[int, Any]]: ...
@@ -71,6 +72,7 @@ class SerialExecutor:
     runs once, in this process; with ``threads``, torch runs that many while the tasks run."""
 
     workers = 1
+    shares_files = True
 
     def __init__(self, initializer: Callable[..., None] | None = None, initargs: tuple = (),
                  threads: int | None = None) -> None:
@@ -123,6 +125,8 @@ class LocalPool:
 
     ``tasks_per_worker`` replaces a worker after that many tasks: a long synthesis run's
     workers grow by about 1 GB an hour otherwise."""
+
+    shares_files = True
 
     def __init__(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = (),
                  threads: int | None = None, tasks_per_worker: int | None = None) -> None:
@@ -202,6 +206,34 @@ def local_executor(workers: int, initializer: Callable[..., None] | None = None,
     if workers <= 1:
         return SerialExecutor(initializer, initargs, threads)
     return LocalPool(workers, initializer, initargs, threads, tasks_per_worker)
+
+
+@dataclass(frozen=True)
+class ExecutorChoice:
+    """Where a run's tasks go, as the user chose it: ``local`` (this machine's process pool)
+    or ``ray`` (a Ray cluster at ``address``: ``auto``, ``HOST:PORT``, or None for a private
+    runtime on this machine)."""
+
+    kind: str = "local"
+    address: str | None = None
+
+    def build(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = (),
+              threads: int | None = None, tasks_per_worker: int | None = None) -> Executor:
+        """The executor; on Ray, one worker per cluster CPU, one torch thread each."""
+        if self.kind == "local":
+            return local_executor(workers, initializer, initargs, threads, tasks_per_worker)
+        if self.kind == "ray":
+            from cgen_tool.core.ray_pool import RayPool
+
+            return RayPool(None, initializer, initargs, threads=1, address=self.address, cpus=workers)
+        raise ValueError(f"unknown executor {self.kind!r}")
+
+
+def close_executor(executor: Executor) -> None:
+    """Release what an executor holds between runs (a Ray connection it opened)."""
+    close = getattr(executor, "close", None)
+    if close is not None:
+        close()
 
 
 def in_order(outcomes: Iterator[tuple[int, Any]], count: int) -> Iterator[tuple[int, Any]]:

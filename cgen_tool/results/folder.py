@@ -23,6 +23,8 @@ finite, and each hand within reach of the object (:func:`check_publishable`).
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -30,7 +32,7 @@ from typing import Callable
 import numpy as np
 
 from cgen_tool.render import scene as render
-from cgen_tool.core.atomic import ensure_writable_dir
+from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
@@ -202,15 +204,7 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
         raise CgenError(f"{name}: no grasps to write")
     check_output_name(name, name)
     check_publishable(obj, grasps, hand_for)
-    out_dir = ensure_writable_dir(out_dir)
-    final = out_dir / name
-    check_replaceable(final)
-    partial = partial_folder(out_dir, name)
-    replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
-    for leftover in (partial, replaced):
-        _remove_leftover(leftover)
-    partial.mkdir()
-    try:
+    with _publishing(out_dir, name) as partial:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
         write_params(partial / GRASPS_FILE, grasps, extra={"object": obj.name, "source": obj.source})
         export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset)
@@ -229,6 +223,41 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
             render.write_gif(partial / "turntable.gif", frames, fps=12)
         for exporter in options.exporters:
             load_exporter(exporter)(partial, obj, grasps, hand_for)
+    return Path(out_dir) / name
+
+
+def publish_files(out_dir: Path, name: str, files: dict[str, bytes]) -> Path:
+    """A results folder made elsewhere (a cluster worker), ``{relative path: bytes}``, written
+    as :func:`write_object_results` writes one: whole or not at all, replacing only a
+    results folder. The files must hold a grasp file; paths may not leave the folder."""
+    if GRASPS_FILE not in files:
+        raise CgenError(f"{name}: the results that came back hold no {GRASPS_FILE}")
+    with _publishing(out_dir, name) as partial:
+        for relative, data in files.items():
+            target = partial / relative
+            if Path(relative).is_absolute() or ".." in Path(relative).parts:
+                raise CgenError(f"{name}: a returned file would leave the results folder ({relative})")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_write(target) as handle:
+                handle.write(data)
+    return Path(out_dir) / name
+
+
+@contextmanager
+def _publishing(out_dir: Path, name: str) -> Iterator[Path]:
+    """The temporary folder to fill; when the body ends, it takes the name ``name`` (an
+    earlier results folder moved aside and removed, or put back if the rename fails)."""
+    check_output_name(name, name)
+    out_dir = ensure_writable_dir(out_dir)
+    final = out_dir / name
+    check_replaceable(final)
+    partial = partial_folder(out_dir, name)
+    replaced = out_dir / f".{name}{REPLACED_SUFFIX}"
+    for leftover in (partial, replaced):
+        _remove_leftover(leftover)
+    partial.mkdir()
+    try:
+        yield partial
         if final.exists():
             final.rename(replaced)
         partial.rename(final)
@@ -240,4 +269,3 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
             raise CgenError(str(exc).replace(str(partial), str(final))) from None
         raise
     shutil.rmtree(replaced, ignore_errors=True)
-    return final
