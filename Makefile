@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
 # Each creates .venv when missing, installs torch==2.13.0 (CPU) first, then the package
-# with its dev extras, and the Debian libraries Open3D needs.
+# with its dev and ray extras, and the Debian libraries Open3D needs.
 
 VENV    ?= .venv
 PYTHON  ?= python3
@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,ray]"
 	@touch $@
 
 sysdeps:

@@ -56,6 +56,24 @@ def seed_param(help: str) -> Any:
     return param(0, help, minimum=0, maximum=MAX_SEED)
 
 
+@dataclass(kw_only=True)
+class ExecutorParams:
+    """Where the parallel work of ``batch``, ``synth`` and ``eval`` runs."""
+
+    executor: str = param("local", "Run on this machine's processes (--workers of them) or on a Ray cluster "
+                                   "(one worker per cluster CPU; pip install 'cgen-tool[ray]').",
+                          choices=("local", "ray"))
+    address: str | None = param(None, "With --executor ray: 'auto' (the cluster `ray start` began on this machine) "
+                                      "or HOST:PORT of a head [default: a private Ray runtime of --workers CPUs].")
+
+    def executor_choice(self) -> Any:
+        from cgen_tool.core.executor import ExecutorChoice
+
+        if self.address is not None and self.executor != "ray":
+            raise CgenError("--address needs --executor ray")
+        return ExecutorChoice(self.executor, self.address)
+
+
 def choices_of(spec: dataclasses.Field) -> list[str] | None:
     choices = spec.metadata.get("choices")
     return list(choices() if callable(choices) else choices) if choices is not None else None

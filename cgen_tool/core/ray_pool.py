@@ -55,8 +55,8 @@ def connect(address: str | None, cpus: int | None = None) -> bool:
                             "start one with `ray start --head --port PORT`") from None
     options: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        if address is None:
-            ray.init(num_cpus=cpus, **options)
+        if address is None:   # "local": a new runtime, even where `ray start` left one (or its traces)
+            ray.init(address="local", num_cpus=cpus, **options)
         else:
             ray.init(address=address, **options)
     except (ConnectionError, RuntimeError, ValueError) as exc:

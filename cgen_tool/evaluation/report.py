@@ -26,7 +26,7 @@ from cgen_tool.core import hand_layout, rotations
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError, CgenWarning
-from cgen_tool.core.executor import Failure, in_order, local_executor
+from cgen_tool.core.executor import ExecutorChoice, Failure, close_executor, in_order
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
 from cgen_tool.hand.asset import BUILTIN_ASSET
@@ -118,13 +118,17 @@ def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | 
     cannot be written is skipped). Run in the pool's workers, or here without one."""
     result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate)
     if path is not None:
-        try:
-            with atomic_write(path) as handle:
-                np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
-        except (OSError, CgenError) as exc:
-            warnings.warn(f"{path}: cannot store the evaluation ({exc}); it will be measured again next time",
-                          CgenWarning)
+        _store_result(path, result)
     return result
+
+
+def _store_result(path: Path, result: dict[str, object]) -> None:
+    try:
+        with atomic_write(path) as handle:
+            np.savez(handle, **{k: np.asarray(v) for k, v in result.items()})
+    except (OSError, CgenError) as exc:
+        warnings.warn(f"{path}: cannot store the evaluation ({exc}); it will be measured again next time",
+                      CgenWarning)
 
 
 def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, Path | None]) -> dict[str, object]:
@@ -132,51 +136,59 @@ def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, Path | None]) -> di
 
 
 def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
-               cache: Path | None, cancel: CancelToken | None = None, failures: dict[str, str] | None = None
-               ) -> Iterator[tuple[str, dict[str, object] | None]]:
+               cache: Path | None, cancel: CancelToken | None = None, failures: dict[str, str] | None = None,
+               executor: ExecutorChoice | None = None) -> Iterator[tuple[str, dict[str, object] | None]]:
     """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
     without grasps, or one whose measuring failed and is recorded in ``failures``): from
     ``cache`` where an earlier run stored it, else measured, by ``workers`` one-thread
-    processes when there are several."""
+    processes when there are several (or on the Ray cluster ``executor`` chooses, whose
+    workers cannot write this machine's cache: their results are stored here)."""
     base = _measuring_digest() if cache is not None else b""
     items = list(items)
     known: dict[int, dict[str, object] | None] = {}
-    tasks, index_of = [], []
+    tasks, paths, index_of = [], [], []
     for k, (name, obj, grasps) in enumerate(items):
         path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
         stored = _read_result(path) if path is not None else None
         if not grasps or stored is not None:
             known[k] = stored
         else:
-            tasks.append((obj, grasps, simulate, path))
+            tasks.append((obj, grasps, simulate))
+            paths.append(path)
             index_of.append(k)
-    executor = local_executor(workers, threads=1 if workers > 1 else None)
+    pool = (executor or ExecutorChoice()).build(workers, threads=1 if workers > 1 else None)
+    tasks = [(*task, path if pool.shares_files else None) for task, path in zip(tasks, paths)]
     following = 0
-    for j, outcome in in_order(executor.map_unordered(_measure_task, tasks, cancel), len(tasks)):
-        if isinstance(outcome, Failure):
-            message = f"{items[index_of[j]][0]}: measuring failed ({outcome.error})"
-            if failures is None:
-                raise CgenError(message)
-            failures[items[index_of[j]][0]] = message
-            outcome = None
-        known[index_of[j]] = outcome
-        while following in known:
-            yield items[following][0], known.pop(following)
-            following += 1
+    try:
+        for j, outcome in in_order(pool.map_unordered(_measure_task, tasks, cancel), len(tasks)):
+            if isinstance(outcome, Failure):
+                message = f"{items[index_of[j]][0]}: measuring failed ({outcome.error})"
+                if failures is None:
+                    raise CgenError(message)
+                failures[items[index_of[j]][0]] = message
+                outcome = None
+            elif not pool.shares_files and paths[j] is not None:
+                _store_result(paths[j], outcome)
+            known[index_of[j]] = outcome
+            while following in known:
+                yield items[following][0], known.pop(following)
+                following += 1
+    finally:
+        close_executor(pool)
     for k in sorted(known):
         yield items[k][0], known[k]
 
 
 def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
                      workers: int = 1, cache: Path | None = None, progress: Progress | None = None,
-                     cancel: CancelToken | None = None, failures: dict[str, str] | None = None
-                     ) -> dict[str, dict[str, float]]:
+                     cancel: CancelToken | None = None, failures: dict[str, str] | None = None,
+                     executor: ExecutorChoice | None = None) -> dict[str, dict[str, float]]:
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
     ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
     where :func:`metrics.informative_diversity` gives none).
 
-    ``workers`` > 1 measures objects in that many processes. With a ``cache`` folder each
+    ``workers`` > 1 measures objects in that many processes (``executor``: or on Ray). With a ``cache`` folder each
     object's measurements are stored there, keyed by its mesh, its grasps and the code
     and hand that measured them, so an interrupted evaluation resumes and a repeated one
     (the same validation grasps in two reports) costs nothing. ``progress`` sees each
@@ -184,7 +196,7 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     is recorded there (name: one-line error) and the others are measured; without, it
     stops the evaluation.
     """
-    results = _evaluated(items, simulate, workers, cache, cancel, failures)
+    results = _evaluated(items, simulate, workers, cache, cancel, failures, executor)
     if progress is not None:
         results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
@@ -205,7 +217,8 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
 
 def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
                     cache: Path | None = None, cancel: CancelToken | None = None,
-                    failures: dict[str, str] | None = None) -> dict[str, dict[str, float]]:
+                    failures: dict[str, str] | None = None, executor: ExecutorChoice | None = None
+                    ) -> dict[str, dict[str, float]]:
     """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`).
 
     With ``failures``, an object folder that cannot be read (a corrupt mesh or grasp file,
@@ -233,7 +246,7 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
             failures[folder.name] = str(exc)
     if not items:
         raise CgenError(next(iter(failures.values())) if failures else f"{results_dir}: nothing to evaluate")
-    return evaluate_objects(items, simulate, workers, cache, progress, cancel, failures)
+    return evaluate_objects(items, simulate, workers, cache, progress, cancel, failures, executor)
 
 
 # The entropy's ceiling, as the tables print it beside the pooled figure.

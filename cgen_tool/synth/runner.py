@@ -21,10 +21,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cgen_tool.core.atomic import ensure_writable_dir
+from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.executor import Executor, Failure, local_executor
+from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, close_executor
 from cgen_tool.core.lock import output_lock
 from cgen_tool.synth.store import (FORMAT, N_POINTS, build_mesh, differing_settings, object_seed, read_manifest,
                                    write_manifest, write_object)
@@ -55,15 +55,17 @@ def _worker_init(config: dict[str, Any], templates: list[str]) -> None:
     _WORKER["key"] = key
 
 
-def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) -> dict[str, Any]:
-    """Synthesise one object and write its file; never raises (errors come back as a record)."""
+def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int,
+                mesh_file: Path | None = None) -> dict[str, Any]:
+    """Synthesise one object and write its file; never raises (errors come back as a record).
+    ``mesh_file``: a local copy of the spec's file, where the spec's path is another machine's."""
     from cgen_tool.synth.synthesiser import SCORE_NAMES, SynthesisStats
 
     started = time.perf_counter()
     record: dict[str, Any] = {"name": spec["name"], "spec": spec}
     try:
         synth = _WORKER["synth"]
-        mesh = build_mesh(spec)
+        mesh = build_mesh({**spec, "path": str(mesh_file)} if mesh_file is not None else spec)
         own_seed = object_seed(seed, spec["name"])
         stats = SynthesisStats()
         results = synth.synthesise(mesh, per_object, seed=own_seed, stats=stats)
@@ -82,6 +84,33 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int) 
         record.update(status="failed", error=f"{exc.__class__.__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})")
     record["seconds"] = round(time.perf_counter() - started, 2)
     return record
+
+
+def _run_shipped_object(task: tuple[dict[str, Any], bytes | None], per_object: int, seed: int
+                        ) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """:func:`_run_object` on a worker without this machine's files: the spec's mesh file
+    comes as bytes, and the object's dataset file goes back as bytes."""
+    import tempfile
+
+    spec, data = task
+    with tempfile.TemporaryDirectory(prefix="cgen-tool-synth-") as temp:
+        mesh_file = None
+        if data is not None:
+            mesh_file = Path(temp) / Path(spec["path"]).name
+            mesh_file.write_bytes(data)
+        (Path(temp) / "out").mkdir()
+        record = _run_object(str(Path(temp) / "out"), spec, per_object, seed, mesh_file)
+        files = {p.name: p.read_bytes() for p in (Path(temp) / "out").iterdir() if p.is_file()}
+    return record, files
+
+
+def _shipped_task(spec: dict[str, Any]) -> tuple[dict[str, Any], bytes | None]:
+    if spec.get("kind") != "file":
+        return spec, None          # a library object: every worker builds it from its own copy
+    try:
+        return spec, Path(spec["path"]).read_bytes()
+    except OSError:
+        return spec, None          # the worker reports the file as unreadable, as a local run would
 
 
 def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
@@ -117,7 +146,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
                        retry_failed: bool = False, progress: bool | Callable[..., Any] = True,
                        log: Callable[[str], None] | None = None, command: str | None = None,
                        checkpoint: Path | None = None, checkpoint_every: int = 50,
-                       cancel: CancelToken | None = None, executor: Executor | None = None,
+                       cancel: CancelToken | None = None, executor: Executor | ExecutorChoice | None = None,
                        wait: bool = False) -> dict[str, Any]:
     """Synthesise ``per_object`` grasps on each object into ``out_dir``; resumes a previous run.
 
@@ -128,7 +157,9 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     restored first, and a shard is saved every ``checkpoint_every`` finished objects and
     at the end. ``progress``: True for a progress bar on stderr, or a factory of bars
     (``progress(total=, desc=, unit=)``, as tqdm). ``cancel`` stops the run between objects;
-    ``executor`` defaults to a local pool of ``workers`` one-thread processes. The folder is
+    ``executor`` defaults to a local pool of ``workers`` one-thread processes (an
+    :class:`~cgen_tool.core.executor.ExecutorChoice` of Ray: mesh files go with the tasks and
+    the objects' files come back to be written here). The folder is
     locked for the run (:mod:`cgen_tool.core.lock`): another run on it makes this one fail
     at once, or, with ``wait``, wait for it and then resume.
     """
@@ -142,7 +173,7 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
                 templates: list[str] | None, config: dict[str, Any] | None, retry_failed: bool,
                 progress: bool | Callable[..., Any], log: Callable[[str], None] | None, command: str | None,
                 checkpoint: Path | None, checkpoint_every: int, cancel: CancelToken | None,
-                executor: Executor | None) -> dict[str, Any]:
+                executor: Executor | ExecutorChoice | None) -> dict[str, Any]:
     from cgen_tool.synth.synthesiser import SynthesisConfig, template_names
 
     known = {f.name for f in fields(SynthesisConfig)}
@@ -230,14 +261,27 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
         if checkpoint is not None and unsaved >= checkpoint_every:
             save()
 
-    executor = executor or local_executor(workers, _worker_init, (full_config, names), threads=1,
-                                          tasks_per_worker=OBJECTS_PER_WORKER)
-    run_object = functools.partial(_run_object, str(out_dir), per_object=per_object, seed=seed)
+    choice = executor if isinstance(executor, ExecutorChoice) else None
+    built = executor is None or choice is not None
+    if built:
+        executor = (choice or ExecutorChoice()).build(workers, _worker_init, (full_config, names), threads=1,
+                                                      tasks_per_worker=OBJECTS_PER_WORKER)
+    if executor.shares_files:
+        run_object = functools.partial(_run_object, str(out_dir), per_object=per_object, seed=seed)
+        tasks: list[Any] = todo
+    else:   # a cluster: mesh files travel with the tasks, the dataset files come back to be written here
+        run_object = functools.partial(_run_shipped_object, per_object=per_object, seed=seed)
+        tasks = [_shipped_task(spec) for spec in todo]
     try:
-        for index, outcome in executor.map_unordered(run_object, todo, cancel):
+        for index, outcome in executor.map_unordered(run_object, tasks, cancel):
             if isinstance(outcome, Failure):
                 outcome = {"name": todo[index]["name"], "spec": todo[index], "status": "failed", "seconds": 0.0,
                            "error": outcome.error}
+            elif not executor.shares_files:
+                outcome, files = outcome
+                for name, data in files.items():
+                    with atomic_write(out_dir / Path(name).name) as handle:
+                        handle.write(data)
             finish(outcome)
             if cancel is not None:
                 cancel.raise_if_cancelled()
@@ -249,6 +293,8 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
         write_manifest(out_dir, manifest)
         if checkpoint is not None:
             save()
+        if built:
+            close_executor(executor)
     return manifest
 
 

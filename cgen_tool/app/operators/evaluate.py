@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.app.registry import Context, ExecutorParams, operator, param
 
 
 @dataclass(kw_only=True)
-class EvalParams:
+class EvalParams(ExecutorParams):
     results_dir: Path = param(help="A results folder of generate or batch.", argument=True)
     simulate: bool = param(True, "Run the pybullet stability test (0.15 s and 1 s); slower.")
     json: Path | None = param(None, "Where to write the metrics as JSON [default: RESULTS_DIR/eval.json].")
@@ -53,7 +53,8 @@ def evaluate(params: EvalParams, ctx: Context) -> EvalResult:
     check_replaceable_file(json_path)
     failed: dict[str, str] = {}
     summary = evaluate_folder(params.results_dir, params.simulate, workers=params.workers,
-                              cache=cache_dir() / "evaluation", progress=watched, cancel=ctx.cancel, failures=failed)
+                              cache=cache_dir() / "evaluation", progress=watched, cancel=ctx.cancel, failures=failed,
+                              executor=params.executor_choice())
     ctx.log(format_table(summary))
     for message in failed.values():
         ctx.warn(f"failed: {message}")

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cgen_tool.app.registry import Context, operator, param, seed_param
+from cgen_tool.app.registry import Context, ExecutorParams, operator, param, seed_param
 from cgen_tool.core.presets import preset_names
 
 if TYPE_CHECKING:
@@ -102,7 +102,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
 
 
 @dataclass(kw_only=True)
-class BatchParams(GenerationParams):
+class BatchParams(GenerationParams, ExecutorParams):
     input_dir: Path = param(help="Folder of object files.", argument=True)
     out: Path = param(help="Results folder.")
     source: Path | None = param(None, "Export grasp parameter files (<name>.json or <name>/grasps.json) "
@@ -125,7 +125,7 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
         source = GenerateSource(params.request(), params.model)
     summary = run_batch(params.input_dir, params.out, source, params.export_options(), params.workers, params.units,
                         progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel,
-                        wait=params.wait, log=ctx.warn)
+                        executor=params.executor_choice(), wait=params.wait, log=ctx.warn)
     ctx.log(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
             f"manifest: {summary.manifest}")
     if summary.interrupted:

@@ -8,12 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cgen_tool.app.registry import Context, operator, param, seed_param
+from cgen_tool.app.registry import Context, ExecutorParams, operator, param, seed_param
 from cgen_tool.core.errors import CgenError
 
 
 @dataclass(kw_only=True)
-class SynthParams:
+class SynthParams(ExecutorParams):
     out: Path = param(help="Dataset folder; an existing one is resumed.", dir_only=True)
     objects: tuple[str, ...] = param(help="train | val | train:N (N spread over the families) | a library entry "
                                           "(bottle/7) | a mesh file | a folder of mesh files. Repeat for more.",
@@ -72,7 +72,8 @@ def synth(params: SynthParams, ctx: Context) -> SynthResult:
                                   workers=params.workers, templates=names, config=config,
                                   retry_failed=params.retry_failed, log=ctx.warn, checkpoint=params.checkpoint,
                                   checkpoint_every=params.checkpoint_every, command=command,
-                                  progress=ctx.progress, cancel=ctx.cancel, wait=params.wait)
+                                  progress=ctx.progress, cancel=ctx.cancel,
+                                  executor=params.executor_choice(), wait=params.wait)
     totals = manifest["totals"]
     minutes = (time.perf_counter() - started) / 60.0
     ctx.log(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} grasps "

@@ -1,0 +1,94 @@
+"""Benchmark: the same batch on the local pool and on Ray, with 1 and 2 worker CPUs, same run.
+
+    python bench/ray_batch.py [--objects 6] [--samples 4] [--address HOST:PORT]
+
+The batch generates ``--samples`` grasps (fast solver, no extra candidates, no previews)
+on each of ``--objects`` library objects written as OBJ files, as ``cgen-tool batch``
+does. Each configuration is one cold run, as a user's command is: its wall time includes
+starting the workers (and, for Ray, the runtime). Printed per configuration: wall seconds,
+objects an hour, and the ratio to the local pool of the same size. Then the Ray overhead
+per task, from runs of 20 and 220 tasks that do nothing, against the local pool's: what the driver and
+Ray add to every object, whatever its work. Without ``--address`` Ray runs a private
+runtime of the configuration's CPUs on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import trimesh
+
+
+def _nothing(task: int) -> int:
+    return task
+
+
+def batch_seconds(inputs: Path, out: Path, workers: int, executor, samples: int) -> float:
+    from cgen_tool.app.batch import GenerateSource, run_batch
+    from cgen_tool.generation.pipeline import GenerateRequest
+    from cgen_tool.results.folder import ExportOptions
+
+    source = GenerateSource(GenerateRequest(samples=samples, preset="fast", candidates=1.0))
+    started = time.perf_counter()
+    summary = run_batch(inputs, out, source, ExportOptions(previews=False), workers=workers, executor=executor)
+    assert summary.failed == 0 and summary.done > 0, summary
+    return time.perf_counter() - started
+
+
+def _run_seconds(executor, tasks: int) -> float:
+    started = time.perf_counter()
+    assert len(list(executor.map_unordered(_nothing, list(range(tasks))))) == tasks
+    return time.perf_counter() - started
+
+
+def per_task_overhead_s(executor, few: int = 20, many: int = 220) -> float:
+    """Seconds a task costs beyond its work, whatever starting the workers costs: the slope
+    between a run of ``few`` and one of ``many`` empty tasks."""
+    return (_run_seconds(executor, many) - _run_seconds(executor, few)) / (many - few)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--objects", type=int, default=6)
+    parser.add_argument("--samples", type=int, default=4)
+    parser.add_argument("--address", default=None, help="a running Ray cluster instead of a private runtime")
+    args = parser.parse_args()
+
+    from cgen_tool.core.executor import ExecutorChoice, LocalPool, close_executor
+    from cgen_tool.core.ray_pool import RayPool
+    from cgen_tool.objects.library import build_object, library
+
+    root = Path(tempfile.mkdtemp(prefix="cgen-bench-ray-"))
+    inputs = root / "in"
+    inputs.mkdir()
+    for entry in library("val")[: args.objects]:
+        mesh = build_object(entry)
+        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(inputs / f"{entry.name.replace('/', '_')}.obj")
+
+    rows = []
+    for cpus in (1, 2):
+        local = batch_seconds(inputs, root / f"local{cpus}", cpus, ExecutorChoice("local"), args.samples)
+        ray = batch_seconds(inputs, root / f"ray{cpus}", cpus, ExecutorChoice("ray", args.address), args.samples)
+        rows.append((cpus, local, ray))
+    print(f"batch of {args.objects} objects, {args.samples} grasps each (fast solver), one cold run each:")
+    print(f"{'CPUs':>4} {'local s':>8} {'local obj/h':>11} {'ray s':>7} {'ray obj/h':>9} {'ray/local':>9}")
+    for cpus, local, ray in rows:
+        print(f"{cpus:>4} {local:8.1f} {3600 * args.objects / local:11.0f} {ray:7.1f} "
+              f"{3600 * args.objects / ray:9.0f} {ray / local:9.2f}")
+
+    pool = LocalPool(2, threads=1)
+    local_task = per_task_overhead_s(pool)
+    ray_pool = RayPool(2, address=args.address, cpus=2)
+    try:
+        ray_task = per_task_overhead_s(ray_pool)
+    finally:
+        close_executor(ray_pool)
+    print(f"per-task overhead (empty tasks, 2 workers): local pool {local_task * 1000:.1f} ms, "
+          f"Ray {ray_task * 1000:.1f} ms, ratio {ray_task / local_task:.2f}")
+
+
+if __name__ == "__main__":
+    main()
