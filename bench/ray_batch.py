@@ -6,9 +6,10 @@ The batch generates ``--samples`` grasps (fast solver, no extra candidates, no p
 on each of ``--objects`` library objects written as OBJ files, as ``cgen-tool batch``
 does. Each configuration is one cold run, as a user's command is: its wall time includes
 starting the workers (and, for Ray, the runtime). Printed per configuration: wall seconds,
-objects an hour, and the ratio to the local pool of the same size. Then the Ray overhead
-per task, from runs of 20 and 220 tasks that do nothing, against the local pool's: what the driver and
-Ray add to every object, whatever its work. Without ``--address`` Ray runs a private
+objects an hour, and the ratio to the local pool of the same size. Then the driver's
+time per task, from 400 tasks that do nothing, against the local pool's: what the driver
+and Ray add to every object, whatever its work, and so the most tasks an hour one driver
+can hand out. Without ``--address`` Ray runs a private
 runtime of the configuration's CPUs on this machine.
 """
 
@@ -26,28 +27,43 @@ def _nothing(task: int) -> int:
     return task
 
 
-def batch_seconds(inputs: Path, out: Path, workers: int, executor, samples: int) -> float:
+class Stopwatch:
+    """A progress bar that notes when each object finishes."""
+
+    def __init__(self, **_: object) -> None:
+        self.times: list[float] = []
+
+    def update(self, n: int = 1) -> None:
+        self.times.append(time.perf_counter())
+
+    def set_postfix_str(self, text: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def batch_seconds(inputs: Path, out: Path, workers: int, executor, samples: int) -> tuple[float, float]:
+    """(wall seconds of the cold run, seconds between objects once the workers run)."""
     from cgen_tool.app.batch import GenerateSource, run_batch
     from cgen_tool.generation.pipeline import GenerateRequest
     from cgen_tool.results.folder import ExportOptions
 
     source = GenerateSource(GenerateRequest(samples=samples, preset="fast", candidates=1.0))
+    watch = Stopwatch()
     started = time.perf_counter()
-    summary = run_batch(inputs, out, source, ExportOptions(previews=False), workers=workers, executor=executor)
+    summary = run_batch(inputs, out, source, ExportOptions(previews=False), workers=workers, executor=executor,
+                        progress=lambda **_: watch)
     assert summary.failed == 0 and summary.done > 0, summary
-    return time.perf_counter() - started
+    steady = (watch.times[-1] - watch.times[0]) / max(1, len(watch.times) - 1)
+    return time.perf_counter() - started, steady
 
 
-def _run_seconds(executor, tasks: int) -> float:
-    started = time.perf_counter()
-    assert len(list(executor.map_unordered(_nothing, list(range(tasks))))) == tasks
-    return time.perf_counter() - started
-
-
-def per_task_overhead_s(executor, few: int = 20, many: int = 220) -> float:
-    """Seconds a task costs beyond its work, whatever starting the workers costs: the slope
-    between a run of ``few`` and one of ``many`` empty tasks."""
-    return (_run_seconds(executor, many) - _run_seconds(executor, few)) / (many - few)
+def per_task_overhead_s(executor, tasks: int = 400) -> float:
+    """The driver's seconds per task, whatever starting the workers costs: empty tasks, timed
+    from the first outcome to the last."""
+    times = [time.perf_counter() for _ in executor.map_unordered(_nothing, list(range(tasks)))]
+    return (times[-1] - times[0]) / (tasks - 1)
 
 
 def main() -> None:
@@ -73,21 +89,22 @@ def main() -> None:
         local = batch_seconds(inputs, root / f"local{cpus}", cpus, ExecutorChoice("local"), args.samples)
         ray = batch_seconds(inputs, root / f"ray{cpus}", cpus, ExecutorChoice("ray", args.address), args.samples)
         rows.append((cpus, local, ray))
-    print(f"batch of {args.objects} objects, {args.samples} grasps each (fast solver), one cold run each:")
-    print(f"{'CPUs':>4} {'local s':>8} {'local obj/h':>11} {'ray s':>7} {'ray obj/h':>9} {'ray/local':>9}")
-    for cpus, local, ray in rows:
-        print(f"{cpus:>4} {local:8.1f} {3600 * args.objects / local:11.0f} {ray:7.1f} "
-              f"{3600 * args.objects / ray:9.0f} {ray / local:9.2f}")
+    print(f"batch of {args.objects} objects, {args.samples} grasps each (fast solver), one cold run each; "
+          "'steady' is the time between finished objects once the workers run:")
+    print(f"{'CPUs':>4} {'local s':>8} {'steady s':>8} {'ray s':>7} {'steady s':>8} {'ray/local':>9} "
+          f"{'steady ray/local':>16} {'ray obj/h':>9}")
+    for cpus, (local, local_steady), (ray, ray_steady) in rows:
+        print(f"{cpus:>4} {local:8.1f} {local_steady:8.2f} {ray:7.1f} {ray_steady:8.2f} {ray / local:9.2f} "
+              f"{ray_steady / local_steady:16.2f} {3600 / ray_steady:9.0f}")
 
-    pool = LocalPool(2, threads=1)
-    local_task = per_task_overhead_s(pool)
+    local_task = per_task_overhead_s(LocalPool(2, threads=1))
     ray_pool = RayPool(2, address=args.address, cpus=2)
     try:
         ray_task = per_task_overhead_s(ray_pool)
     finally:
         close_executor(ray_pool)
-    print(f"per-task overhead (empty tasks, 2 workers): local pool {local_task * 1000:.1f} ms, "
-          f"Ray {ray_task * 1000:.1f} ms, ratio {ray_task / local_task:.2f}")
+    print(f"driver time per task (400 empty tasks, 2 workers): local pool {local_task * 1000:.2f} ms, "
+          f"Ray {ray_task * 1000:.2f} ms, ratio {ray_task / local_task:.2f}")
 
 
 if __name__ == "__main__":

@@ -80,16 +80,24 @@ def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: st
     return GenerateResult(mesh, generator(mesh, params.request()), generator.hand_for)
 
 
-def evaluate(results: str | os.PathLike | GenerateResult, simulate: bool = True, workers: int = 1
-             ) -> dict[str, dict[str, float]]:
+def evaluate(results: str | os.PathLike | GenerateResult, simulate: bool = True, workers: int = 1,
+             executor: str = "local", address: str | None = None) -> dict[str, dict[str, float]]:
     """The literature's metrics (penetration, contact, drop-test displacement, diversity):
-    over a results folder of ``generate``/``batch``, or over a :class:`GenerateResult`."""
+    over a results folder of ``generate``/``batch``, or over a :class:`GenerateResult`.
+    ``executor="ray"`` measures on a Ray cluster (``address``: ``auto`` or ``HOST:PORT``;
+    None starts a private runtime of ``workers`` CPUs). Batches and synthesis run on Ray
+    through their operators: ``cgen_tool.operators["batch"](..., executor="ray")``."""
+    from cgen_tool.core.executor import ExecutorChoice
     from cgen_tool.evaluation.report import evaluate_folder, evaluate_objects
 
+    if executor not in ("local", "ray"):
+        raise CgenError(f"executor must be 'local' or 'ray', got {executor!r}")
+    choice = ExecutorChoice(executor, address)
     if isinstance(results, GenerateResult):
         if not results.grasps:
             raise CgenError("no grasps to evaluate")
-        return evaluate_objects([(results.object.name, results.object, results.grasps)], simulate, workers)
-    return evaluate_folder(Path(results), simulate, workers=workers)
+        return evaluate_objects([(results.object.name, results.object, results.grasps)], simulate, workers,
+                                executor=choice)
+    return evaluate_folder(Path(results), simulate, workers=workers, executor=choice)
 
 

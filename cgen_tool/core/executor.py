@@ -62,6 +62,16 @@ class Executor(Protocol):
                       cancel: CancelToken | None = None) -> Iterator[tuple[int, Any]]: ...
 
 
+def after_crash(index: int, crashes: Counter[int], queue: list[int]) -> Failure | None:
+    """Count a worker's death while running task ``index``: queue the task to run again
+    (None), or, after :data:`MAX_CRASHES` deaths, give it up (its :class:`Failure`)."""
+    crashes[index] += 1
+    if crashes[index] < MAX_CRASHES:
+        queue.insert(0, index)
+        return None
+    return Failure("the worker process died while running this task")
+
+
 def threads_per_worker(workers: int) -> int:
     """The machine's cores shared out among ``workers`` processes, at least one each."""
     return max(1, (os.cpu_count() or 1) // max(1, workers))
@@ -169,11 +179,9 @@ class LocalPool:
                             outcome = future.result()
                         except BrokenProcessPool:
                             broken = True
-                            crashes[index] += 1
-                            if crashes[index] < MAX_CRASHES:
-                                queue.insert(0, index)
+                            outcome = after_crash(index, crashes, queue)
+                            if outcome is None:
                                 continue
-                            outcome = Failure("the worker process died while running this task")
                         except Exception as exc:
                             outcome = Failure.of(exc)
                         yield index, outcome

@@ -23,7 +23,7 @@ from typing import Any
 
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError, one_line
-from cgen_tool.core.executor import MAX_CRASHES, POLL_S, Failure, Task
+from cgen_tool.core.executor import POLL_S, Failure, Task, after_crash
 
 CONNECT_TIMEOUT_S = 10.0
 INSTALL_HINT = "Ray is not installed: pip install 'cgen-tool[ray]' (or pip install ray)"
@@ -101,7 +101,7 @@ class RayPool:
     def map_unordered(self, function: Callable[[Task], Any], tasks: Sequence[Task],
                       cancel: CancelToken | None = None) -> Iterator[tuple[int, Any]]:
         ray = import_ray()
-        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError
+        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RaySystemError, RayTaskError
 
         actor_class = ray.remote(num_cpus=self.threads, max_restarts=0)(_Worker)
         shared = ray.put(self._initargs)       # once into the object store, for every actor
@@ -115,7 +115,11 @@ class RayPool:
                 while queue and idle:
                     index, actor = queue.pop(0), idle.pop()
                     running[actor.run.remote(function_ref, tasks[index])] = (index, actor)
-                finished, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
+                try:
+                    finished, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
+                except (ConnectionError, RaySystemError) as exc:   # the cluster went away under us
+                    raise CgenError(f"lost the connection to the Ray cluster ({one_line(exc)}); what finished is "
+                                    "recorded: run the same command again to go on") from None
                 if cancel is not None:
                     cancel.raise_if_cancelled()
                 for ref in finished:
@@ -125,11 +129,9 @@ class RayPool:
                     except (RayActorError, ActorDiedError, ActorUnavailableError):
                         ray.kill(actor)
                         idle.append(actor_class.remote(self._initializer, shared, self.threads))
-                        crashes[index] += 1
-                        if crashes[index] < MAX_CRASHES:
-                            queue.insert(0, index)
+                        outcome = after_crash(index, crashes, queue)
+                        if outcome is None:
                             continue
-                        outcome = Failure("the worker process died while running this task")
                     except RayTaskError as exc:
                         idle.append(actor)
                         cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
@@ -139,4 +141,7 @@ class RayPool:
                     yield index, outcome
         finally:
             for actor in idle + [actor for _, actor in running.values()]:
-                ray.kill(actor)
+                try:
+                    ray.kill(actor)
+                except Exception:   # a cluster already gone has nothing left to stop
+                    pass
