@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import shutil
 import tempfile
 import time
@@ -26,7 +27,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from cgen_tool.core.atomic import ensure_writable_dir
+from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_model_path
 from cgen_tool.core.types import Grasp, ObjectMesh
@@ -194,14 +195,16 @@ _worker: Worker | None = None  # one per process, made by _init_worker
 
 
 def _init_worker(shipped: dict[str, bytes] | None = None) -> None:
-    """A worker's start: the files the driver sent (``GraspSource.files()``) saved locally."""
+    """A worker's start: the files the driver sent (``GraspSource.files()``) saved locally,
+    named by their content, so that runs after the first reuse the copy rather than pile up."""
     global _worker
     local: dict[str, Path] = {}
-    if shipped:
-        folder = Path(tempfile.mkdtemp(prefix="cgen-tool-worker-"))
-        for name, data in shipped.items():
-            (folder / name).write_bytes(data)
-            local[name] = folder / name
+    for name, data in (shipped or {}).items():
+        path = Path(tempfile.gettempdir()) / "cgen-tool-shipped" / f"{hashlib.sha256(data).hexdigest()[:20]}-{name}"
+        if not path.is_file() or path.stat().st_size != len(data):
+            with atomic_write(path) as handle:
+                handle.write(data)
+        local[name] = path
     _worker = Worker(local)
 
 
