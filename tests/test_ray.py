@@ -162,9 +162,16 @@ def test_a_batch_against_a_head_started_with_ray_start(tmp_path):
         assert done.returncode == 3, done.stderr            # the corrupt file failed, the others are done
         found = records(tmp_path / "out")
         assert [found[n]["status"] for n in ("obj00", "obj01", "broken")] == ["done", "done", "failed"]
-    finally:
-        os.killpg(head.pid, signal.SIGTERM)                  # `ray start --block` stops its cluster as it exits
+    finally:   # the head's processes share its process group; SIGTERM would take `ray start` 40 s to honour
+        os.killpg(head.pid, signal.SIGKILL)
         head.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(head.pid, signal.SIGKILL)          # whatever of the cluster is still alive
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
 
 
 def test_an_unreachable_address_is_one_line_within_30_s(tmp_path):
