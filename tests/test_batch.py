@@ -16,6 +16,8 @@ import pytest
 import trimesh
 from pxr import Usd, UsdSkel
 
+from cli_run import assert_one_line_error, run_cli
+
 from cgen_tool.app.batch import ParamsSource, run_batch
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp
@@ -265,3 +267,18 @@ def test_cancel_from_another_thread_keeps_finished_objects_and_no_half_objects(t
     assert on_disk == sorted(["manifest.json", *records])      # no .partial folder, no unrecorded object
     for name in records:
         assert (out / name / "grasps.json").exists() and (out / name / "stage.usda").exists()
+
+
+def test_timeline_options_reach_the_stage(monkeypatch, capsys, tmp_path):
+    inputs, params = make_inputs(tmp_path, 1, corrupt=False)
+    out = tmp_path / "out"
+    code, _, err = run_cli(monkeypatch, capsys, "batch", str(inputs), "--out", str(out), "--source", str(params),
+                           "--no-previews", "--workers", "1", "--fps", "30", "--approach-frames", "40",
+                           "--hold-frames", "5")
+    assert code == 0, err
+    stage = Usd.Stage.Open(str(out / "obj00" / "stage.usda"))
+    assert stage.GetTimeCodesPerSecond() == 30.0
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1.0, 46.0)     # START_FRAME + 40 + 5
+    code, _, err = run_cli(monkeypatch, capsys, "batch", str(inputs), "--out", str(tmp_path / "o2"), "--source",
+                           str(params), "--no-previews", "--workers", "1", "--hold-frames", "-1")
+    assert_one_line_error(code, err, "--hold-frames")

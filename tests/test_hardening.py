@@ -466,3 +466,4 @@ def test_usd_diagnostics_are_folded_into_one_warning_line(monkeypatch, capsys, t
     assert messages == [f"{stage}: In </box>: Could not open asset @{tmp_path}/missing.usda@ for reference "
                         f"introduced by @{stage}@</box>."]
     assert "stage.cpp" not in capsys.readouterr().err
+

@@ -61,6 +61,9 @@ class ExportOptions:
     turntable: bool = False
     preview_size: tuple[int, int] = (320, 240)
     exporters: tuple[str, ...] = ()     # plugin exporters by name (exporters.plugins), run after the built-in files
+    fps: float | None = None            # the stage's timeline; None: the export preset's value
+    approach_frames: int | None = None
+    hold_frames: int | None = None
 
 
 def check_options(options: ExportOptions) -> None:
@@ -74,7 +77,10 @@ def check_options(options: ExportOptions) -> None:
         raise CgenError(f"unknown mesh format '{options.mesh_format}' (known: {', '.join(s[1:] for s in SUPPORTED_SUFFIXES)})")
     if options.stage_format not in STAGE_FORMATS:
         raise CgenError(f"unknown stage format '{options.stage_format}' (known: {', '.join(STAGE_FORMATS)})")
+    from exporters.usd import resolve_settings
+
     load_preset("export", options.export_preset)
+    resolve_settings(options.export_preset, options.fps, options.approach_frames, options.hold_frames)
     for name in options.exporters:
         load_exporter(name)
 
@@ -207,7 +213,8 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
     with _publishing(out_dir, name) as partial:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
         write_params(partial / GRASPS_FILE, grasps, extra={"object": obj.name, "source": obj.source})
-        export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset)
+        export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset,
+                     options.fps, options.approach_frames, options.hold_frames)
         for k, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",

@@ -44,6 +44,12 @@ class GenerationParams:
     turntable: bool = param(False, "Also render a turntable GIF per object.", is_flag=True)
     exporter: tuple[str, ...] = param((), lambda: "Also run this installed exporter (repeat for more; installed: "
                                       f"{', '.join(_exporter_names()) or 'none'}).", multiple=True)
+    fps: float | None = param(None, "Frame rate of the stage's approach-and-hold animation [default: the export "
+                                    "preset's, 24].", minimum=1.0, maximum=1000.0)
+    approach_frames: int | None = param(None, "Frames from the open hand to the grasp [default: the export preset's, "
+                                              "24].", minimum=1, maximum=10_000)
+    hold_frames: int | None = param(None, "Frames the grasp is held after it closes [default: the export preset's, "
+                                          "12].", minimum=0, maximum=10_000)
     wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
                               "failing at once.", is_flag=True)
 
@@ -58,7 +64,8 @@ class GenerationParams:
 
         return ExportOptions(export_preset=self.export_preset, stage_format=self.stage_format,
                              mesh_format=self.mesh_format, previews=self.previews, turntable=self.turntable,
-                             exporters=tuple(self.exporter))
+                             exporters=tuple(self.exporter), fps=self.fps, approach_frames=self.approach_frames,
+                             hold_frames=self.hold_frames)
 
 
 @dataclass(kw_only=True)
