@@ -426,6 +426,26 @@ def test_help_documents_the_exit_statuses(monkeypatch, capsys):
         assert "3 some objects failed" in " ".join(stdout.split()) and "130 interrupted" in " ".join(stdout.split())
 
 
+def child_pids(parent: int) -> list[str]:
+    """The processes whose parent is ``parent``, from /proc."""
+    found = []
+    for stat_file in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat_file.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[1] == str(parent):
+            found.append(stat_file.parent.name)
+    return found
+
+
+def running(pid: str) -> bool:
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
+    except OSError:
+        return False
+
+
 def test_sigint_to_the_batch_main_process_stops_its_workers(tmp_path):
     """Only the main process gets the signal (``kill -INT PID``, not Ctrl-C's process group)."""
     inputs, params = make_inputs(tmp_path, 12, corrupt=False)
@@ -436,14 +456,13 @@ def test_sigint_to_the_batch_main_process_stops_its_workers(tmp_path):
     while time.monotonic() < deadline and not any(p.is_dir() and not p.name.startswith(".") for p in
                                                   (out.iterdir() if out.exists() else [])):
         time.sleep(0.1)
-    children = subprocess.run(["pgrep", "-P", str(run.pid)], capture_output=True, text=True).stdout.split()
+    children = child_pids(run.pid)
     run.send_signal(signal.SIGINT)
     _, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
     time.sleep(1.0)
-    alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and
-             "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()]
-    assert not alive
+    assert children                     # the workers were there to stop
+    assert not [pid for pid in children if running(pid)]
     records = json.loads((out / "manifest.json").read_text())["objects"]
     folders = {p.name for p in out.iterdir() if p.is_dir()}
     assert folders == {name for name, r in records.items() if r["status"] == "done"}

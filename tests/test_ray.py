@@ -190,3 +190,31 @@ def test_without_ray_installed_the_error_says_how_to_install_it(monkeypatch, cap
     code, _, err = run_cli(monkeypatch, capsys, "batch", str(inputs), "--out", str(tmp_path / "out"),
                            "--source", str(params), "--executor", "ray")
     assert_one_line_error(code, err, "pip install 'cgen-tool[ray]'")
+
+
+def test_a_cancel_stops_a_ray_batch_and_keeps_what_finished(ray_runtime, tmp_path):
+    from cgen_tool.core.cancel import CancelToken
+
+    inputs, params = make_inputs(tmp_path, 6, corrupt=False)
+    cancel = CancelToken()
+
+    class CancelAfterFirst:           # a progress bar whose user presses Cancel as the first object lands
+        def __init__(self, **_):
+            pass
+
+        def update(self, n=1):
+            cancel.cancel()
+
+        def set_postfix_str(self, text):
+            pass
+
+        def close(self):
+            pass
+
+    out = tmp_path / "out"
+    summary = run_batch(inputs, out, ParamsSource(params), NO_PREVIEWS, executor=RAY, cancel=cancel,
+                        progress=CancelAfterFirst)
+    assert summary.interrupted and summary.exit_status == 130
+    done = {name for name, r in records(out).items() if r["status"] == "done"}
+    assert 1 <= len(done) < 6
+    assert {p.name for p in out.iterdir() if p.is_dir()} == done    # no folder the manifest does not vouch for
