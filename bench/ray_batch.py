@@ -73,7 +73,7 @@ def main() -> None:
     parser.add_argument("--address", default=None, help="a running Ray cluster instead of a private runtime")
     args = parser.parse_args()
 
-    from cgen_tool.core.executor import ExecutorChoice, LocalPool, close_executor
+    from cgen_tool.core.executor import ExecutorChoice, LocalPool
     from cgen_tool.core.ray_pool import RayPool
     from cgen_tool.objects.library import build_object, library
 
@@ -102,7 +102,7 @@ def main() -> None:
     try:
         ray_task = per_task_overhead_s(ray_pool)
     finally:
-        close_executor(ray_pool)
+        ray_pool.close()
     print(f"driver time per task (400 empty tasks, 2 workers): local pool {local_task * 1000:.2f} ms, "
           f"Ray {ray_task * 1000:.2f} ms, ratio {ray_task / local_task:.2f}")
 

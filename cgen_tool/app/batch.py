@@ -33,7 +33,7 @@ from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_mo
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.cancel import CancelToken
-from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, close_executor
+from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, running_on
 from cgen_tool.core.lock import output_lock
 from cgen_tool.core.manifest import read_manifest, write_manifest
 from cgen_tool.results.folder import (ExportOptions, check_options, check_output_name, check_replaceable,
@@ -69,6 +69,9 @@ class ParamsSource:
         return {}
 
     def grasps(self, obj: ObjectMesh, name: str, worker: "Worker") -> list[Grasp]:
+        return self.read(name)
+
+    def read(self, name: str) -> list[Grasp]:
         from exporters.params import read_params
 
         for candidate in (self.folder / f"{name}.json", self.folder / name / "grasps.json"):
@@ -264,7 +267,7 @@ def _shipped(job: BatchJob, source: GraspSource) -> ShippedJob:
     given = None
     if isinstance(source, ParamsSource):
         try:
-            given = GivenGrasps(tuple(source.grasps(None, job.name, Worker())))
+            given = GivenGrasps(tuple(source.read(job.name)))
         except CgenError as exc:
             given = GivenGrasps((), str(exc))
     return ShippedJob(job.name, str(job.path), data, job.units, given)
@@ -311,16 +314,10 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     check_options(options)
     jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
-    with output_lock(out_dir, inside=True, wait=wait, on_wait=log):
-        choice = (executor or ExecutorChoice()) if isinstance(executor, ExecutorChoice) or executor is None else None
-        if choice is not None:
-            executor = choice.build(workers, _init_worker, (source.files() if choice.kind != "local" else None,))
-        try:
-            return _run_batch(jobs, Path(input_dir), out_dir, source, options, workers, units, progress, cancel,
-                              executor)
-        finally:
-            if choice is not None:
-                close_executor(executor)
+    remote = isinstance(executor, ExecutorChoice) and executor.kind != "local"
+    with output_lock(out_dir, inside=True, wait=wait, on_wait=log), \
+            running_on(executor, workers, _init_worker, (source.files() if remote else None,)) as pool:
+        return _run_batch(jobs, Path(input_dir), out_dir, source, options, workers, units, progress, cancel, pool)
 
 
 def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions,

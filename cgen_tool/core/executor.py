@@ -31,6 +31,7 @@ import signal
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -237,11 +238,22 @@ class ExecutorChoice:
         raise ValueError(f"unknown executor {self.kind!r}")
 
 
-def close_executor(executor: Executor) -> None:
-    """Release what an executor holds between runs (a Ray connection it opened)."""
-    close = getattr(executor, "close", None)
-    if close is not None:
-        close()
+@contextmanager
+def running_on(executor: Executor | ExecutorChoice | None, workers: int,
+               initializer: Callable[..., None] | None = None, initargs: tuple = (), threads: int | None = None,
+               tasks_per_worker: int | None = None) -> Iterator[Executor]:
+    """The executor a run was given, or the one its choice (default: local) builds, closed
+    afterwards (a Ray connection it opened is ended); a given executor is the caller's."""
+    if executor is not None and not isinstance(executor, ExecutorChoice):
+        yield executor
+        return
+    built = (executor or ExecutorChoice()).build(workers, initializer, initargs, threads, tasks_per_worker)
+    try:
+        yield built
+    finally:
+        close = getattr(built, "close", None)
+        if close is not None:
+            close()
 
 
 def in_order(outcomes: Iterator[tuple[int, Any]], count: int) -> Iterator[tuple[int, Any]]:

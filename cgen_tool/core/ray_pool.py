@@ -101,7 +101,7 @@ class RayPool:
     def map_unordered(self, function: Callable[[Task], Any], tasks: Sequence[Task],
                       cancel: CancelToken | None = None) -> Iterator[tuple[int, Any]]:
         ray = import_ray()
-        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RaySystemError, RayTaskError
+        from ray.exceptions import RayActorError, RaySystemError, RayTaskError
 
         actor_class = ray.remote(num_cpus=self.threads, max_restarts=0)(_Worker)
         shared = ray.put(self._initargs)       # once into the object store, for every actor
@@ -126,7 +126,7 @@ class RayPool:
                     index, actor = running.pop(ref)
                     try:
                         outcome = ray.get(ref)
-                    except (RayActorError, ActorDiedError, ActorUnavailableError):
+                    except RayActorError:     # the actor died (ActorDiedError) or its node went away
                         ray.kill(actor)
                         idle.append(actor_class.remote(self._initializer, shared, self.threads))
                         outcome = after_crash(index, crashes, queue)

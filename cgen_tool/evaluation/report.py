@@ -26,7 +26,7 @@ from cgen_tool.core import hand_layout, rotations
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError, CgenWarning
-from cgen_tool.core.executor import ExecutorChoice, Failure, close_executor, in_order
+from cgen_tool.core.executor import ExecutorChoice, Failure, in_order, running_on
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
 from cgen_tool.hand.asset import BUILTIN_ASSET
@@ -156,10 +156,9 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
             tasks.append((obj, grasps, simulate))
             paths.append(path)
             index_of.append(k)
-    pool = (executor or ExecutorChoice()).build(workers, threads=1 if workers > 1 else None)
-    tasks = [(*task, path if pool.shares_files else None) for task, path in zip(tasks, paths)]
     following = 0
-    try:
+    with running_on(executor, workers, threads=1 if workers > 1 else None) as pool:
+        tasks = [(*task, path if pool.shares_files else None) for task, path in zip(tasks, paths)]
         for j, outcome in in_order(pool.map_unordered(_measure_task, tasks, cancel), len(tasks)):
             if isinstance(outcome, Failure):
                 message = f"{items[index_of[j]][0]}: measuring failed ({outcome.error})"
@@ -173,8 +172,6 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
             while following in known:
                 yield items[following][0], known.pop(following)
                 following += 1
-    finally:
-        close_executor(pool)
     for k in sorted(known):
         yield items[k][0], known[k]
 

@@ -208,7 +208,6 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
 
     if not grasps:
         raise CgenError(f"{name}: no grasps to write")
-    check_output_name(name, name)
     check_publishable(obj, grasps, hand_for)
     with _publishing(out_dir, name) as partial:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)

@@ -24,7 +24,7 @@ import numpy as np
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, close_executor
+from cgen_tool.core.executor import Executor, ExecutorChoice, Failure, running_on
 from cgen_tool.core.lock import output_lock
 from cgen_tool.synth.store import (FORMAT, N_POINTS, build_mesh, differing_settings, object_seed, read_manifest,
                                    write_manifest, write_object)
@@ -261,40 +261,35 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
         if checkpoint is not None and unsaved >= checkpoint_every:
             save()
 
-    choice = executor if isinstance(executor, ExecutorChoice) else None
-    built = executor is None or choice is not None
-    if built:
-        executor = (choice or ExecutorChoice()).build(workers, _worker_init, (full_config, names), threads=1,
-                                                      tasks_per_worker=OBJECTS_PER_WORKER)
-    if executor.shares_files:
-        run_object = functools.partial(_run_object, str(out_dir), per_object=per_object, seed=seed)
-        tasks: list[Any] = todo
-    else:   # a cluster: mesh files travel with the tasks, the dataset files come back to be written here
-        run_object = functools.partial(_run_shipped_object, per_object=per_object, seed=seed)
-        tasks = [_shipped_task(spec) for spec in todo]
-    try:
-        for index, outcome in executor.map_unordered(run_object, tasks, cancel):
-            if isinstance(outcome, Failure):
-                outcome = {"name": todo[index]["name"], "spec": todo[index], "status": "failed", "seconds": 0.0,
-                           "error": outcome.error}
-            elif not executor.shares_files:
-                outcome, files = outcome
-                for name, data in files.items():
-                    with atomic_write(out_dir / Path(name).name) as handle:
-                        handle.write(data)
-            finish(outcome)
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-    finally:
-        if bar is not None:
-            bar.close()
-        account()
-        run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        write_manifest(out_dir, manifest)
-        if checkpoint is not None:
-            save()
-        if built:
-            close_executor(executor)
+    with running_on(executor, workers, _worker_init, (full_config, names), threads=1,
+                    tasks_per_worker=OBJECTS_PER_WORKER) as pool:
+        if pool.shares_files:
+            run_object = functools.partial(_run_object, str(out_dir), per_object=per_object, seed=seed)
+            tasks: list[Any] = todo
+        else:   # a cluster: mesh files travel with the tasks, the dataset files come back to be written here
+            run_object = functools.partial(_run_shipped_object, per_object=per_object, seed=seed)
+            tasks = [_shipped_task(spec) for spec in todo]
+        try:
+            for index, outcome in pool.map_unordered(run_object, tasks, cancel):
+                if isinstance(outcome, Failure):
+                    outcome = {"name": todo[index]["name"], "spec": todo[index], "status": "failed", "seconds": 0.0,
+                               "error": outcome.error}
+                elif not pool.shares_files:
+                    outcome, files = outcome
+                    for name, data in files.items():
+                        with atomic_write(out_dir / Path(name).name) as handle:
+                            handle.write(data)
+                finish(outcome)
+                if cancel is not None:
+                    cancel.raise_if_cancelled()
+        finally:
+            if bar is not None:
+                bar.close()
+            account()
+            run["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+            write_manifest(out_dir, manifest)
+            if checkpoint is not None:
+                save()
     return manifest
 
 
