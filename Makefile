@@ -1,12 +1,15 @@
 # Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
 # Each creates .venv when missing, installs torch==2.13.0 (CPU) first, then the package
-# with its dev and ray extras, and the Debian libraries Open3D needs.
+# with its dev and ray extras, the glTF validator (npm, when Node.js is there), and the
+# Debian libraries Open3D needs.
 
 VENV    ?= .venv
 PYTHON  ?= python3
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 TORCH   := torch==2.13.0
+# The Khronos glTF validator (npm), installed into $(VENV)/node for the animated-GLB tests.
+GLTF_VALIDATOR := gltf-validator@2.0.0-dev.3.10
 # Shared libraries Open3D loads, and the Debian packages that provide them.
 SYSLIBS := libGL.so.1:libgl1 libEGL.so.1:libegl1 libgomp.so.1:libgomp1 libusb-1.0.so.0:libusb-1.0-0
 
@@ -17,6 +20,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)
 	$(PY) -m pip install --quiet -e ".[dev,ray]"
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm install --prefix $(VENV)/node --no-save --no-audit --no-fund --silent $(GLTF_VALIDATOR); \
+	else echo "npm not found: the glTF validator tests will skip (install Node.js to run them)"; fi
 	@touch $@
 
 sysdeps:
@@ -41,9 +47,12 @@ test: $(STAMP) sysdeps
 fuzz: $(STAMP) sysdeps
 	CGEN_FUZZ_PROFILE=fuzz $(PY) -m pytest tests/test_fuzz.py -p no:warnings --hypothesis-show-statistics
 
-# Imports an exported stage with Blender's own USD importer (bpy 4.2 in .venv-blender).
+# Imports exported stages with Blender's own USD importer (bpy 4.2 in .venv-blender): metres
+# with each naming preset, and a centimetre preset.
 test-blender: $(STAMP) sysdeps
-	bash scripts/blender_check.sh
+	PRESET=blender NAMING=cgen bash scripts/blender_check.sh
+	PRESET=blender NAMING=mixamo bash scripts/blender_check.sh
+	PRESET=maya NAMING=unreal bash scripts/blender_check.sh
 
 bench: $(STAMP) sysdeps
 	$(PY) bench/hand.py

@@ -6,7 +6,7 @@ rebuilt): per grasp the side, the hand model, ``pose`` (48 values: global axis-a
 not stored: they are recomputed from the parameters. The file::
 
     {"format": "cgen-tool.grasps", "version": 1, "layout": "mano",
-     "grasps": [{"side": "right", "hand": "builtin", "pose": [...48], "shape": [...],
+     "grasps": [{"sample": 0, "side": "right", "hand": "builtin", "pose": [...48], "shape": [...],
                  "trans": [x, y, z], "scores": {"name": value}}],
      "extra": {...}}                      # optional, the caller's own metadata
 
@@ -41,6 +41,7 @@ def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
     if grasp.side not in SIDES:
         raise CgenError(f"{where}: side must be 'right' or 'left', got {grasp.side!r}")
     return {
+        "sample": index,
         "side": grasp.side,
         "hand": grasp.hand,
         "pose": finite_numbers(grasp.pose, f"{where}: pose", POSE_DIM, MAX_ANGLE_RAD).tolist(),

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Import an exported USD stage with Blender's own importer (bpy 4.2 from PyPI, headless) and
-# check that the skinned hand lands where the tool put it, within 1 mm at the last frame.
+# Import exported USD stages with Blender's own importer (bpy 4.2 from PyPI, headless) and
+# check the rig (21 bones along the fingers), that each per-sample stage shows its own sample
+# with the skinned hand within 1 mm of where the tool put it at the last frame (right and
+# left hands: Blender drops mirrored joints' animation), and the contact colour.
 #
-#   scripts/blender_check.sh            # the 'blender' export preset
-#   PRESET=maya SIDE=left scripts/blender_check.sh
+#   scripts/blender_check.sh                        # the 'blender' export preset, cgen names
+#   PRESET=maya NAMING=unreal scripts/blender_check.sh
 #
 # bpy is large (about 1 GB installed) and needs Python 3.11, so it lives in its own
 # .venv-blender rather than in the project's venv. Exit codes: 0 match, 1 mismatch,
@@ -15,7 +17,7 @@ PROJECT_PY="${PROJECT_PY:-$ROOT/.venv/bin/python}"
 BLENDER_VENV="${BLENDER_VENV:-$ROOT/.venv-blender}"
 PYTHON311="${PYTHON311:-python3.11}"
 PRESET="${PRESET:-blender}"
-SIDE="${SIDE:-right}"     # left exercises the mirrored hand (Blender drops mirrored joints' animation)
+NAMING="${NAMING:-cgen}"   # a joint naming preset (presets/export/naming/)
 
 if ! "$BLENDER_VENV/bin/python" -c "import bpy" >/dev/null 2>&1; then
     if ! command -v "$PYTHON311" >/dev/null 2>&1; then
@@ -32,8 +34,9 @@ fi
 WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 
-# A sample stage and the reference: the hand as hand.skin poses it at the grasp.
-"$PROJECT_PY" - "$WORK" "$PRESET" "$SIDE" <<'EOF'
+# A stage of three samples (right, left, right) with its per-sample stages, and the reference:
+# each sample's hand as hand.skin poses it at the grasp, and the object's contact.
+"$PROJECT_PY" - "$WORK" "$PRESET" "$NAMING" <<'EOF'
 import sys
 from pathlib import Path
 
@@ -41,21 +44,28 @@ import numpy as np
 import torch
 import trimesh
 
-from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 from exporters.usd import export_stage
 
-folder, preset, side = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
-hand = HandModel.builtin(side)
-raw = torch.randn(1, 48, generator=torch.Generator().manual_seed(0)) * 0.4
-raw[0, :3] = torch.tensor([0.4, -1.1, 0.7])
-pose = hand.project_to_limits(raw)[0].detach().double().numpy()
-grasp = Grasp(side, pose, hand.asset.shape_space.default.copy(), np.array([0.09, 0.02, -0.01]))
+folder, preset, naming = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
+hands = {side: HandModel.builtin(side) for side in ("right", "left")}
+generator = torch.Generator().manual_seed(0)
+grasps = []
+for side in ("right", "left", "right"):
+    hand = hands[side]
+    raw = torch.randn(1, 48, generator=generator) * 0.4
+    raw[0, :3] = torch.tensor([0.4, -1.1, 0.7]) + 0.3 * torch.randn(3, generator=generator)
+    pose = hand.project_to_limits(raw)[0].detach().double().numpy()
+    grasps.append(Grasp(side, pose, hand.asset.shape_space.default.copy(), np.array([0.09, 0.02, -0.01])))
 ball = trimesh.creation.icosphere(subdivisions=2, radius=0.04)
-export_stage(folder / "stage.usda", ObjectMesh("ball", ball.vertices, ball.faces), [grasp], {side: hand}, preset)
-t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]
-posed = hand.skin(t(grasp.pose), t(grasp.shape), t(grasp.trans)).vertices[0].double().numpy()
-np.save(folder / "reference.npy", posed)
+points = np.asarray(ball.vertices)
+contact = np.clip((points[:, 0] / 0.04 - 0.2) / 0.6, 0.0, 1.0)
+grasps[0].maps = ContactMaps(points, points / 0.04, contact, np.zeros(len(points), int), points / 0.04)
+export_stage(folder / "stage.usda", ObjectMesh("ball", ball.vertices, ball.faces), grasps, hands, preset,
+             naming=naming, sample_stages=True)
+reference = {f"vertices_{k:03d}": hands[g.side].skin_grasp(g).vertices[0].double().numpy() for k, g in enumerate(grasps)}
+np.savez(folder / "reference.npz", contact=contact, **reference)
 EOF
 
-"$BLENDER_VENV/bin/python" "$ROOT/tests/blender_import_check.py" "$WORK/stage.usda" "$WORK/reference.npy"
+"$BLENDER_VENV/bin/python" "$ROOT/tests/blender_import_check.py" "$WORK"

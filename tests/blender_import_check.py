@@ -1,19 +1,26 @@
-"""Does Blender's own USD importer see the hand we exported? Run with a Python that has bpy 4.2.
+"""Does Blender's own USD importer see the stages we exported? Run with a Python that has bpy 4.2.
 
-    python blender_import_check.py STAGE.usda REFERENCE.npy [--tolerance-mm 1.0]
+    python blender_import_check.py FOLDER [--tolerance-mm 1.0]
 
-``REFERENCE.npy`` holds the skinned hand's vertices ``[V, 3]`` at the stage's last frame in
-the tool's internal frame (metres, Y-up), as ``hand.skin`` computes them. The script imports
-the stage with ``bpy.ops.wm.usd_import``, finds the armature (16 bones) and the mesh it
-deforms, evaluates that mesh at the last frame through the depsgraph and compares it with
-the reference mapped into Blender's world: Blender is Z-up (the importer turns a Y-up stage
-by +90 degrees about X, the same turn the exporter bakes into a Z-up stage, so both arrive
-as ``Rx(+90) p``), and Blender 4.2's importer ignores metersPerUnit: one stage unit becomes
-one Blender unit, so a centimetre stage arrives 100 times larger and the reference is
-divided by metersPerUnit to match.
+``FOLDER`` holds ``stage.usda``, its per-sample stages ``samples/sample_NNN.usda`` and
+``reference.npz``: for each sample ``vertices_NNN`` ``[V, 3]``, the skinned hand at the
+stage's last frame in the tool's internal frame (metres, Y-up) as ``hand.skin`` computes it,
+and ``contact`` (the object's per-vertex contact). Each per-sample stage (and the main stage,
+which shows sample 0) is imported with ``bpy.ops.wm.usd_import`` into an empty scene and
+checked:
 
-Prints one line and exits 0 on a match, 1 on a mismatch or a failed import. Not a pytest
-module (no ``test_`` prefix): the project's test Python has no bpy.
+- one armature with 21 bones (16 joints and 5 fingertips); every bone with a child points at
+  it (head-to-tail within 10 degrees of the head-to-child-head direction; the wrist at its
+  middle-finger child), and a fingertip bone carries no vertex weight;
+- the mesh it deforms, evaluated through the depsgraph at the last frame, matches that
+  sample's reference within the tolerance (Blender is Z-up: the importer turns a Y-up stage
+  by +90 degrees about X, the turn the exporter bakes into a Z-up stage; and Blender 4.2
+  ignores metersPerUnit, so the reference is divided by it);
+- the object's contact colour arrives as a colour attribute Blender shows (``displayColor``),
+  red where the contact is high.
+
+Prints one line per stage and exits 0 when all match, 1 otherwise. Not a pytest module (no
+``test_`` prefix): the project's test Python has no bpy.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ import numpy as np
 
 Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 PREFIX = "blender-usd-import"
+BONES = 21
+MAX_BONE_ANGLE_DEG = 10.0
 
 
 def stage_meters_per_unit(stage: Path) -> float:
@@ -48,7 +57,7 @@ def skinned_mesh() -> tuple[bpy.types.Object, bpy.types.Object]:
     """The single armature and the mesh object its Armature modifier deforms."""
     armatures = [o for o in bpy.data.objects if o.type == "ARMATURE"]
     if len(armatures) != 1:
-        raise RuntimeError(f"expected one armature, found {len(armatures)}")
+        raise RuntimeError(f"expected one armature (one sample's hand), found {len(armatures)}")
     armature = armatures[0]
     meshes = [o for o in bpy.data.objects if o.type == "MESH"
               and any(m.type == "ARMATURE" and m.object == armature for m in o.modifiers)]
@@ -57,15 +66,41 @@ def skinned_mesh() -> tuple[bpy.types.Object, bpy.types.Object]:
     return armature, meshes[0]
 
 
+def bone_problems(armature: bpy.types.Object, mesh: bpy.types.Object) -> list[str]:
+    """Bones that do not point at their child, and fingertip bones that deform the mesh."""
+    problems = []
+    for bone in armature.data.bones:
+        children = list(bone.children)
+        if not children:
+            group = mesh.vertex_groups.get(bone.name)
+            weighted = group is not None and any(
+                g.group == group.index and g.weight > 0 for v in mesh.data.vertices for g in v.groups)
+            if weighted:
+                problems.append(f"fingertip bone {bone.name} deforms the mesh")
+            continue
+        child = children[0] if len(children) == 1 else next(
+            (c for c in children if "middle" in c.name.lower()), None)
+        if child is None:
+            problems.append(f"bone {bone.name} has {len(children)} children and none is the middle finger")
+            continue
+        axis = np.array(bone.tail_local) - np.array(bone.head_local)
+        target = np.array(child.head_local) - np.array(bone.head_local)
+        cosine = axis @ target / (np.linalg.norm(axis) * np.linalg.norm(target))
+        angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        if angle > MAX_BONE_ANGLE_DEG:
+            problems.append(f"bone {bone.name} points {angle:.1f} deg away from {child.name}")
+    return problems
+
+
 def evaluated_vertices(obj: bpy.types.Object, frame: int) -> np.ndarray:
     """World-space vertices of ``obj`` after its modifiers (the skinning) at ``frame``."""
     bpy.context.scene.frame_set(frame)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     evaluated = obj.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
+    data = evaluated.to_mesh()
     try:
-        local = np.empty(len(mesh.vertices) * 3)
-        mesh.vertices.foreach_get("co", local)
+        local = np.empty(len(data.vertices) * 3)
+        data.vertices.foreach_get("co", local)
         local = local.reshape(-1, 3)
         world = np.array(evaluated.matrix_world)
         return local @ world[:3, :3].T + world[:3, 3]
@@ -73,37 +108,73 @@ def evaluated_vertices(obj: bpy.types.Object, frame: int) -> np.ndarray:
         evaluated.to_mesh_clear()
 
 
-def check(stage: Path, reference: Path, tolerance_m: float) -> tuple[bool, str]:
+def contact_colour_problem(contact: np.ndarray) -> str | None:
+    """None when the object mesh has a displayColor colour attribute that is red where the
+    contact is high and grey where it is none."""
+    for obj in bpy.data.objects:
+        if obj.type != "MESH" or obj.data.color_attributes.get("displayColor") is None:
+            continue
+        attribute = obj.data.color_attributes["displayColor"]
+        if attribute.domain != "POINT" or len(attribute.data) != len(contact):
+            continue
+        colours = np.empty(len(attribute.data) * 4)
+        attribute.data.foreach_get("color", colours)
+        colours = colours.reshape(-1, 4)
+        hot, cold = contact > 0.8, contact < 0.05
+        if not hot.any() or not cold.any():
+            return "the reference contact has no hot and no cold vertices"
+        redness = colours[:, 0] - colours[:, 1]
+        if redness[hot].mean() > 0.3 and abs(redness[cold]).mean() < 0.05:
+            return None
+        return f"{obj.name}'s displayColor is not red where the contact is high"
+    return "no mesh with the object's per-vertex displayColor attribute"
+
+
+def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, tolerance_m: float) -> tuple[bool, str]:
     meters_per_unit = stage_meters_per_unit(stage)
-    expected = np.load(reference) @ Y_TO_Z.T / meters_per_unit
+    expected = expected_internal @ Y_TO_Z.T / meters_per_unit
     import_stage(stage)
     armature, mesh = skinned_mesh()
     bones = len(armature.data.bones)
-    if bones != 16:
-        return False, f"armature {armature.name} has {bones} bones, expected 16"
+    if bones != BONES:
+        return False, f"armature {armature.name} has {bones} bones, expected {BONES}"
+    problems = bone_problems(armature, mesh)
+    if problems:
+        return False, "; ".join(problems[:3])
     if armature.animation_data is None or armature.animation_data.action is None:
         return False, f"armature {armature.name} has no animation (was a joint transform mirrored?)"
+    colour = contact_colour_problem(contact)
+    if colour:
+        return False, colour
     frame = bpy.context.scene.frame_end
     vertices = evaluated_vertices(mesh, frame)
     if vertices.shape != expected.shape:
         return False, f"mesh {mesh.name} has {len(vertices)} vertices, reference {len(expected)}"
     error = np.abs(vertices - expected).max() * meters_per_unit
-    summary = f"{bones} bones, {len(vertices)} vertices, max error {error * 1e3:.3f} mm at frame {frame}"
+    summary = (f"{bones} bones along the fingers ({armature.data.bones[1].name}, ...), contact colour shown, "
+               f"{len(vertices)} vertices, max error {error * 1e3:.3f} mm at frame {frame}")
     return error <= tolerance_m, summary
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("stage", type=Path)
-    parser.add_argument("reference", type=Path)
+    parser.add_argument("folder", type=Path)
     parser.add_argument("--tolerance-mm", type=float, default=1.0)
     args = parser.parse_args(argv)
-    try:
-        ok, summary = check(args.stage, args.reference, args.tolerance_mm * 1e-3)
-    except Exception as exc:  # an importer failure is a result of this check, not a crash
-        ok, summary = False, f"{exc.__class__.__name__}: {exc}"
-    print(f"{PREFIX}: {'ok' if ok else 'MISMATCH'}: bpy {bpy.app.version_string}: {summary}")
-    return 0 if ok else 1
+    reference = np.load(args.folder / "reference.npz")
+    stages = [(args.folder / "stage.usda", 0)] + [
+        (path, int(path.stem.split("_")[-1])) for path in sorted((args.folder / "samples").glob("sample_*.usda"))]
+    failures = 0
+    for stage, index in stages:
+        try:
+            ok, summary = check(stage, reference[f"vertices_{index:03d}"], reference["contact"],
+                                args.tolerance_mm * 1e-3)
+        except Exception as exc:  # an importer failure is a result of this check, not a crash
+            ok, summary = False, f"{exc.__class__.__name__}: {exc}"
+        failures += not ok
+        name = stage.relative_to(args.folder)
+        print(f"{PREFIX}: {'ok' if ok else 'MISMATCH'}: bpy {bpy.app.version_string}: {name}: {summary}")
+    return 1 if failures else 0
 
 
 if __name__ == "__main__":

@@ -63,8 +63,12 @@ def test_batch_writes_results_and_records_failures(tmp_path):
     folder = out / "obj01"
     assert {"object.obj", "grasps.json", "stage.usda", "hand_000.obj", "hand_001.obj", "preview.png"} <= set(record["outputs"])
     stage = Usd.Stage.Open(str(folder / "stage.usda"))
-    skeletons = [UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
-    assert len(skeletons) == 2 and all(len(s.GetJointsAttr().Get()) == 16 for s in skeletons)
+    samples = stage.GetPrimAtPath("/Root").GetVariantSet("sample")
+    assert samples.GetVariantNames() == ["sample_000", "sample_001"]
+    for name in samples.GetVariantNames():   # each sample shows its own hand: one rig of 16 joints and 5 tips
+        samples.SetVariantSelection(name)
+        skeletons = [UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
+        assert len(skeletons) == 1 and len(skeletons[0].GetJointsAttr().Get()) == 21
     hand = trimesh.load(folder / "hand_000.obj", force="mesh", process=False)
     assert len(hand.vertices) == 1610
     assert not any(p.name.endswith(".partial") for p in out.iterdir())

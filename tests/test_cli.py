@@ -72,7 +72,10 @@ def test_demo_writes_hands_and_a_generated_mug(monkeypatch, capsys, tmp_path):
     grasps = read_params(mug / "grasps.json")
     assert [g.side for g in grasps] == ["right", "left"]
     stage = Usd.Stage.Open(str(mug / "stage.usda"))
-    assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == 2
+    skeletons = {p.GetPath().pathString for p in stage.TraverseAll() if p.IsA(UsdSkel.Skeleton)}
+    assert skeletons == {"/Root/RightHand/RightSkeleton"}          # sample 0 is a right hand; the left one is off
+    stage.GetPrimAtPath("/Root").GetVariantSet("sample").SetVariantSelection("sample_001")
+    assert stage.GetPrimAtPath("/Root/LeftHand/LeftSkeleton").IsActive() and not stage.GetPrimAtPath("/Root/RightHand").IsActive()
     assert {"preview.png", "contact.png", "object.obj", "hand_001.obj"} <= {p.name for p in mug.iterdir()}
 
 

@@ -61,7 +61,10 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
                                dtype=torch.float32)[None]
         assert hand.limits.contains(hand.angles(pose), tol=1e-3).all()
     stage = Usd.Stage.Open(str(folder / "stage.usda"))
-    assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == 2
+    skeletons = {p.GetPath().pathString for p in stage.TraverseAll() if p.IsA(UsdSkel.Skeleton)}
+    assert skeletons == {"/Root/RightHand/RightSkeleton"}          # sample 0 is a right hand; the left one is off
+    stage.GetPrimAtPath("/Root").GetVariantSet("sample").SetVariantSelection("sample_001")
+    assert stage.GetPrimAtPath("/Root/LeftHand/LeftSkeleton").IsActive() and not stage.GetPrimAtPath("/Root/RightHand").IsActive()
     assert (folder / "preview.png").exists() and (folder / "contact.png").exists()
 
 

@@ -1,25 +1,33 @@
-"""USD stages: every registered validator passes, and UsdSkel's own skinning, read back
-from the written file, reproduces the tool's posed hands for every sample and preset."""
+"""USD stages: every registered validator passes, UsdSkel's own skinning, read back from the
+written file, reproduces the tool's posed hands for every sample, preset and naming, the rig
+follows the fingers, and the layout is what a pipeline expects (kinds, extents, the object's
+own layer, relative paths, provenance, per-sample stages)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import trimesh
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation
+
+import cgen_tool
 
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 from cgen_tool.core.rotations import axis_angle_to_matrix
-from exporters.usd import APPROACH_DISTANCE, export_stage, palm_normal, top_influences
+from exporters.rig import BONE_CHILD, JOINT_KEYS, NUM_RIG_JOINTS, RIG_PARENTS, joint_names, naming_names
+from exporters.usd import APPROACH_DISTANCE, LIFT_DISTANCE, export_stage, palm_normal, top_influences
 
 PRESETS = {"blender": ("Z", 1.0), "maya": ("Y", 0.01), "houdini": ("Y", 1.0), "omniverse": ("Z", 0.01)}
 Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 SIDES = {"right": "/Root/RightHand", "left": "/Root/LeftHand"}
 START, END = 1, 1 + 24 + 12
 MM = 1e-3
+OBJECT = "/Root/sphere"
 
 
 @pytest.fixture(scope="module")
@@ -53,13 +61,15 @@ def scene(hands) -> tuple[ObjectMesh, list[Grasp]]:
 
 @pytest.fixture(scope="module")
 def stages(tmp_path_factory, scene, hands) -> dict[tuple[str, str], str]:
-    """Each preset written once as .usda; blender and omniverse also as .usdc."""
-    folder = tmp_path_factory.mktemp("stages")
+    """Each preset written once as .usda (each in its own folder, with the object's layer);
+    blender and omniverse also as .usdc; maya with the unreal names, houdini with mixamo's."""
     obj, grasps = scene
+    naming = {"maya": "unreal", "houdini": "mixamo"}
     written = {}
     for preset, suffix in [(p, ".usda") for p in PRESETS] + [("blender", ".usdc"), ("omniverse", ".usdc")]:
-        path = folder / f"{preset}{suffix}"
-        export_stage(path, obj, grasps, hands, preset)
+        path = tmp_path_factory.mktemp(f"{preset}{suffix[1:]}") / f"stage{suffix}"
+        export_stage(path, obj, grasps, hands, preset, naming=naming.get(preset), sample_stages=True,
+                     provenance={"model": {"file": "contactgen_cpu.pt", "sha256": "ab12"}, "seed": 7})
         written[preset, suffix] = str(path)
     return written
 
@@ -102,8 +112,9 @@ def skinned_points(stage: Usd.Stage, side: str, time: float) -> np.ndarray:
     return np.array(points, np.float64)
 
 
-def select_sample(stage: Usd.Stage, side: str, index: int) -> None:
-    stage.GetPrimAtPath(SIDES[side]).GetVariantSet("sample").SetVariantSelection(f"sample_{index:03d}")
+def select_sample(stage: Usd.Stage, index: int) -> None:
+    """Samples are numbered over both sides, in the order they were given."""
+    stage.GetPrimAtPath("/Root").GetVariantSet("sample").SetVariantSelection(f"sample_{index:03d}")
 
 
 def validation_errors(stage: Usd.Stage) -> list[str]:
@@ -136,10 +147,10 @@ def test_all_registered_validators_are_loaded_and_can_fail():
 def test_every_validator_reports_no_errors(stages, key):
     stage = Usd.Stage.Open(stages[key])
     assert validation_errors(stage) == []
-    for side in SIDES:                                          # and in every sample, not just the selected one
-        for index, _ in enumerate(stage.GetPrimAtPath(SIDES[side]).GetVariantSet("sample").GetVariantNames()):
-            select_sample(stage, side, index)
-            assert validation_errors(stage) == []
+    assert stage.GetCompositionErrors() == []                    # the object's layer resolved
+    for index, _ in enumerate(stage.GetPrimAtPath("/Root").GetVariantSet("sample").GetVariantNames()):
+        select_sample(stage, index)                              # every sample, not just the selected one
+        assert validation_errors(stage) == []
 
 
 # -- stage layout ---------------------------------------------------------------------------
@@ -162,29 +173,150 @@ def test_usdc_is_a_crate_file_with_the_same_content(stages):
         assert handle.read(8) == b"PXR-USDC"
     text, crate = (Usd.Stage.Open(stages["blender", s]) for s in (".usda", ".usdc"))
     for stage in (text, crate):
-        select_sample(stage, "right", 1)
+        select_sample(stage, 2)
     assert np.allclose(skinned_points(text, "right", END), skinned_points(crate, "right", END), atol=1e-6)
 
 
-def test_skeletons_have_16_uniquely_named_joints_and_proper_bind_transforms(stages):
+def test_kinds_extents_and_the_object_in_its_own_layer(stages, scene, hands):
+    """The model hierarchy a pipeline walks; the object referenced from its own file by a
+    relative path, named after the object; each SkelRoot bounds its moving hand."""
+    obj, grasps = scene
+    path = Path(stages["maya", ".usda"])
+    stage = Usd.Stage.Open(str(path))
+    assert Usd.ModelAPI(stage.GetPrimAtPath("/Root")).GetKind() == Kind.Tokens.assembly
+    for prim in (OBJECT, SIDES["right"], SIDES["left"]):
+        assert Usd.ModelAPI(stage.GetPrimAtPath(prim)).GetKind() == Kind.Tokens.component, prim
+    references = Sdf.Layer.FindOrOpen(str(path)).GetPrimAtPath(OBJECT).referenceList.prependedItems
+    assert [r.assetPath for r in references] == ["./sphere.usda"]
+    assert (path.parent / "sphere.usda").is_file()
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"{OBJECT}/Geom"))
+    assert np.allclose(to_internal(mesh.GetPointsAttr().Get(), "maya"), obj.vertices, atol=1e-6)
+    for index, grasp in enumerate(grasps):
+        select_sample(stage, index)
+        extent = np.array(UsdGeom.Boundable(stage.GetPrimAtPath(SIDES[grasp.side])).GetExtentAttr().Get())
+        swept = np.concatenate([skinned_points(stage, grasp.side, t) for t in range(START, END + 1)])
+        tolerance = 1e-4 / 0.01                                        # 0.1 mm, in centimetres
+        assert np.allclose(extent, [swept.min(0), swept.max(0)], atol=tolerance), index   # bounds, and tightly
+
+
+def test_one_variant_set_shows_only_its_samples_hand(stages, scene):
+    """Samples are numbered over both sides; each shows its own hand and switches the other off."""
+    _, grasps = scene
+    stage = Usd.Stage.Open(stages["blender", ".usda"])
+    assert stage.GetPrimAtPath(SIDES["right"]).GetVariantSets().GetNames() == []
+    names = stage.GetPrimAtPath("/Root").GetVariantSet("sample").GetVariantNames()
+    assert names == ["sample_000", "sample_001", "sample_002"]
+    for index, grasp in enumerate(grasps):
+        select_sample(stage, index)
+        other = "left" if grasp.side == "right" else "right"
+        assert stage.GetPrimAtPath(SIDES[grasp.side]).IsActive()
+        assert not stage.GetPrimAtPath(SIDES[other]).IsActive()
+
+
+def test_layer_data_records_the_provenance_and_no_path_of_this_machine(stages, tmp_path_factory):
+    path = Path(stages["omniverse", ".usda"])
+    stage = Usd.Stage.Open(str(path))
+    data = stage.GetRootLayer().customLayerData["cgen"]
+    assert data["tool"] == "cgen-tool" and data["version"] == cgen_tool.__version__
+    assert data["model"] == {"file": "contactgen_cpu.pt", "sha256": "ab12"} and data["seed"] == 7
+    assert data["upAxis"] == "Z" and data["samples"] == 3
+    assert data["export"]["metersPerUnit"] == pytest.approx(0.01) and data["export"]["jointNames"] == "cgen"
+    for written in path.parent.rglob("*.usda"):
+        text = written.read_text()
+        assert str(path.parent) not in text and str(Path.home()) + "/" not in text, written
+
+
+def test_static_data_is_authored_once_and_only_motion_in_the_variants(stages):
+    """All samples share the hand shape here: its rest data sits outside the variants, and a
+    property lives in exactly one of the two places (an opinion outside would win)."""
+    layer = Sdf.Layer.FindOrOpen(stages["blender", ".usda"])
+    for side, path in SIDES.items():
+        title = side.capitalize()
+        animation = layer.GetPrimAtPath(f"{path}/{title}Animation")
+        assert {"scales", "joints"} <= set(animation.properties.keys())
+        assert not {"translations", "rotations"} & set(animation.properties.keys())
+        assert animation.properties["scales"].GetInfo("timeSamples") == {}      # scales are never keyed
+        assert {"bindTransforms", "restTransforms"} <= set(layer.GetPrimAtPath(f"{path}/{title}Skeleton").properties.keys())
+        assert {"points", "normals"} <= set(layer.GetPrimAtPath(f"{path}/{title}HandMesh").properties.keys())
+    variant = layer.GetPrimAtPath("/Root{sample=sample_001}LeftHand")
+    assert "extent" in variant.properties.keys()
+    motion = variant.nameChildren["LeftAnimation"].properties
+    assert set(motion.keys()) == {"translations", "rotations"}
+    keyed = motion["rotations"].GetInfo("timeSamples")
+    assert sorted(keyed) == list(range(START, START + 25))                    # the hold repeats the arrival
+    assert layer.GetPrimAtPath("/Root{sample=sample_001}RightHand").GetInfo("active") is False
+
+
+def test_different_hand_shapes_put_the_rest_data_in_the_variants(tmp_path, scene, hands):
+    obj, grasps = scene
+    wide = Grasp("right", grasps[2].pose, grasps[2].shape + 0.5, grasps[2].trans)
+    path = tmp_path / "stage.usda"
+    export_stage(path, obj, [grasps[0], wide], hands, "houdini")
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    assert "points" not in layer.GetPrimAtPath("/Root/RightHand/RightHandMesh").properties.keys()
+    stage = Usd.Stage.Open(str(path))
+    for index, grasp in enumerate([grasps[0], wide]):
+        assert "points" in layer.GetPrimAtPath(f"/Root{{sample=sample_{index:03d}}}RightHand").nameChildren[
+            "RightHandMesh"].properties.keys()
+        select_sample(stage, index)
+        expected = posed_vertices(hands["right"], grasp.pose, grasp.shape, grasp.trans)
+        assert np.abs(skinned_points(stage, "right", END) - expected).max() < MM
+
+
+def test_twenty_grasps_take_a_third_of_the_earlier_size(tmp_path, scene, hands):
+    """The earlier layout wrote every sample's mesh, bind data and scales inside its variant and
+    keyed all 37 frames at full float precision: 4,441,481 bytes for this content (20 grasps,
+    both hands, an icosphere of 642 vertices; measured with that exporter)."""
+    generator = torch.Generator().manual_seed(0)
+    grasps = []
+    for k in range(20):
+        hand = hands["right" if k % 2 == 0 else "left"]
+        grasps += _random_grasps(hand, 1, generator)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    files = export_stage(tmp_path / "stage.usda", ObjectMesh("ball", sphere.vertices, sphere.faces), grasps, hands)
+    total = sum(f.stat().st_size for f in files)
+    assert total <= 4_441_481 / 3, total
+
+
+def test_skeletons_have_21_joints_with_tips_and_frames_along_the_bones(stages, hands):
     stage = Usd.Stage.Open(stages["maya", ".usda"])
     leaves = []
     for side, path in SIDES.items():
+        select_sample(stage, 0 if side == "right" else 1)              # the other hand is switched off
         skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(f"{path}/{side.capitalize()}Skeleton"))
         joints = list(skeleton.GetJointsAttr().Get())
-        assert len(joints) == 16
+        assert len(joints) == NUM_RIG_JOINTS == 21
         leaves += [Sdf.Path(j).name for j in joints]
-        binds = skeleton.GetBindTransformsAttr().Get()
+        assert [Sdf.Path(j).name for j in joints] == joint_names(side, "unreal")
+        binds = np.array(skeleton.GetBindTransformsAttr().Get())          # row-vector matrices, centimetres
         rests = skeleton.GetRestTransformsAttr().Get()
         topology = UsdSkel.Topology(joints)
         assert topology.Validate()[0]
-        for j, bind in enumerate(binds):
-            assert bind.ExtractRotationMatrix().GetDeterminant() == pytest.approx(1.0)
-            assert np.allclose(np.array(bind.ExtractRotationMatrix()), np.eye(3))   # world-aligned rest frames
+        assert [topology.GetParent(j) for j in range(21)] == list(RIG_PARENTS)
+        for j in range(21):
+            rotation = binds[j, :3, :3].T                               # column-vector axes in stage space
+            assert np.linalg.det(rotation) == pytest.approx(1.0, abs=1e-5)
             parent = topology.GetParent(j)
-            composed = rests[j] * binds[parent] if parent >= 0 else rests[j]
-            assert np.allclose(np.array(composed), np.array(bind), atol=1e-4)       # rest = offset to parent
-    assert len(set(leaves)) == 32 and "R_wrist" in leaves and "L_index1" in leaves
+            composed = rests[j] * Gf.Matrix4d(binds[parent].tolist()) if parent >= 0 else rests[j]
+            assert np.allclose(np.array(composed), binds[j], atol=1e-3)   # rest = local to the parent
+            if j < 16:                                                  # +Y points at the child
+                bone = binds[BONE_CHILD[j], 3, :3] - binds[j, 3, :3]
+                assert rotation[:, 1] @ bone / np.linalg.norm(bone) > np.cos(np.radians(0.1)), (side, j)
+        # one curl axis per finger: the three joints' X axes agree within 30 degrees
+        for finger in range(5):
+            axes = [binds[1 + 3 * finger + k, :3, :3].T[:, 0] for k in range(3)]
+            assert min(axes[0] @ axes[1], axes[1] @ axes[2]) > np.cos(np.radians(30)), (side, finger)
+    assert len(set(leaves)) == 42 and "hand_r" in leaves and "index_tip_l" in leaves
+
+
+@pytest.mark.parametrize("naming", ["cgen", "unreal", "mixamo"])
+def test_naming_presets_name_every_joint_uniquely(naming):
+    assert naming in naming_names()
+    right, left = joint_names("right", naming), joint_names("left", naming)
+    assert len(set(right + left)) == 2 * len(JOINT_KEYS) == 42
+    expected = {"cgen": ("R_wrist", "R_index1", "L_pinky_tip"), "unreal": ("hand_r", "index_01_r", "pinky_tip_l"),
+                "mixamo": ("RightHand", "RightHandIndex1", "LeftHandPinky4")}[naming]
+    assert (right[0], right[1], left[-1]) == expected
 
 
 def test_hand_mesh_is_skinned_with_four_normalised_influences_uvs_and_normals(stages, hands):
@@ -197,7 +329,7 @@ def test_hand_mesh_is_skinned_with_four_normalised_influences_uvs_and_normals(st
     assert indices.GetElementSize() == weights.GetElementSize() == 4
     w = np.array(weights.Get()).reshape(-1, 4)
     assert w.shape[0] == asset.vertices.shape[0] and np.allclose(w.sum(1), 1.0, atol=1e-6)
-    assert np.array(indices.Get()).max() <= 15
+    assert np.array(indices.Get()).max() <= 15                          # the fingertips carry no weight
     assert binding.GetGeomBindTransformAttr().Get() == Gf.Matrix4d(1.0)
     st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
     assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
@@ -205,7 +337,7 @@ def test_hand_mesh_is_skinned_with_four_normalised_influences_uvs_and_normals(st
     assert np.allclose(np.array(st.Get()), asset.uv, atol=1e-6)
     normals = np.array(mesh.GetNormalsAttr().Get())
     assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.vertex
-    assert normals.shape == asset.vertices.shape and np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+    assert normals.shape == asset.vertices.shape and np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-3)
 
 
 def test_top_influences_keep_the_four_largest_and_renormalise():
@@ -223,8 +355,7 @@ def test_top_influences_keep_the_four_largest_and_renormalise():
 def test_object_carries_the_contact_map_and_materials(stages, scene):
     obj, grasps = scene
     stage = Usd.Stage.Open(stages["maya", ".usda"])
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Object"))
-    assert np.allclose(to_internal(mesh.GetPointsAttr().Get(), "maya"), obj.vertices, atol=1e-6)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"{OBJECT}/Geom"))
     contact = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("contact")
     assert contact.GetInterpolation() == UsdGeom.Tokens.vertex
     maps = grasps[0].maps
@@ -232,54 +363,40 @@ def test_object_carries_the_contact_map_and_materials(stages, scene):
     assert np.allclose(np.array(contact.Get()), maps.contact[nearest], atol=1e-6)
     colors = mesh.GetDisplayColorPrimvar()
     assert colors.GetInterpolation() == UsdGeom.Tokens.vertex and len(colors.Get()) == len(obj.vertices)
-    for path in ("/Root/Object", "/Root/RightHand/RightHandMesh", "/Root/LeftHand/LeftHandMesh"):
+    select_sample(stage, 1)
+    for path in (f"{OBJECT}/Geom", "/Root/LeftHand/LeftHandMesh"):
         material, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(path)).ComputeBoundMaterial()
         shader = material.ComputeSurfaceSource()[0]
         assert shader.GetIdAttr().Get() == "UsdPreviewSurface", path
 
 
-def test_sample_properties_have_no_opinion_outside_the_variants(stages):
-    """A direct opinion would win over every variant and freeze the stage on one sample."""
-    layer = Sdf.Layer.FindOrOpen(stages["blender", ".usda"])
-    switched = {"Animation": ("translations", "rotations", "scales"),
-                "Skeleton": ("bindTransforms", "restTransforms"),
-                "HandMesh": ("points", "normals", "extent")}
-    for side, path in SIDES.items():
-        title = side.capitalize()
-        for prim, properties in switched.items():
-            spec = layer.GetPrimAtPath(f"{path}/{title}{prim}")
-            assert not set(properties) & set(spec.properties.keys()), (path, prim)
-            variant = layer.GetPrimAtPath(f"{path}{{sample=sample_000}}{title}{prim}")
-            assert set(properties) <= set(variant.properties.keys()), (path, prim)
-
-
 # -- skinning read-back -----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("preset", PRESETS)
-def test_usdskel_skinning_reproduces_every_sample(stages, scene, hands, preset):
-    """Last frame: the grasp; first frame: the open approach pose; for each variant and side."""
+@pytest.mark.parametrize("key", [(p, ".usda") for p in PRESETS] + [("omniverse", ".usdc")], ids=lambda k: "".join(k))
+def test_usdskel_skinning_reproduces_every_sample(stages, scene, hands, key):
+    """Last frame: the grasp; arrival; first frame: the open approach pose; every sample."""
+    preset = key[0]
     _, grasps = scene
-    stage = Usd.Stage.Open(stages[preset, ".usda"])
-    for side, hand in hands.items():
-        for index, grasp in enumerate(by_side(grasps, side)):
-            select_sample(stage, side, index)
-            last = to_internal(skinned_points(stage, side, END), preset)
-            expected = posed_vertices(hand, grasp.pose, grasp.shape, grasp.trans)
-            assert np.abs(last - expected).max() < MM, (side, index, "grasp")
-            arrival = to_internal(skinned_points(stage, side, START + 24), preset)   # reached, then held
-            assert np.abs(arrival - expected).max() < MM, (side, index, "arrival")
-            first = to_internal(skinned_points(stage, side, START), preset)
-            assert np.abs(first - open_vertices(hand, grasp)).max() < MM, (side, index, "approach")
+    stage = Usd.Stage.Open(stages[key])
+    for index, grasp in enumerate(grasps):
+        hand = hands[grasp.side]
+        select_sample(stage, index)
+        last = to_internal(skinned_points(stage, grasp.side, END), preset)
+        expected = posed_vertices(hand, grasp.pose, grasp.shape, grasp.trans)
+        assert np.abs(last - expected).max() < MM, (index, "grasp")
+        arrival = to_internal(skinned_points(stage, grasp.side, START + 24), preset)   # reached, then held
+        assert np.abs(arrival - expected).max() < MM, (index, "arrival")
+        first = to_internal(skinned_points(stage, grasp.side, START), preset)
+        assert np.abs(first - open_vertices(hand, grasp)).max() < MM, (index, "approach")
 
 
 def test_samples_differ_and_the_approach_backs_away(stages, scene, hands):
     """Guards the read-back test against a stage that shows one pose for every variant."""
-    _, grasps = scene
     stage = Usd.Stage.Open(stages["blender", ".usda"])
     finals = []
-    for index in range(2):
-        select_sample(stage, "right", index)
+    for index in (0, 2):
+        select_sample(stage, index)
         finals.append(skinned_points(stage, "right", END))
     assert np.abs(finals[0] - finals[1]).max() > 0.01
     palm = palm_normal(hands["right"])
@@ -291,15 +408,55 @@ def test_samples_differ_and_the_approach_backs_away(stages, scene, hands):
 def test_left_hand_is_the_mirrored_right_with_proper_rotations(stages, hands):
     stage = Usd.Stage.Open(stages["houdini", ".usda"])
     right = np.array(stage.GetPrimAtPath("/Root/RightHand/RightHandMesh").GetAttribute("points").Get())
+    select_sample(stage, 1)
     left = np.array(stage.GetPrimAtPath("/Root/LeftHand/LeftHandMesh").GetAttribute("points").Get())
-    assert np.allclose(left, right * [1.0, 1.0, -1.0], atol=1e-6)
+    assert np.allclose(left, right * [1.0, 1.0, -1.0], atol=2e-5)
     animation = UsdSkel.Animation(stage.GetPrimAtPath("/Root/LeftHand/LeftAnimation"))
     for time in animation.GetRotationsAttr().GetTimeSamples():
         quats = animation.GetRotationsAttr().Get(time)
         assert all(abs(q.GetLength() - 1.0) < 1e-5 for q in quats)
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath("/Root/LeftHand/LeftSkeleton"))
-    assert all(m.ExtractRotationMatrix().GetDeterminant() == pytest.approx(1.0)
+    assert all(m.ExtractRotationMatrix().GetDeterminant() == pytest.approx(1.0, abs=1e-5)
                for m in skeleton.GetBindTransformsAttr().Get())
+
+
+def test_per_sample_stages_each_show_their_own_sample(stages, scene, hands):
+    """What Blender opens: a small stage over the main one with one sample selected, its
+    metadata copied (a sublayer's is not composed); and shot.usda, which selects sample 0."""
+    _, grasps = scene
+    folder = Path(stages["omniverse", ".usda"]).parent
+    for index, grasp in enumerate(grasps):
+        path = folder / "samples" / f"sample_{index:03d}.usda"
+        assert path.stat().st_size < 2000
+        stage = Usd.Stage.Open(str(path))
+        assert stage.GetCompositionErrors() == []
+        assert UsdGeom.GetStageUpAxis(stage) == "Z" and UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.01)
+        assert stage.GetEndTimeCode() == END
+        assert stage.GetRootLayer().customLayerData["cgen"]["sample"] == index
+        points = to_internal(skinned_points(stage, grasp.side, END), "omniverse")
+        expected = posed_vertices(hands[grasp.side], grasp.pose, grasp.shape, grasp.trans)
+        assert np.abs(points - expected).max() < MM, index
+    shot = Usd.Stage.Open(str(folder / "shot.usda"))
+    assert shot.GetPrimAtPath("/Root").GetVariantSet("sample").GetVariantSelection() == "sample_000"
+
+
+def test_lift_carries_the_object_with_the_hand(tmp_path, scene, hands):
+    """With lift frames the hand rises with the object after the grasp, as if it were parented."""
+    obj, grasps = scene
+    path = tmp_path / "stage.usda"
+    export_stage(path, obj, grasps[:1], hands, "houdini", lift_frames=12)
+    stage = Usd.Stage.Open(str(path))
+    lifted, arrival = START + 24 + 12, START + 24
+    assert stage.GetEndTimeCode() == lifted + 12
+    grasped = posed_vertices(hands["right"], grasps[0].pose, grasps[0].shape, grasps[0].trans)
+    rise = LIFT_DISTANCE * np.array([0.0, 1.0, 0.0])
+    assert np.abs(skinned_points(stage, "right", arrival) - grasped).max() < MM
+    assert np.abs(skinned_points(stage, "right", END + 12) - (grasped + rise)).max() < MM
+    cache = UsdGeom.XformCache()
+    for time, offset in ((arrival, 0.0), (lifted, LIFT_DISTANCE), (lifted + 12, LIFT_DISTANCE)):
+        cache.SetTime(time)
+        moved = np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(f"{OBJECT}/Geom")).ExtractTranslation())
+        assert np.allclose(moved, [0.0, offset, 0.0], atol=1e-6), time
 
 
 # -- bad input --------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import os
 import shutil
 import tempfile
 import time
@@ -29,7 +30,7 @@ import numpy as np
 
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError, one_line
-from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_model_path
+from cgen_tool.generation.pipeline import GenerateRequest, Generator, default_model_path, model_record
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.core.cancel import CancelToken
@@ -49,7 +50,9 @@ class GraspSource(Protocol):
     heavy state (models, solvers) goes in the worker's cache, built once per process.
     ``files()`` are what a worker without this machine's files needs (sent once each)."""
 
-    def describe(self) -> dict[str, Any]: ...
+    def describe(self, out_dir: Path) -> dict[str, Any]:
+        """The source as the manifest records it (paths relative to ``out_dir``)."""
+        ...
 
     def files(self) -> dict[str, bytes]: ...
 
@@ -62,8 +65,8 @@ class ParamsSource:
 
     folder: Path
 
-    def describe(self) -> dict[str, Any]:
-        return {"source": "params", "folder": str(self.folder)}
+    def describe(self, out_dir: Path) -> dict[str, Any]:
+        return {"source": "params", "folder": os.path.relpath(self.folder, out_dir)}
 
     def files(self) -> dict[str, bytes]:
         return {}
@@ -87,8 +90,8 @@ class GenerateSource:
     request: GenerateRequest
     model_path: Path | None = None
 
-    def describe(self) -> dict[str, Any]:
-        return {"source": "generate", "model": str(self.model_path or default_model_path()), **asdict(self.request)}
+    def describe(self, out_dir: Path) -> dict[str, Any]:
+        return {"source": "generate", "model": model_record(self.model_path), **asdict(self.request)}
 
     def files(self) -> dict[str, bytes]:
         """The model file, for workers that cannot read this machine's files."""
@@ -112,7 +115,7 @@ class GivenGrasps:
     given: tuple[Grasp, ...]
     error: str = ""
 
-    def describe(self) -> dict[str, Any]:
+    def describe(self, out_dir: Path) -> dict[str, Any]:
         return {"source": "given"}
 
     def files(self) -> dict[str, bytes]:
@@ -270,7 +273,7 @@ def _shipped(job: BatchJob, source: GraspSource) -> ShippedJob:
             given = GivenGrasps(tuple(source.read(job.name)))
         except CgenError as exc:
             given = GivenGrasps((), str(exc))
-    return ShippedJob(job.name, str(job.path), data, job.units, given)
+    return ShippedJob(job.name, job.input or str(job.path), data, job.units, given)
 
 
 # -- main side ------------------------------------------------------------------------
@@ -312,7 +315,8 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     another run on it makes this one fail at once, or, with ``wait``, wait for it (``log``
     says so) and then resume."""
     check_options(options)
-    jobs = [BatchJob(j.name, j.path, units) for j in find_inputs(Path(input_dir))]
+    # The manifest names inputs relative to itself: no path of this machine goes into an output.
+    jobs = [BatchJob(j.name, j.path, units, os.path.relpath(j.path, out_dir)) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
     remote = isinstance(executor, ExecutorChoice) and executor.kind != "local"
     with output_lock(out_dir, inside=True, wait=wait, on_wait=log), \
@@ -327,15 +331,15 @@ def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: Gra
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "objects": {},
     }
-    manifest["input"] = str(Path(input_dir).resolve())
-    manifest["settings"] = {**source.describe(), **asdict(options), "workers": executor.workers, "units": units}
+    manifest["input"] = os.path.relpath(input_dir, out_dir)
+    manifest["settings"] = {**source.describe(out_dir), **asdict(options), "workers": executor.workers, "units": units}
     records = manifest["objects"]
     todo, skipped = [], 0
     for job in jobs:
         try:
             check_output_name(job.name, str(job.path))
         except CgenError as exc:
-            records[job.name] = asdict(ObjectRecord(input=str(job.path), status="failed", error=str(exc)))
+            records[job.name] = asdict(ObjectRecord(input=job.input or str(job.path), status="failed", error=str(exc)))
             continue
         # Done means recorded done with its folder there: a folder no manifest line vouches
         # for (a run killed between the two) is made again.
@@ -355,7 +359,7 @@ def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: Gra
                 tasks.append(_shipped(job, source))
                 shippable.append(job)
             except CgenError as exc:
-                records[job.name] = asdict(ObjectRecord(input=str(job.path), status="failed", error=str(exc)))
+                records[job.name] = asdict(ObjectRecord(input=job.input or str(job.path), status="failed", error=str(exc)))
         todo = shippable
         job_of = functools.partial(run_shipped_job, source=source, options=options)
     write_manifest(out_dir / MANIFEST, manifest)
@@ -366,7 +370,7 @@ def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: Gra
         for index, outcome in executor.map_unordered(job_of, tasks, cancel):
             job = todo[index]
             if isinstance(outcome, Failure):
-                outcome = ObjectRecord(input=str(job.path), status="failed", error=outcome.error)
+                outcome = ObjectRecord(input=job.input or str(job.path), status="failed", error=outcome.error)
             elif not executor.shares_files:
                 outcome = _published(out_dir, job, *outcome)
             records[job.name] = asdict(outcome)

@@ -53,6 +53,18 @@ def default_model_path() -> Path:
     return model_dir() / DEFAULT_MODEL
 
 
+def model_record(path: Path | None = None) -> dict[str, str]:
+    """A model file as outputs record it: its name and SHA-256 (never where it lies here)."""
+    import hashlib
+
+    path = Path(path) if path else default_model_path()
+    try:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as exc:
+        raise CgenError(f"{path}: cannot read the model file ({exc.strerror or exc})") from None
+    return {"file": path.name, "sha256": digest}
+
+
 def load_generator(path: Path | None = None) -> ContactGenCVAE:
     """The trained CVAE (default: the shipped model)."""
     from cgen_tool.learn.training import load_model

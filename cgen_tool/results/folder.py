@@ -2,7 +2,11 @@
 
     <out>/<object>/object.obj        the object, metres (scene frame, Y-up)
                    grasps.json       parameters in MANO layout (exporters.params)
-                   stage.usda        the USD stage (all samples as variants)
+                   stage.usda        the USD stage (all samples as variants), referencing
+                   <object>.usda     the object's own layer
+                   shot.usda, samples/sample_NNN.usda
+                                     optional: stages that each select one sample
+                   sample_NNN.glb    optional: animated glTF, one per sample
                    hand_000.obj ...  each posed hand mesh
                    preview.png       a contact sheet: every sample from two views
                    contact.png       the first sample's contact map as a heat map
@@ -25,7 +29,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -64,6 +68,11 @@ class ExportOptions:
     fps: float | None = None            # the stage's timeline; None: the export preset's value
     approach_frames: int | None = None
     hold_frames: int | None = None
+    lift_frames: int | None = None      # hand and object rise together after the grasp; None: the preset's (0)
+    joint_names: str | None = None      # a naming preset (presets/export/naming/); None: the export preset's
+    sample_stages: bool = False         # also shot.usda and samples/sample_NNN.usda, one sample each
+    animated_glb: bool = False          # also sample_NNN.glb: the object, the rigged hand and its animation
+    provenance: dict = field(default_factory=dict)   # model, seed, settings: recorded in grasps.json and the stage
 
 
 def check_options(options: ExportOptions) -> None:
@@ -80,7 +89,8 @@ def check_options(options: ExportOptions) -> None:
     from exporters.usd import resolve_settings
 
     load_preset("export", options.export_preset)
-    resolve_settings(options.export_preset, options.fps, options.approach_frames, options.hold_frames)
+    resolve_settings(options.export_preset, options.fps, options.approach_frames, options.hold_frames,
+                     options.lift_frames, options.joint_names)
     for name in options.exporters:
         load_exporter(name)
 
@@ -211,9 +221,20 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
     check_publishable(obj, grasps, hand_for)
     with _publishing(out_dir, name) as partial:
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
-        write_params(partial / GRASPS_FILE, grasps, extra={"object": obj.name, "source": obj.source})
+        source = Path(obj.source).name if obj.source else None   # never a path of this machine
+        write_params(partial / GRASPS_FILE, grasps,
+                     extra={"object": obj.name, "source": source, "provenance": options.provenance})
         export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset,
-                     options.fps, options.approach_frames, options.hold_frames)
+                     options.fps, options.approach_frames, options.hold_frames, lift_frames=options.lift_frames,
+                     naming=options.joint_names, provenance=options.provenance, sample_stages=options.sample_stages)
+        if options.animated_glb:
+            from exporters.gltf import export_animated_glb
+
+            for k, grasp in enumerate(grasps):
+                export_animated_glb(partial / f"sample_{k:03d}.glb", obj, grasp, hand_for(grasp.side),
+                                    options.export_preset, options.fps, options.approach_frames,
+                                    options.hold_frames, lift_frames=options.lift_frames,
+                                    naming=options.joint_names, contact=grasps)
         for k, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",

@@ -21,6 +21,12 @@ def _exporter_names() -> list[str]:
     return exporter_names()
 
 
+def _naming_names() -> list[str]:
+    from exporters.rig import naming_names
+
+    return naming_names()
+
+
 @dataclass(kw_only=True)
 class GenerationParams:
     """What ``generate`` and ``batch`` share: the request and the files to write."""
@@ -50,6 +56,17 @@ class GenerationParams:
                                               "24].", minimum=1, maximum=10_000)
     hold_frames: int | None = param(None, "Frames the grasp is held after it closes [default: the export preset's, "
                                           "12].", minimum=0, maximum=10_000)
+    lift_frames: int | None = param(None, "After the grasp, lift the object 10 cm with the hand over this many "
+                                          "frames (the object follows the hand) [default: the export preset's, 0: no "
+                                          "lift].", minimum=0, maximum=10_000)
+    joint_names: str | None = param(None, lambda: "Joint naming convention of the rigs "
+                                    f"({', '.join(_naming_names())}) [default: the export preset's, cgen].",
+                                    choices=lambda: _naming_names())
+    sample_stages: bool = param(False, "Also write shot.usda and samples/sample_NNN.usda: small stages that each "
+                                       "show one sample, for DCCs that cannot switch variants (Blender).",
+                                is_flag=True)
+    gltf: bool = param(False, "Also write sample_NNN.glb: the object and the rigged, animated hand of each sample "
+                              "(glTF 2.0, for game engines and web viewers).", is_flag=True)
     wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
                               "failing at once.", is_flag=True)
 
@@ -65,7 +82,17 @@ class GenerationParams:
         return ExportOptions(export_preset=self.export_preset, stage_format=self.stage_format,
                              mesh_format=self.mesh_format, previews=self.previews, turntable=self.turntable,
                              exporters=tuple(self.exporter), fps=self.fps, approach_frames=self.approach_frames,
-                             hold_frames=self.hold_frames)
+                             hold_frames=self.hold_frames, lift_frames=self.lift_frames,
+                             joint_names=self.joint_names, sample_stages=self.sample_stages,
+                             animated_glb=self.gltf, provenance=self.provenance())
+
+    def provenance(self) -> dict[str, Any]:
+        """What the outputs record about how they were made (no path of this machine)."""
+        from cgen_tool.generation.pipeline import model_record
+
+        return {"model": model_record(self.model), "seed": self.seed,
+                "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
+                             "candidates": self.candidates, "units": self.units}}
 
 
 @dataclass(kw_only=True)
@@ -92,6 +119,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
 
     options = params.export_options()
     check_options(options)
+    _warn_units(options, ctx)
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units)
@@ -106,6 +134,14 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
         folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
+
+
+def _warn_units(options: ExportOptions, ctx: Context) -> None:
+    from exporters.usd import blender_scale_warning, resolve_settings
+
+    warning = blender_scale_warning(resolve_settings(options.export_preset), options.export_preset)
+    if warning:
+        ctx.warn(warning)
 
 
 @dataclass(kw_only=True)
@@ -125,6 +161,7 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
     from cgen_tool.app.batch import GenerateSource, ParamsSource, run_batch
     from cgen_tool.generation.pipeline import load_generator
 
+    _warn_units(params.export_options(), ctx)
     if params.source is not None:
         source = ParamsSource(params.source)
     else:
