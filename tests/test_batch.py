@@ -72,6 +72,8 @@ def test_batch_writes_results_and_records_failures(tmp_path):
     hand = trimesh.load(folder / "hand_000.obj", force="mesh", process=False)
     assert len(hand.vertices) == 1610
     assert not any(p.name.endswith(".partial") for p in out.iterdir())
+    text = (out / "manifest.json").read_text()      # inputs named relative to the manifest, never absolutely
+    assert str(tmp_path) not in text and manifest["objects"]["obj01"]["input"] == "../in/obj01.ply"
 
     # a second run skips the finished objects and retries the failed one
     mtime = (folder / "stage.usda").stat().st_mtime_ns

@@ -227,3 +227,40 @@ def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
         assert b.maps.contact is not m.contact     # came back from a worker, pickled
         np.testing.assert_array_equal(b.maps.contact, m.contact)
     assert np.abs(here[0].pose - here[1].pose).max() > 0.05        # and the hands differ from each other
+
+
+def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(monkeypatch, capsys, tmp_path,
+                                                                              tiny_model):
+    """Per-sample stages, animated GLBs, the lift and a naming preset through the CLI; the
+    centimetre preset's Blender warning; provenance in grasps.json and the stage; and not one
+    byte of any output naming a folder of this machine."""
+    assets = tmp_path / "my assets"
+    assets.mkdir()
+    obj = assets / "can.ply"
+    trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48).export(obj)
+    out = tmp_path / "out"
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "2",
+                           "--side", "both", "--preset", "fast", "--candidates", "1", "--no-previews", "--seed", "5",
+                           "--export-preset", "maya", "--joint-names", "mixamo", "--lift-frames", "6",
+                           "--sample-stages", "--gltf", "--out", str(out))
+    assert code == 0, err
+    assert "import it into Blender with Scale 0.01" in err
+    folder = out / "can"
+    names = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    assert {"stage.usda", "can.usda", "shot.usda", "samples/sample_000.usda", "samples/sample_001.usda",
+            "sample_000.glb", "sample_001.glb", "grasps.json"} <= names
+    extra = __import__("json").loads((folder / "grasps.json").read_text())["extra"]
+    provenance = extra["provenance"]
+    assert provenance["model"]["file"] == tiny_model.name and len(provenance["model"]["sha256"]) == 64
+    assert provenance["seed"] == 5 and provenance["settings"]["side"] == "both" and extra["source"] == "can.ply"
+    stage = Usd.Stage.Open(str(folder / "stage.usda"))
+    recorded = stage.GetRootLayer().customLayerData["cgen"]
+    assert recorded["model"]["sha256"] == provenance["model"]["sha256"] and recorded["export"]["jointNames"] == "mixamo"
+    assert stage.GetEndTimeCode() == 1 + 24 + 6 + 12
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath("/Root/RightHand/RightSkeleton"))
+    assert skeleton.GetJointNamesAttr().Get()[1] == "RightHandIndex1"
+    machine = [str(p).encode() for p in (tmp_path, Path.cwd(), Path.home(), tiny_model.parent)]
+    for path in folder.rglob("*"):
+        if path.is_file():
+            data = path.read_bytes()
+            assert not [m for m in machine if m in data], path
