@@ -29,10 +29,10 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import vertex_normals
 from cgen_tool.core.hand_layout import NUM_JOINTS
 from cgen_tool.core.types import Grasp, ObjectMesh
-from exporters.rig import RIG_PARENTS, joint_names
-from exporters.usd import (CONTACT_RED, OBJECT_GREY, SKIN_TONE, START_FRAME, hand_sample, keyed_frames,
-                           lift_offsets, object_contact, resolve_settings, top_influences, _check_open_pose,
-                           _quaternions)
+from exporters.animation import (START_FRAME, check_open_pose, hand_sample, keyed_frames, lift_offsets, quaternions,
+                                 resolve_settings)
+from exporters.looks import OBJECT_GREY, SKIN_TONE, object_colors
+from exporters.rig import RIG_PARENTS, joint_names, top_influences
 
 if TYPE_CHECKING:
     from cgen_tool.hand.model import HandModel
@@ -101,16 +101,16 @@ def build_glb(obj: ObjectMesh, grasp: Grasp, hand: HandModel, preset: str | Mapp
     contact map colours the object (as in the stage)."""
     settings = resolve_settings(preset, fps, approach_frames, hold_frames, lift_frames, naming)
     hand.check_fits(grasp, "grasp")
-    sample = hand_sample(grasp, hand, _check_open_pose(open_pose), settings)
+    sample = hand_sample(grasp, hand, check_open_pose(open_pose), settings)
     rig, buffer = sample.rig, _Buffer()
     title = "Right" if grasp.side == "right" else "Left"
 
     # the object
     object_faces = np.asarray(obj.faces, np.int64)
     object_vertices = np.asarray(obj.vertices, np.float64)
-    heat = object_contact(obj, contact)
-    grey = np.broadcast_to(OBJECT_GREY, object_vertices.shape)
-    colours = grey if heat is None else (1 - heat[:, None]) * grey + heat[:, None] * np.array(CONTACT_RED)
+    colours = object_colors(obj, contact)
+    if colours is None:
+        colours = np.broadcast_to(OBJECT_GREY, object_vertices.shape)
     object_mesh = {"name": obj.name or "object", "primitives": [{
         "attributes": {"POSITION": buffer.add(object_vertices, _FLOAT, _ARRAY_BUFFER, bounds=True),
                        "NORMAL": buffer.add(vertex_normals(object_vertices, object_faces), _FLOAT, _ARRAY_BUFFER),
@@ -146,7 +146,7 @@ def build_glb(obj: ObjectMesh, grasp: Grasp, hand: HandModel, preset: str | Mapp
                                    {"name": f"{title}HandMesh", "mesh": 1, "skin": 0}]
     for j, name in enumerate(names):
         node = {"name": name, "translation": offsets[j].tolist(),
-                "rotation": _xyzw(_quaternions(rest_rotations[j])).tolist()}
+                "rotation": _xyzw(quaternions(rest_rotations[j])).tolist()}
         children = [first_joint + c for c, parent in enumerate(RIG_PARENTS) if parent == j]
         if children:
             node["children"] = children
@@ -172,7 +172,7 @@ def build_glb(obj: ObjectMesh, grasp: Grasp, hand: HandModel, preset: str | Mapp
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
     for j in range(NUM_JOINTS):
-        channel(first_joint + j, "rotation", _xyzw(_quaternions(local[:, j])))
+        channel(first_joint + j, "rotation", _xyzw(quaternions(local[:, j])))
     channel(first_joint, "translation", sample.roots)
     if settings.lift_frames:
         channel(0, "translation", lift_offsets(settings))

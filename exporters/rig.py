@@ -41,6 +41,7 @@ RIG_PARENTS = JOINT_PARENTS + TIP_PARENTS
 BONE_CHILD = tuple([4] + [j + 1 if j % 3 else NUM_JOINTS + TIP_PARENTS.index(j) for j in range(1, NUM_JOINTS)])
 # Keys of a naming preset: the joints in rig order.
 JOINT_KEYS = ("wrist",) + PART_NAMES[1:] + TIP_NAMES
+MAX_INFLUENCES = 4              # joints per vertex, what every DCC's skinning takes
 NAMING_KIND = "export/naming"
 DEFAULT_NAMING = "cgen"
 _IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -129,3 +130,11 @@ def build_rig(rest_joints: np.ndarray, rest_tips: np.ndarray, anatomical_frames:
     for k, parent in enumerate(TIP_PARENTS):
         frames[NUM_JOINTS + k] = frames[parent]
     return Rig(positions, frames)
+
+
+def top_influences(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
+    """``[V, 16]`` weights -> (indices, weights) ``[V, k]`` of the k largest, renormalised."""
+    order = np.argsort(-weights, axis=1, kind="stable")[:, :k]
+    top = np.take_along_axis(weights, order, 1)
+    top = top / top.sum(1, keepdims=True)
+    return order.astype(np.int32), top

@@ -17,7 +17,7 @@ checked:
   by +90 degrees about X, the turn the exporter bakes into a Z-up stage; and Blender 4.2
   ignores metersPerUnit, so the reference is divided by it);
 - the object's contact colour arrives as a colour attribute Blender shows (``displayColor``),
-  red where the contact is high.
+  red where the contact is high; the hand has a skin-toned material and skin vertex colours.
 
 Prints one line per stage and exits 0 when all match, 1 otherwise. Not a pytest module (no
 ``test_`` prefix): the project's test Python has no bpy.
@@ -130,6 +130,28 @@ def contact_colour_problem(contact: np.ndarray) -> str | None:
     return "no mesh with the object's per-vertex displayColor attribute"
 
 
+def skin_problem(mesh: bpy.types.Object) -> str | None:
+    """None when the hand has a material with a skin-toned base colour and skin vertex colours."""
+    if not mesh.material_slots or mesh.material_slots[0].material is None:
+        return f"{mesh.name} has no material"
+    nodes = mesh.material_slots[0].material.node_tree.nodes
+    principled = next((n for n in nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"), None)
+    if principled is None:
+        return f"{mesh.name}'s material has no Principled BSDF"
+    base = np.array(principled.inputs["Base Color"].default_value[:3])
+    if not (base[0] > base[1] > base[2] and base[0] > 0.5):
+        return f"{mesh.name}'s base colour {base.round(2).tolist()} is not a skin tone"
+    attribute = mesh.data.color_attributes.get("displayColor")
+    if attribute is None or len(attribute.data) != len(mesh.data.vertices):
+        return f"{mesh.name} has no per-vertex skin colour"
+    colours = np.empty(len(attribute.data) * 4)
+    attribute.data.foreach_get("color", colours)
+    colours = colours.reshape(-1, 4)
+    if not (colours[:, 0] > colours[:, 2]).all():
+        return f"{mesh.name}'s vertex colours are not skin tones"
+    return None
+
+
 def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, tolerance_m: float) -> tuple[bool, str]:
     meters_per_unit = stage_meters_per_unit(stage)
     expected = expected_internal @ Y_TO_Z.T / meters_per_unit
@@ -143,7 +165,7 @@ def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, toler
         return False, "; ".join(problems[:3])
     if armature.animation_data is None or armature.animation_data.action is None:
         return False, f"armature {armature.name} has no animation (was a joint transform mirrored?)"
-    colour = contact_colour_problem(contact)
+    colour = contact_colour_problem(contact) or skin_problem(mesh)
     if colour:
         return False, colour
     frame = bpy.context.scene.frame_end
@@ -152,7 +174,7 @@ def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, toler
         return False, f"mesh {mesh.name} has {len(vertices)} vertices, reference {len(expected)}"
     error = np.abs(vertices - expected).max() * meters_per_unit
     summary = (f"{bones} bones along the fingers ({armature.data.bones[1].name}, ...), contact colour shown, "
-               f"{len(vertices)} vertices, max error {error * 1e3:.3f} mm at frame {frame}")
+               f"skin material, {len(vertices)} vertices, max error {error * 1e3:.3f} mm at frame {frame}")
     return error <= tolerance_m, summary
 
 

@@ -23,7 +23,7 @@ from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 from exporters.gltf import export_animated_glb
 from exporters.rig import joint_names
-from exporters.usd import APPROACH_DISTANCE, LIFT_DISTANCE, palm_normal
+from exporters.animation import APPROACH_DISTANCE, LIFT_DISTANCE, palm_normal
 
 VALIDATOR = Path(__file__).parent / "tools" / "gltf_validate.js"
 NODE_MODULES = Path(sys.prefix) / "node" / "node_modules"     # where `make` installs gltf-validator

@@ -54,7 +54,7 @@ class KillsItsWorkerOnce:
     marker: Path
     victim: str = "obj01"
 
-    def describe(self) -> dict:
+    def describe(self, out_dir: Path) -> dict:
         return {"source": "test"}
 
     def files(self) -> dict:

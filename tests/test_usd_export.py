@@ -20,7 +20,9 @@ from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 from cgen_tool.core.rotations import axis_angle_to_matrix
 from exporters.rig import BONE_CHILD, JOINT_KEYS, NUM_RIG_JOINTS, RIG_PARENTS, joint_names, naming_names
-from exporters.usd import APPROACH_DISTANCE, LIFT_DISTANCE, export_stage, palm_normal, top_influences
+from exporters.animation import APPROACH_DISTANCE, LIFT_DISTANCE, palm_normal
+from exporters.rig import top_influences
+from exporters.usd import export_stage
 
 PRESETS = {"blender": ("Z", 1.0), "maya": ("Y", 0.01), "houdini": ("Y", 1.0), "omniverse": ("Z", 0.01)}
 Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -335,6 +337,9 @@ def test_hand_mesh_is_skinned_with_four_normalised_influences_uvs_and_normals(st
     assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
     assert np.array_equal(np.array(st.GetIndices()), asset.face_uv.reshape(-1))
     assert np.allclose(np.array(st.Get()), asset.uv, atol=1e-6)
+    colors = np.array(mesh.GetDisplayColorPrimvar().Get())             # skin tones, lighter on the palm side
+    assert colors.shape == asset.vertices.shape and (colors[:, 0] > colors[:, 1]).all() and (colors[:, 1] > colors[:, 2]).all()
+    assert np.ptp(colors[:, 0]) > 0.03
     normals = np.array(mesh.GetNormalsAttr().Get())
     assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.vertex
     assert normals.shape == asset.vertices.shape and np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-3)

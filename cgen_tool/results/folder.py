@@ -86,7 +86,7 @@ def check_options(options: ExportOptions) -> None:
         raise CgenError(f"unknown mesh format '{options.mesh_format}' (known: {', '.join(s[1:] for s in SUPPORTED_SUFFIXES)})")
     if options.stage_format not in STAGE_FORMATS:
         raise CgenError(f"unknown stage format '{options.stage_format}' (known: {', '.join(STAGE_FORMATS)})")
-    from exporters.usd import resolve_settings
+    from exporters.animation import resolve_settings
 
     load_preset("export", options.export_preset)
     resolve_settings(options.export_preset, options.fps, options.approach_frames, options.hold_frames,
@@ -126,7 +126,7 @@ def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str]
 
 def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = (480, 360)) -> np.ndarray | None:
     """The object coloured by the first sample's contact map, from two views; None without maps."""
-    from exporters.usd import object_contact
+    from exporters.looks import object_contact
 
     contact = object_contact(obj, grasps)
     if contact is None:

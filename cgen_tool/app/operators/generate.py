@@ -137,7 +137,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
 
 
 def _warn_units(options: ExportOptions, ctx: Context) -> None:
-    from exporters.usd import blender_scale_warning, resolve_settings
+    from exporters.animation import blender_scale_warning, resolve_settings
 
     warning = blender_scale_warning(resolve_settings(options.export_preset), options.export_preset)
     if warning:
