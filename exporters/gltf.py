@@ -73,7 +73,7 @@ def _xyzw(quats_wxyz: np.ndarray) -> np.ndarray:
     return np.concatenate([quats_wxyz[..., 1:], quats_wxyz[..., :1]], -1)
 
 
-def _split_seams(faces: np.ndarray, face_uv: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def split_seams(faces: np.ndarray, face_uv: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """One glTF vertex per distinct (vertex, uv) corner: ``(source vertex [N], uv index [N])``
     and the new faces, as ``(corners, faces)`` where ``corners [N, 2]``."""
     if face_uv is None:
@@ -119,7 +119,7 @@ def build_glb(obj: ObjectMesh, grasp: Grasp, hand: HandModel, preset: str | Mapp
 
     # the hand at rest, split at UV seams
     asset = hand.asset
-    corners, faces = _split_seams(np.asarray(asset.faces, np.int64), asset.face_uv)
+    corners, faces = split_seams(np.asarray(asset.faces, np.int64), asset.face_uv)
     source = corners[:, 0]
     rest = sample.rest_vertices[source]
     indices, weights = top_influences(np.asarray(asset.weights, np.float64))

@@ -2,10 +2,13 @@
 
 Formats and what they carry (positions in metres, as inside the tool):
 
-- ``.obj``: positions (8 decimals), vertex normals, and vertex colours as the common
+- ``.obj``: positions (8 decimals), vertex normals, vertex colours as the common
   ``v x y z r g b`` extension (read by Blender 4.x, MeshLab and trimesh; other readers
-  ignore the extra numbers). No material file is written.
-- ``.ply``: binary little-endian; float32 positions, normals, 8-bit RGBA vertex colours.
+  ignore the extra numbers), and the UV map when given (``vt``, per face corner, so seams
+  need no split vertices). No material file is written.
+- ``.ply``: binary little-endian; float32 positions, normals, 8-bit RGBA vertex colours. PLY
+  and the posed-mesh GLB carry no UVs: they hold them per vertex, which would split the
+  vertices at the seams and break the hand's vertex order that tools index by.
 - ``.glb``: binary glTF 2.0; float32 positions, normals (glTF viewers would otherwise
   shade flat), ``COLOR_0`` vertex colours. glTF is y-up and in metres; no axis
   conversion is applied here.
@@ -29,19 +32,26 @@ from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
 
 MeshArrays = tuple[np.ndarray, np.ndarray, np.ndarray | None]   # (vertices [V, 3], faces [F, 3], colors or None)
+UVMap = tuple[np.ndarray, np.ndarray]   # (coordinates [U, 2], corners [F, 3]: each face corner's coordinate)
 
 
-def _obj_bytes(mesh: trimesh.Trimesh) -> bytes:
-    """What trimesh's OBJ exporter writes for a coloured mesh with normals, formatted in
-    one pass (about half its time: a batch writes two meshes a grasp)."""
+def _obj_bytes(mesh: trimesh.Trimesh, uv: UVMap | None = None) -> bytes:
+    """What trimesh's OBJ exporter writes for a coloured mesh with normals (and UVs), formatted
+    in one pass (about half its time: a batch writes two meshes a grasp)."""
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     table = vertices
     if mesh.visual.kind == "vertex":
         table = np.hstack([vertices, np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0])
     text = ["# cgen-tool\n",
             ("v" + " %.8f" * table.shape[1] + "\n") * len(table) % tuple(table.ravel()),
-            "vn %.8f %.8f %.8f\n" * len(vertices) % tuple(np.asarray(mesh.vertex_normals).ravel()),
-            "f %d//%d %d//%d %d//%d\n" * len(faces) % tuple(np.repeat(faces + 1, 2, axis=1).ravel())]
+            "vn %.8f %.8f %.8f\n" * len(vertices) % tuple(np.asarray(mesh.vertex_normals).ravel())]
+    if uv is None:
+        text.append("f %d//%d %d//%d %d//%d\n" * len(faces) % tuple(np.repeat(faces + 1, 2, axis=1).ravel()))
+    else:
+        coordinates, corners = uv
+        text.append("vt %.6f %.6f\n" * len(coordinates) % tuple(np.asarray(coordinates, np.float64).ravel()))
+        triples = np.stack([faces + 1, np.asarray(corners) + 1, faces + 1], axis=2)          # v/vt/vn per corner
+        text.append("f %d/%d/%d %d/%d/%d %d/%d/%d\n" * len(faces) % tuple(triples.ravel()))
     return "".join(text).encode("utf-8")
 
 
@@ -57,19 +67,23 @@ _WRITERS: dict[str, Callable[[trimesh.Trimesh], bytes]] = {".obj": _obj_bytes, "
 SUPPORTED_SUFFIXES = tuple(_WRITERS)
 
 
-def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
+               uv: UVMap | None = None) -> None:
     """Write one triangle mesh; the format follows the suffix (see the module notes).
 
     ``vertices [V, 3]`` metres, ``faces [F, 3]`` vertex indices, ``colors [V, 3|4]``
-    as floats in 0..1 or uint8, or None. Unknown suffixes raise :class:`CgenError`
-    before anything is written.
+    as floats in 0..1 or uint8, or None; ``uv`` the UV map, kept by OBJ. Unknown suffixes
+    raise :class:`CgenError` before anything is written.
     """
     path = Path(path)
     writer = _WRITERS.get(path.suffix.lower())
     if writer is None:
         supported = ", ".join(SUPPORTED_SUFFIXES)
         raise CgenError(f"{path}: unsupported mesh format {path.suffix or '(no suffix)'!r}; use one of {supported}")
-    data = writer(_trimesh(vertices, faces, colors))
+    mesh = _trimesh(vertices, faces, colors)
+    if uv is not None and (np.shape(uv[1]) != np.shape(faces) or np.max(uv[1]) >= len(uv[0])):
+        raise ValueError(f"uv corners must be [{len(faces)}, 3] indices into {len(uv[0])} coordinates")
+    data = _obj_bytes(mesh, uv) if writer is _obj_bytes else writer(mesh)
     with atomic_write(path) as handle:
         handle.write(data)
 

@@ -46,6 +46,7 @@ import trimesh
 
 from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
+from exporters.gltf import export_animated_glb, split_seams
 from exporters.usd import export_stage
 
 folder, preset, naming = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
@@ -64,8 +65,12 @@ contact = np.clip((points[:, 0] / 0.04 - 0.2) / 0.6, 0.0, 1.0)
 grasps[0].maps = ContactMaps(points, points / 0.04, contact, np.zeros(len(points), int), points / 0.04)
 export_stage(folder / "stage.usda", ObjectMesh("ball", ball.vertices, ball.faces), grasps, hands, preset,
              naming=naming, sample_stages=True)
+for k, grasp in enumerate(grasps):   # and each sample as an animated GLB, for Blender's glTF importer
+    export_animated_glb(folder / f"sample_{k:03d}.glb", ObjectMesh("ball", ball.vertices, ball.faces), grasp,
+                        hands[grasp.side], preset, naming=naming, contact=grasps)
 reference = {f"vertices_{k:03d}": hands[g.side].skin_grasp(g).vertices[0].double().numpy() for k, g in enumerate(grasps)}
-np.savez(folder / "reference.npz", contact=contact, **reference)
+corners, _ = split_seams(hands["right"].asset.faces, hands["right"].asset.face_uv)
+np.savez(folder / "reference.npz", contact=contact, glb_source=corners[:, 0], **reference)
 EOF
 
 "$BLENDER_VENV/bin/python" "$ROOT/tests/blender_import_check.py" "$WORK"

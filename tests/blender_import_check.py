@@ -19,7 +19,10 @@ checked:
 - the object's contact colour arrives as a colour attribute Blender shows (``displayColor``),
   red where the contact is high; the hand has a skin-toned material and skin vertex colours.
 
-Prints one line per stage and exits 0 when all match, 1 otherwise. Not a pytest module (no
+Each ``sample_NNN.glb`` in the folder goes through Blender's glTF importer the same way
+(21 bones, an action, the hand at the action's last frame within the tolerance).
+
+Prints one line per file and exits 0 when all match, 1 otherwise. Not a pytest module (no
 ``test_`` prefix): the project's test Python has no bpy.
 """
 
@@ -178,6 +181,28 @@ def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, toler
     return error <= tolerance_m, summary
 
 
+def check_glb(path: Path, expected_internal: np.ndarray, source: np.ndarray, tolerance_m: float) -> tuple[bool, str]:
+    """The same sample through Blender's glTF importer: 21 bones, an action, and the skinned
+    mesh at the last frame where the tool puts it (glTF vertices split at UV seams map back
+    to the tool's through ``source``; glTF is Y-up metres, Blender turns it to Z-up)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if "FINISHED" not in bpy.ops.import_scene.gltf(filepath=str(path)):
+        return False, "import_scene.gltf failed"
+    armature, mesh = skinned_mesh()
+    if len(armature.data.bones) != BONES:
+        return False, f"armature {armature.name} has {len(armature.data.bones)} bones, expected {BONES}"
+    action = armature.animation_data.action if armature.animation_data else None
+    if action is None:
+        return False, f"armature {armature.name} has no action"
+    frame = int(round(action.frame_range[1]))
+    vertices = evaluated_vertices(mesh, frame)
+    if len(vertices) != len(source):
+        return False, f"mesh {mesh.name} has {len(vertices)} vertices, the file {len(source)}"
+    error = np.abs(vertices - (expected_internal @ Y_TO_Z.T)[source]).max()
+    return error <= tolerance_m, (f"{len(armature.data.bones)} bones, action '{action.name}', "
+                                  f"max error {error * 1e3:.3f} mm at frame {frame}")
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path)
@@ -196,6 +221,15 @@ def main(argv: list[str]) -> int:
         failures += not ok
         name = stage.relative_to(args.folder)
         print(f"{PREFIX}: {'ok' if ok else 'MISMATCH'}: bpy {bpy.app.version_string}: {name}: {summary}")
+    for glb in sorted(args.folder.glob("sample_*.glb")):
+        index = int(glb.stem.split("_")[-1])
+        try:
+            ok, summary = check_glb(glb, reference[f"vertices_{index:03d}"], reference["glb_source"],
+                                    args.tolerance_mm * 1e-3)
+        except Exception as exc:
+            ok, summary = False, f"{exc.__class__.__name__}: {exc}"
+        failures += not ok
+        print(f"blender-gltf-import: {'ok' if ok else 'MISMATCH'}: bpy {bpy.app.version_string}: {glb.name}: {summary}")
     return 1 if failures else 0
 
 

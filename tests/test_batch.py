@@ -69,8 +69,8 @@ def test_batch_writes_results_and_records_failures(tmp_path):
         samples.SetVariantSelection(name)
         skeletons = [UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
         assert len(skeletons) == 1 and len(skeletons[0].GetJointsAttr().Get()) == 21
-    hand = trimesh.load(folder / "hand_000.obj", force="mesh", process=False)
-    assert len(hand.vertices) == 1610
+    lines = (folder / "hand_000.obj").read_text().splitlines()   # the hand's own 1610 vertices, and its UV map
+    assert sum(line.startswith("v ") for line in lines) == 1610 and any(line.startswith("vt ") for line in lines)
     assert not any(p.name.endswith(".partial") for p in out.iterdir())
     text = (out / "manifest.json").read_text()      # inputs named relative to the manifest, never absolutely
     assert str(tmp_path) not in text and manifest["objects"]["obj01"]["input"] == "../in/obj01.ply"

@@ -141,3 +141,23 @@ def test_ensure_writable_dir_fails_clearly_when_the_folder_cannot_exist(tmp_path
     assert str(blocker / "sub") in str(err.value)
     with pytest.raises(CgenError, match="output folder is not writable"):
         write_mesh(blocker / "sub" / "hand.glb", np.zeros((3, 3)), np.array([[0, 1, 2]]))
+
+
+def test_obj_keeps_a_uv_map_per_face_corner(tmp_path, mesh):
+    """Seams need no split vertices: the vertex order (which tools index) stays the tool's."""
+    vertices, faces, _ = mesh
+    rng = np.random.default_rng(1)
+    coordinates = rng.uniform(0, 1, (2 * len(vertices), 2))
+    corners = rng.integers(0, len(coordinates), faces.shape)
+    path = tmp_path / "hand.obj"
+    write_mesh(path, vertices, faces, uv=(coordinates, corners))
+    lines = path.read_text().splitlines()
+    vt = np.array([[float(x) for x in l.split()[1:]] for l in lines if l.startswith("vt ")])
+    assert np.abs(vt - coordinates).max() < 1e-6
+    face_lines = [l.split()[1:] for l in lines if l.startswith("f ")]
+    read = np.array([[[int(i) - 1 for i in corner.split("/")] for corner in f] for f in face_lines])
+    assert np.array_equal(read[..., 0], faces) and np.array_equal(read[..., 1], corners)
+    back = load_one(path)
+    assert len(back.vertices) >= len(vertices) and back.visual.uv is not None   # trimesh reads the UVs
+    with pytest.raises(ValueError, match="uv corners"):
+        write_mesh(tmp_path / "bad.obj", vertices, faces, uv=(coordinates, corners[:-1]))

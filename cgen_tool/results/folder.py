@@ -237,8 +237,9 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
                                     naming=options.joint_names, contact=grasps)
         for k, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
+            uv = None if hand.asset.uv is None else (hand.asset.uv, hand.asset.face_uv)
             write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",
-                       hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy())
+                       hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy(), uv=uv)
         if options.previews:
             render.write_png(partial / "preview.png", preview_sheet(obj, grasps, hand_for, options.preview_size))
             contact = contact_image(obj, grasps)
