@@ -160,3 +160,25 @@ def test_a_left_hand_is_compared_as_the_right_hand_it_mirrors():
     raw_left = left.skin_grasp(as_left).keypoints[0].numpy()
     np.testing.assert_allclose(mirrored, kept, atol=1e-5)
     assert np.abs(raw_left - kept).max() > 0.01     # unmirrored, the two differ by centimetres
+
+
+def test_eval_hold_reports_the_six_directions_and_the_grasp_type(monkeypatch, capsys, tmp_path):
+    """A box under the relaxed hand's palm: resting on it, it is held only when gravity pushes
+    it up into the palm; the far box is held nowhere. The grasp type flags the palm contact."""
+    box, touching, away = box_under_the_palm()
+    for name, grasp in (("touching", touching), ("away", away)):
+        folder = tmp_path / "results" / name
+        folder.mkdir(parents=True)
+        write_mesh(folder / "object.obj", box.vertices, box.faces)
+        write_params(folder / "grasps.json", [grasp])
+    monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "cache"))
+    code, out, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path / "results"), "--hold", "--no-simulate")
+    assert code == 0, err
+    assert "held 6" in out and "open palm" in out
+    summary = json.loads((tmp_path / "results" / "eval.json").read_text())
+    touching_row, away_row = summary["touching"], summary["away"]
+    assert touching_row["palm_contact"] == 1.0 and touching_row["thumb_opposition"] == 0.0
+    assert touching_row["held_down"] == 0.0 and touching_row["held_all_six"] == 0.0
+    assert 1.0 <= touching_row["hold_directions"] <= 2.0            # pushed up into the palm it stays
+    assert away_row["hold_directions"] == 0.0 and away_row["palm_contact"] == 0.0
+    assert summary["overall"]["held_three"] == 0.0 and "simulation_displacement" not in touching_row

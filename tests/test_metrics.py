@@ -267,3 +267,67 @@ def test_summarise_pools_grasps_and_averages_objects():
     assert overall["simulation_displacement_std"] == pytest.approx(math.sqrt(2 / 6))
     with pytest.raises(ValueError):
         metrics.summarise({"overall": {"entropy": 1.0}})
+
+
+# ------------------------------------------------------------------------------ grasp type
+
+
+@pytest.fixture(scope="module")
+def posed_hands():
+    """The built-in right hand flat (rest) and in the pinch pose preset: vertices, part
+    labels and keypoints."""
+    from cgen_tool.hand.model import HandModel
+    from cgen_tool.hand.presets import load_pose
+
+    hand = HandModel.builtin("right")
+    out = {}
+    for name, pose in (("flat", hand.zero_pose()), ("pinch", load_pose("pinch", hand))):
+        posed = hand.skin(pose)
+        out[name] = (posed.vertices[0].double().numpy(), hand.part_labels.numpy(), posed.keypoints[0].double().numpy())
+    return out
+
+
+def test_a_box_on_the_flat_palm_is_resting_on_an_open_palm(posed_hands):
+    """The palm faces -y at rest: a box just under the palm (away from the thumb, on -z) touches the palm."""
+    vertices, labels, keypoints = posed_hands["flat"]
+    palm = vertices[labels == 0]
+    centre = np.array([palm[:, 0].mean(), 0.0, palm[:, 2].mean() + 0.01])
+    above = vertices[(np.abs(vertices[:, 0] - centre[0]) < 0.02) & (np.abs(vertices[:, 2] - centre[2]) < 0.015)]
+    centre[1] = above[:, 1].min() - 0.001 - 0.01                       # its top 1 mm under the lowest vertex above it
+    under = box((0.04, 0.02, 0.03), tuple(centre))
+    kind = metrics.grasp_type(vertices, labels, keypoints, under.vertices, under.faces)
+    assert kind.palm_contact and kind.fingers_extended and "thumb" not in kind.digits_in_contact
+    assert kind.open_palm and not kind.thumb_opposition
+
+
+def test_a_ball_between_thumb_and_index_tips_is_an_opposed_pinch(posed_hands):
+    vertices, labels, keypoints = posed_hands["pinch"]
+    thumb, index = keypoints[16], keypoints[17]
+    gap = np.linalg.norm(thumb - index)
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=max(gap / 2 - 0.004, 0.004))
+    ball.apply_translation((thumb + index) / 2)
+    kind = metrics.grasp_type(vertices, labels, keypoints, ball.vertices, ball.faces, tolerance=0.006)
+    assert {"thumb", "index"} <= set(kind.digits_in_contact) and kind.thumb_opposition
+    assert not kind.fingers_extended and not kind.open_palm and kind.fingers_in_contact >= 1
+    far = trimesh.creation.icosphere(radius=0.01)
+    far.apply_translation([0.0, 0.5, 0.0])
+    nothing = metrics.grasp_type(vertices, labels, keypoints, far.vertices, far.faces)
+    assert nothing.digits_in_contact == () and not nothing.palm_contact and not nothing.thumb_opposition
+
+
+# ------------------------------------------------------------------ six-direction hold
+
+
+def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downwards():
+    """A closed shell around the object holds it whichever way gravity pulls; a plate under it
+    holds it only against -y, and the other runs stop once it has moved 2 cm."""
+    held = cube(0.03)
+    cage = cube(0.034)
+    plate = box((0.1, 0.004, 0.1), (0.0, -0.017, 0.0))
+    with physics.DropTest(held.vertices, held.faces) as drop:
+        caged = physics.hold_test(drop, cage.vertices, cage.faces)
+        resting = physics.hold_test(drop, plate.vertices, plate.faces)
+    assert caged.directions_held == 6 and all(caged.held.values())
+    assert max(caged.displacement_cm.values()) < 0.5
+    assert resting.held_down and resting.directions_held == 1
+    assert all(resting.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))

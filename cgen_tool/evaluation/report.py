@@ -33,16 +33,25 @@ from cgen_tool.hand.asset import BUILTIN_ASSET
 from cgen_tool.hand.model import HandModel, hands_by_side, right_hand_keypoints
 from cgen_tool.core.paths import model_dir
 
+GRASP_TYPE = ("thumb_opposition", "fingers_in_contact", "palm_contact", "open_palm")
+HOLD = ("hold_directions", "held_all_six", "held_three", "held_down")
+
+
 def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
-                    simulate: bool = True) -> dict[str, object]:
+                    simulate: bool = True, hold: bool = False) -> dict[str, object]:
     """Per-grasp penetration (cm³), contact (strict and 2 mm), simulation displacement (cm,
-    0.15 s and 1 s) and the object's diversity (entropy, cluster size in cm) where
+    0.15 s and 1 s), the grasp type (:func:`metrics.grasp_type`: thumb opposition, fingers
+    in contact, palm contact, resting on an open palm), with ``hold`` the six-direction hold
+    test (:func:`physics.hold_test`: directions held, held in all six, in at least three,
+    along down), and the object's diversity (entropy, cluster size in cm) where
     :func:`metrics.informative_diversity` gives one; the keypoints are kept for pooling."""
-    out: dict[str, list[float]] = {k: [] for k in ("penetration_volume", "contact", "contact_2mm")}
+    out: dict[str, list[float]] = {k: [] for k in ("penetration_volume", "contact", "contact_2mm", *GRASP_TYPE)}
     if simulate:
         out["simulation_displacement"], out["simulation_displacement_1s"] = [], []
+    if hold:
+        out.update({k: [] for k in HOLD})
     keypoints = []
-    with physics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+    with physics.DropTest(obj.vertices, obj.faces) if simulate or hold else contextlib.nullcontext() as drop:
         for index, grasp in enumerate(grasps):
             hand = hand_for(grasp.side)
             hand.check_fits(grasp, f"{obj.source or obj.name}: grasp {index}")
@@ -55,10 +64,22 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
             gap = metrics.contact_distance(verts, obj.vertices, obj.faces)
             out["contact"].append(float(gap <= 0.0))
             out["contact_2mm"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
+            kind = metrics.grasp_type(verts, hand.part_labels.numpy(), posed.keypoints[0].numpy(), obj.vertices,
+                                      obj.faces)
+            out["thumb_opposition"].append(float(kind.thumb_opposition))
+            out["fingers_in_contact"].append(float(kind.fingers_in_contact))
+            out["palm_contact"].append(float(kind.palm_contact))
+            out["open_palm"].append(float(kind.open_palm))
             if simulate:
                 short, long = drop.displacement(verts, faces, (35, 240), physics.GRAVITY)
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
+            if hold:
+                held = physics.hold_test(drop, verts, faces)
+                out["hold_directions"].append(float(held.directions_held))
+                out["held_all_six"].append(float(held.directions_held == len(physics.HOLD_DIRECTIONS)))
+                out["held_three"].append(float(held.directions_held >= 3))
+                out["held_down"].append(float(held.held_down))
             keypoints.append(right_hand_keypoints(posed, grasp.side))
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
@@ -86,9 +107,9 @@ def _measuring_digest() -> bytes:
     return digest.digest()
 
 
-def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool) -> str:
+def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: bool, hold: bool) -> str:
     digest = hashlib.sha256(base)
-    digest.update(repr((simulate, physics.GRAVITY, len(grasps))).encode())
+    digest.update(repr((simulate, hold, physics.GRAVITY, len(grasps))).encode())
     arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
     for grasp in grasps:
         digest.update(grasp.side.encode())
@@ -112,11 +133,11 @@ def _read_result(path: Path) -> dict[str, object] | None:
         return None
 
 
-def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, path: Path | None,
+def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, hold: bool, path: Path | None,
              hand_for: Callable[[str], HandModel] | None = None) -> dict[str, object]:
     """:func:`evaluate_grasps`, stored at ``path`` as soon as it is known (a cache that
     cannot be written is skipped). Run in the pool's workers, or here without one."""
-    result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate)
+    result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate, hold)
     if path is not None:
         _store_result(path, result)
     return result
@@ -131,13 +152,14 @@ def _store_result(path: Path, result: dict[str, object]) -> None:
                       CgenWarning)
 
 
-def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, Path | None]) -> dict[str, object]:
+def _measure_task(task: tuple[ObjectMesh, list[Grasp], bool, bool, Path | None]) -> dict[str, object]:
     return _measure(*task)
 
 
 def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool, workers: int,
                cache: Path | None, cancel: CancelToken | None = None, failures: dict[str, str] | None = None,
-               executor: ExecutorChoice | None = None) -> Iterator[tuple[str, dict[str, object] | None]]:
+               executor: ExecutorChoice | None = None, hold: bool = False
+               ) -> Iterator[tuple[str, dict[str, object] | None]]:
     """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
     without grasps, or one whose measuring failed and is recorded in ``failures``): from
     ``cache`` where an earlier run stored it, else measured, by ``workers`` one-thread
@@ -148,12 +170,12 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
     known: dict[int, dict[str, object] | None] = {}
     tasks, paths, index_of = [], [], []
     for k, (name, obj, grasps) in enumerate(items):
-        path = cache / f"{_result_key(base, obj, grasps, simulate)}.npz" if cache is not None and grasps else None
+        path = cache / f"{_result_key(base, obj, grasps, simulate, hold)}.npz" if cache is not None and grasps else None
         stored = _read_result(path) if path is not None else None
         if not grasps or stored is not None:
             known[k] = stored
         else:
-            tasks.append((obj, grasps, simulate))
+            tasks.append((obj, grasps, simulate, hold))
             paths.append(path)
             index_of.append(k)
     following = 0
@@ -179,7 +201,7 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
 def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: bool = True,
                      workers: int = 1, cache: Path | None = None, progress: Progress | None = None,
                      cancel: CancelToken | None = None, failures: dict[str, str] | None = None,
-                     executor: ExecutorChoice | None = None) -> dict[str, dict[str, float]]:
+                     executor: ExecutorChoice | None = None, hold: bool = False) -> dict[str, dict[str, float]]:
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
     ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
@@ -193,7 +215,7 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     is recorded there (name: one-line error) and the others are measured; without, it
     stops the evaluation.
     """
-    results = _evaluated(items, simulate, workers, cache, cancel, failures, executor)
+    results = _evaluated(items, simulate, workers, cache, cancel, failures, executor, hold)
     if progress is not None:
         results = progress(results, len(items) if isinstance(items, Sized) else None)
     per_object, pooled = {}, []
@@ -214,8 +236,8 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
 
 def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress | None = None, workers: int = 1,
                     cache: Path | None = None, cancel: CancelToken | None = None,
-                    failures: dict[str, str] | None = None, executor: ExecutorChoice | None = None
-                    ) -> dict[str, dict[str, float]]:
+                    failures: dict[str, str] | None = None, executor: ExecutorChoice | None = None,
+                    hold: bool = False) -> dict[str, dict[str, float]]:
     """Evaluate every object subfolder of a results folder (see :func:`evaluate_objects`).
 
     With ``failures``, an object folder that cannot be read (a corrupt mesh or grasp file,
@@ -243,7 +265,7 @@ def evaluate_folder(results_dir: Path, simulate: bool = True, progress: Progress
             failures[folder.name] = str(exc)
     if not items:
         raise CgenError(next(iter(failures.values())) if failures else f"{results_dir}: nothing to evaluate")
-    return evaluate_objects(items, simulate, workers, cache, progress, cancel, failures, executor)
+    return evaluate_objects(items, simulate, workers, cache, progress, cancel, failures, executor, hold)
 
 
 # The entropy's ceiling, as the tables print it beside the pooled figure.
@@ -254,7 +276,8 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     """A fixed-width table, one row per object and the overall row last, then the pooled diversity."""
     columns = [("penetration_volume", "pen cm³"), ("contact", "contact"), ("contact_2mm", "c@2mm"),
                ("simulation_displacement", "sim cm"), ("simulation_displacement_1s", "sim1s cm"),
-               ("entropy", "entropy"), ("cluster_size", "clus cm")]
+               ("thumb_opposition", "thumb opp"), ("open_palm", "open palm"), ("held_all_six", "held 6"),
+               ("held_three", "held >=3"), ("entropy", "entropy"), ("cluster_size", "clus cm")]
     columns = [(k, label) for k, label in columns if any(k in row for row in summary.values())]
     width = max(12, *(len(name) for name in summary))
     lines = [f"{'object':<{width}} " + " ".join(f"{label:>9}" for _, label in columns)]
@@ -282,6 +305,13 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
             ("contact ratio within 2 mm", "contact_2mm"),
             ("simulation displacement 0.15 s (cm, mean)", "simulation_displacement"),
             ("simulation displacement 1 s (cm, mean)", "simulation_displacement_1s"),
+            ("thumb opposes a finger (share of grasps)", "thumb_opposition"),
+            ("fingers in contact (of 4, mean)", "fingers_in_contact"),
+            ("palm in contact (share)", "palm_contact"),
+            ("resting on an open palm (share)", "open_palm"),
+            ("held in all six directions, 1 s (share)", "held_all_six"),
+            ("held in at least three directions (share)", "held_three"),
+            ("held along down (share)", "held_down"),
             (f"entropy, all grasps pooled ({MAX_ENTROPY})", "entropy_pooled"),
             ("cluster size, all grasps pooled (cm)", "cluster_size_pooled")]
     head = "| metric | value |" + (f" {reference_name} |" if reference else "") + " ContactGen paper |"

@@ -7,6 +7,9 @@ papers report: volumes in cm³, distances in cm, ratios and AUC in [0, 1].
 - physical plausibility: :func:`penetration_volume`, :func:`in_contact` /
   :func:`contact_ratio` / :func:`contact_ratios` (the drop test is in
   :mod:`cgen_tool.measure.physics`);
+- grasp type: :func:`grasp_type` (which digits touch, palm contact, thumb opposition,
+  straight fingers, the "resting on an open palm" flag); the six-direction hold test is in
+  :mod:`cgen_tool.measure.physics`;
 - diversity: :func:`diversity` (HALO's K-means cluster evaluation on 21 keypoints);
 - recovery from ground-truth maps: :func:`epe_cm`, :func:`auc`, :func:`f_score`,
   :func:`recovery_metrics`;
@@ -16,6 +19,7 @@ papers report: volumes in cm³, distances in cm, ratios and AUC in [0, 1].
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -192,6 +196,78 @@ def contact_ratios(grasps: Sequence[ContactCase]) -> dict[str, float]:
         "contact_ratio": float(np.mean(distances <= 0.0)),
         "contact_ratio_2mm": float(np.mean(distances <= CONTACT_TOLERANCE_M)),
     }
+
+
+# ------------------------------------------------------------------------------ grasp type
+
+# Parts (MANO part indices) of each digit, and the keypoints (16 joints, then the tips in
+# thumb, index, middle, ring, pinky order) along each finger: root, middle, last joint, tip.
+DIGIT_PARTS = {"thumb": (13, 14, 15), "index": (1, 2, 3), "middle": (4, 5, 6), "ring": (10, 11, 12),
+               "pinky": (7, 8, 9)}
+FINGER_KEYPOINTS = {"index": (1, 2, 3, 17), "middle": (4, 5, 6, 18), "ring": (10, 11, 12, 19), "pinky": (7, 8, 9, 20)}
+PALM_PART = 0
+OPPOSITION_MIN_DEG = 90.0    # thumb against a finger: their contact normals at least this far apart
+EXTENDED_MAX_DEG = 30.0      # a finger is straight when its first and last bones bend less than this
+
+
+@dataclass(frozen=True)
+class GraspType:
+    """What kind of grasp a hand makes on an object: what touches, and whether it opposes."""
+
+    digits_in_contact: tuple[str, ...]   # of thumb, index, middle, ring, pinky
+    palm_contact: bool
+    thumb_opposition: bool               # the thumb and a finger touching with opposed normals (> 90 degrees)
+    fingers_extended: bool               # at least three of the four fingers straight
+
+    @property
+    def fingers_in_contact(self) -> int:
+        """How many of the four fingers (not the thumb) touch the object."""
+        return sum(d != "thumb" for d in self.digits_in_contact)
+
+    @property
+    def open_palm(self) -> bool:
+        """The object resting on an open palm: palm contact, no thumb, fingers straight."""
+        return self.palm_contact and "thumb" not in self.digits_in_contact and self.fingers_extended
+
+
+def _bend_deg(keypoints: np.ndarray, finger: str) -> float:
+    root, middle, last, tip = (keypoints[k] for k in FINGER_KEYPOINTS[finger])
+    first, final = middle - root, tip - last
+    cosine = first @ final / (np.linalg.norm(first) * np.linalg.norm(final))
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np.ndarray,
+               object_vertices: np.ndarray, object_faces: np.ndarray,
+               tolerance: float = CONTACT_TOLERANCE_M) -> GraspType:
+    """Which digits and whether the palm touch the object (a vertex inside or within
+    ``tolerance`` metres of it), whether the thumb opposes a finger (the mean object normal
+    under the thumb's contacts and under a finger's more than 90 degrees apart), and whether
+    the fingers are straight. ``hand_vertices [V, 3]``, ``part_labels [V]`` (0..15),
+    ``keypoints [21, 3]`` (MANO order); metres. On an open object surface "inside" is not
+    defined, and touching is being within ``tolerance`` of the surface."""
+    mesh = trimesh.Trimesh(np.asarray(object_vertices, np.float64), np.asarray(object_faces, np.int64), process=True)
+    scene = _raycasting_scene(mesh)
+    query = o3d.core.Tensor(np.ascontiguousarray(hand_vertices, dtype=np.float32))
+    if mesh.is_watertight:
+        distance = scene.compute_signed_distance(query, nsamples=_INSIDE_RAYS).numpy()
+    else:
+        distance = scene.compute_distance(query).numpy()
+    touching = distance <= tolerance
+    normals = scene.compute_closest_points(query)["primitive_normals"].numpy().astype(np.float64)
+    labels = np.asarray(part_labels)
+    contact_normal = {}
+    for digit, parts in DIGIT_PARTS.items():
+        mask = touching & np.isin(labels, parts)
+        if mask.any():
+            mean = normals[mask].mean(0)
+            contact_normal[digit] = mean / max(np.linalg.norm(mean), 1e-12)
+    limit = np.cos(np.radians(OPPOSITION_MIN_DEG))
+    thumb = contact_normal.get("thumb")
+    opposed = thumb is not None and any(thumb @ n < limit for d, n in contact_normal.items() if d != "thumb")
+    straight = sum(_bend_deg(np.asarray(keypoints, np.float64), f) < EXTENDED_MAX_DEG for f in FINGER_KEYPOINTS)
+    return GraspType(tuple(contact_normal), bool((touching & (labels == PALM_PART)).any()), bool(opposed),
+                     straight >= 3)
 
 
 # ------------------------------------------------------------------------------ diversity

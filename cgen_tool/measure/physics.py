@@ -14,6 +14,7 @@ import sys
 import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -185,3 +186,50 @@ def simulation_displacement(
     """
     with DropTest(object_vertices, object_faces) as test:
         return test.displacement(hand_vertices, hand_faces, (steps,), gravity)[0]
+
+
+# -- holding in every direction -----------------------------------------------------------
+
+HOLD_LIMIT_CM = 2.0          # held: the object moved less than this
+HOLD_STEPS = 240             # over 1 s
+_HOLD_CHECKS = tuple(range(24, HOLD_STEPS + 1, 24))   # every 0.1 s: a dropped object stops the run early
+# Gravity directions in the scene frame (Y-up): the object's own down first, then up, then sideways.
+HOLD_DIRECTIONS = {"-y": (0.0, -1.0, 0.0), "+y": (0.0, 1.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+x": (1.0, 0.0, 0.0),
+                   "-z": (0.0, 0.0, -1.0), "+z": (0.0, 0.0, 1.0)}
+
+
+@dataclass(frozen=True)
+class HoldTest:
+    """How far the object moved with gravity along each of :data:`HOLD_DIRECTIONS` in turn (cm,
+    after 1 s, or when it had passed :data:`HOLD_LIMIT_CM` and the run stopped)."""
+
+    displacement_cm: dict[str, float]
+
+    @property
+    def held(self) -> dict[str, bool]:
+        return {d: value < HOLD_LIMIT_CM for d, value in self.displacement_cm.items()}
+
+    @property
+    def directions_held(self) -> int:
+        return sum(self.held.values())
+
+    @property
+    def held_down(self) -> bool:
+        return self.held["-y"]
+
+
+def _moved(readings: list[float]) -> float:
+    """The last reading a run took (a run that stopped early reads NaN after the stop)."""
+    taken = [r for r in readings if not np.isnan(r)]
+    return taken[-1]
+
+
+def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
+              directions: Sequence[str] = tuple(HOLD_DIRECTIONS)) -> HoldTest:
+    """The six-direction hold test (the drop test's protocol, 1 s per direction) of one hand."""
+    moved = {}
+    for name in directions:
+        gravity = tuple(9.8 * np.asarray(HOLD_DIRECTIONS[name]))
+        moved[name] = _moved(drop.displacement(hand_vertices, hand_faces, _HOLD_CHECKS, gravity,
+                                               stop_above=HOLD_LIMIT_CM))
+    return HoldTest(moved)

@@ -12,6 +12,9 @@ from cgen_tool.app.registry import Context, ExecutorParams, operator, param
 class EvalParams(ExecutorParams):
     results_dir: Path = param(help="A results folder of generate or batch.", argument=True)
     simulate: bool = param(True, "Run the pybullet stability test (0.15 s and 1 s); slower.")
+    hold: bool = param(False, "Also run the six-direction hold test (1 s with gravity along each of +-x, +-y, "
+                              "+-z; held when the object moves under 2 cm); up to about 40 times the stability "
+                              "test.", is_flag=True)
     json: Path | None = param(None, "Where to write the metrics as JSON [default: RESULTS_DIR/eval.json].")
     workers: int = param(1, "Objects measured at once, one process each.", minimum=1)
 
@@ -29,7 +32,9 @@ class EvalResult:
 @operator("eval", EvalParams)
 def evaluate(params: EvalParams, ctx: Context) -> EvalResult:
     """Measure the grasps in a results folder: penetration volume, contact ratio,
-    simulation displacement and diversity, per object and overall.
+    simulation displacement, grasp type (thumb opposition, fingers and palm in contact,
+    resting on an open palm), optionally the six-direction hold, and diversity, per object
+    and overall.
 
     Each object's figures are cached (CGEN_TOOL_CACHE, default ~/.cache/cgen-tool) under
     a key of its mesh and grasps, so an interrupted or repeated run measures only what changed."""
@@ -54,7 +59,7 @@ def evaluate(params: EvalParams, ctx: Context) -> EvalResult:
     failed: dict[str, str] = {}
     summary = evaluate_folder(params.results_dir, params.simulate, workers=params.workers,
                               cache=cache_dir() / "evaluation", progress=watched, cancel=ctx.cancel, failures=failed,
-                              executor=params.executor_choice())
+                              executor=params.executor_choice(), hold=params.hold)
     ctx.log(format_table(summary))
     for message in failed.values():
         ctx.warn(f"failed: {message}")
