@@ -33,10 +33,11 @@ def operators() -> dict[str, Operator]:
     return registry()
 
 
-def load_object(path: str | os.PathLike, units: str | None = None) -> ObjectMesh:
-    """An object asset (OBJ, PLY, STL, OFF, GLB/GLTF, USD) in metres; ``units`` when the
-    file does not say (default: detected from its size)."""
-    return _load(Path(path), units=units).mesh
+def load_object(path: str | os.PathLike, units: str | None = None, up: str | None = None) -> ObjectMesh:
+    """An object asset (OBJ, PLY, STL, OFF, GLB/GLTF, USD) in metres, standing up in the Y-up
+    scene frame; ``units`` and ``up`` (``y``, ``z``, ``-y``, ``-z``) when the file does not
+    say (default: the units detected from its size, up +Y)."""
+    return _load(Path(path), units=units, up=up).mesh
 
 
 @dataclass
@@ -64,7 +65,8 @@ class GenerateResult:
 
 def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: str = "right", seed: int = 0,
              preset: str = "balanced", candidates: float = 3.0, lock: str | None = None,
-             model: str | os.PathLike | None = None, units: str | None = None) -> GenerateResult:
+             model: str | os.PathLike | None = None, units: str | None = None,
+             up: str | None = None) -> GenerateResult:
     """Grasps on ``object`` (a file or an :class:`ObjectMesh`), as ``cgen-tool generate``
     makes them: ``samples`` of them, ``side`` right, left or both, reproducible by ``seed``."""
     from cgen_tool.app.operators.generate import GenerateParams
@@ -73,9 +75,9 @@ def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: st
 
     params = GenerateParams(object=Path("<memory>") if isinstance(object, ObjectMesh) else Path(object),
                             samples=samples, side=side, seed=seed, preset=preset, candidates=candidates,
-                            lock=lock, model=Path(model) if model else None, units=units)
+                            lock=lock, model=Path(model) if model else None, units=units, up=up)
     check(params)
-    mesh = object if isinstance(object, ObjectMesh) else load_object(object, units)
+    mesh = object if isinstance(object, ObjectMesh) else load_object(object, units, up)
     generator = Generator.load(params.model)
     return GenerateResult(mesh, generator(mesh, params.request()), generator.hand_for)
 

@@ -336,13 +336,15 @@ def _format_for(path: Path) -> str:
 # -- the stage ----------------------------------------------------------------------------
 
 
-def provenance_data(settings: ExportSettings, provenance: Mapping[str, Any] | None, samples: int) -> dict[str, Any]:
+def provenance_data(settings: ExportSettings, provenance: Mapping[str, Any] | None, samples: int,
+                    object_up: str = "y") -> dict[str, Any]:
     """What customLayerData ``cgen`` records: the tool, the caller's provenance (model file and
-    hash, seed, generation settings), the export settings and the up axis."""
+    hash, seed, generation settings), the export settings, the stage's up axis and the
+    object file's (``objectUpAxis``: which of its axes was stood up as the scene's +Y)."""
     from cgen_tool import __version__
 
     return {"tool": "cgen-tool", "version": __version__, **dict(provenance or {}),
-            "samples": samples, "upAxis": settings.up_axis, "objectUpAxis": "+Y",
+            "samples": samples, "upAxis": settings.up_axis, "objectUpAxis": object_up,
             "export": {"metersPerUnit": settings.meters_per_unit, "fps": settings.fps,
                        "approachFrames": settings.approach_frames, "liftFrames": settings.lift_frames,
                        "holdFrames": settings.hold_frames, "jointNames": settings.naming}}
@@ -366,7 +368,7 @@ def build_stage(obj: ObjectMesh, grasps: Sequence[Grasp], hand_for: HandSource, 
     layer = Sdf.Layer.CreateAnonymous(".usda")
     stage = _new_stage(settings, layer)
     _set_timeline(layer, settings)
-    stage.GetRootLayer().customLayerData = {"cgen": _layer_value(provenance_data(settings, provenance, len(grasps)))}
+    stage.GetRootLayer().customLayerData = {"cgen": _layer_value(provenance_data(settings, provenance, len(grasps), obj.up_axis))}
     root = UsdGeom.Xform.Define(stage, "/Root")
     Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
     stage.SetDefaultPrim(root.GetPrim())
@@ -470,7 +472,7 @@ def export_stage(path: str | os.PathLike, obj: ObjectMesh, grasps: Sequence[Gras
     files = {path: _layer_bytes(stage, fmt),
              path.with_name(object_file): _layer_bytes(build_object_layer(obj, grasps, settings), fmt)}
     if sample_stages:
-        record = provenance_data(settings, provenance, len(grasps))
+        record = provenance_data(settings, provenance, len(grasps), obj.up_axis)
         files[path.with_name(SHOT_FILE)] = _layer_bytes(sample_layer(f"./{path.name}", 0, settings, record), "usda")
         for index in range(len(grasps)):
             layer = sample_layer(f"../{path.name}", index, settings, record)

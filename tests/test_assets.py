@@ -280,3 +280,58 @@ def test_sampling_is_area_weighted():
     y, z = BOX_SIDES[1], BOX_SIDES[2]
     expected = (y * z) / (BOX_SIDES[0] * y + BOX_SIDES[0] * z + y * z)
     assert on_x_faces == pytest.approx(expected, abs=0.01)
+
+
+# -- the object's up axis ----------------------------------------------------------------------
+
+
+def _lying_mug(tmp_path, up: str):
+    """The demo mug (Y-up) written as a file whose up axis is ``up``, and the original."""
+    from cgen_tool.objects.library import build_object, library
+    from cgen_tool.objects.loading import UP_AXES
+
+    mug = build_object(next(s for s in library("val") if s.name == "pybullet/mug"))
+    path = tmp_path / f"mug_{up.replace('-', 'minus_')}.obj"
+    trimesh.Trimesh(mug.vertices @ UP_AXES[up], mug.faces, process=False).export(path)   # the inverse turn
+    return path, mug
+
+
+@pytest.mark.parametrize("up", ["z", "-z", "-y"])
+def test_an_asset_with_another_up_axis_stands_up_as_the_y_up_one(tmp_path, up):
+    path, mug = _lying_mug(tmp_path, up)
+    lying = load_object(path, units="m")
+    standing = load_object(path, units="m", up=up)
+    assert standing.up == up and standing.mesh.up_axis == up and "up: " + up + " (given)" in standing.note
+    assert np.abs(np.sort(standing.mesh.vertices, 0) - np.sort(mug.vertices, 0)).max() < 1e-7   # the OBJ's digits
+    assert np.abs(np.sort(lying.mesh.vertices, 0) - np.sort(mug.vertices, 0)).max() > 0.005   # read as y: not standing
+
+
+def test_a_z_up_usd_stage_is_stood_up_by_its_up_axis(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    path = tmp_path / "tall.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    box = trimesh.creation.box([0.04, 0.06, 0.2])                   # tall along z, the stage's up
+    mesh = UsdGeom.Mesh.Define(stage, "/Tall")
+    mesh.CreatePointsAttr([tuple(v) for v in box.vertices])
+    mesh.CreateFaceVertexCountsAttr([3] * len(box.faces))
+    mesh.CreateFaceVertexIndicesAttr(box.faces.reshape(-1).tolist())
+    stage.GetRootLayer().Save()
+    loaded = load_object(path)
+    assert loaded.up == "z" and "up: z (the stage's upAxis)" in loaded.note
+    np.testing.assert_allclose(np.ptp(loaded.mesh.vertices, 0), [0.04, 0.2, 0.06], atol=1e-9)   # tall along +y
+    assert load_object(path, up="y").up == "y"                      # a given axis wins
+
+
+def test_bad_up_axes_are_one_line_errors(tmp_path):
+    path = tmp_path / "cube.usda"
+    _write_usd_cube(path, meters_per_unit=1.0)
+    with pytest.raises(CgenError, match="unknown up axis 'x'"):
+        load_object(path, up="x")
+    text = path.read_text().replace("(\n", '(\n    upAxis = "X"\n', 1)
+    path.write_text(text)
+    with pytest.raises(CgenError, match=r"invalid upAxis 'x' in the stage metadata") as info:
+        load_object(path)
+    assert "\n" not in str(info.value)

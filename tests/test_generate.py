@@ -264,3 +264,30 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
         if path.is_file():
             data = path.read_bytes()
             assert not [m for m in machine if m in data], path
+
+
+def test_up_z_on_a_z_up_mug_gives_the_grasps_of_the_y_up_mug(monkeypatch, capsys, tmp_path, tiny_model):
+    """The same mug, written Y-up and Z-up: with --up z the second stands up as the first, so
+    the same seed gives the same grasps, and the axis is recorded in grasps.json and the stage."""
+    import json
+
+    from cgen_tool.objects.library import build_object, library
+    from cgen_tool.objects.loading import UP_AXES
+
+    mug = build_object(next(s for s in library("val") if s.name == "pybullet/mug"))
+    written = {}
+    for up in ("y", "z"):
+        path = tmp_path / up / "mug.obj"
+        path.parent.mkdir()
+        trimesh.Trimesh(mug.vertices @ UP_AXES[up], mug.faces, process=False).export(path)
+        code, _, err = run_cli(monkeypatch, capsys, "generate", str(path), "--model", str(tiny_model), "-n", "2",
+                               "--preset", "fast", "--candidates", "1", "--no-previews", "--units", "m",
+                               "--up", up, "--out", str(tmp_path / up / "out"))
+        assert code == 0, err
+        written[up] = tmp_path / up / "out" / "mug"
+    ours, theirs = (read_params(written[up] / "grasps.json") for up in ("z", "y"))
+    for a, b in zip(ours, theirs):
+        assert np.abs(a.pose - b.pose).max() < 1e-3 and np.abs(a.trans - b.trans).max() < 1e-4
+    assert json.loads((written["z"] / "grasps.json").read_text())["extra"]["up"] == "z"
+    stage = Usd.Stage.Open(str(written["z"] / "stage.usda"))
+    assert stage.GetRootLayer().customLayerData["cgen"]["objectUpAxis"] == "z"

@@ -133,6 +133,7 @@ class BatchJob:
     path: Path
     units: str | None
     input: str | None = None     # the path to record, where ``path`` is a worker's copy of it
+    up: str | None = None        # the file's up axis (None: the file's own, else y)
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,7 @@ class ShippedJob:
     data: bytes
     units: str | None
     source: GraspSource | None = None   # None: the batch's own source
+    up: str | None = None
 
 
 @dataclass
@@ -224,7 +226,7 @@ def run_job(job: BatchJob, out_dir: Path, source: GraspSource, options: ExportOp
     start = time.perf_counter()
     try:
         check_replaceable(out_dir / job.name)
-        loaded = load_object(job.path, units=job.units)
+        loaded = load_object(job.path, units=job.units, up=job.up)
         mesh = dataclasses.replace(loaded.mesh, source=shown)
         grasps = source.grasps(mesh, job.name, worker)
         folder = write_object_results(out_dir, job.name, mesh, grasps, worker.hand_for, options)
@@ -253,7 +255,7 @@ def run_shipped_job(job: ShippedJob, source: GraspSource, options: ExportOptions
         path = Path(temp) / "in" / f"{job.name}{Path(job.input).suffix}"
         path.parent.mkdir()
         path.write_bytes(job.data)
-        record = run_job(BatchJob(job.name, path, job.units, job.input), Path(temp) / "out", job.source or source,
+        record = run_job(BatchJob(job.name, path, job.units, job.input, job.up), Path(temp) / "out", job.source or source,
                          options, worker)
         folder = Path(temp) / "out" / job.name
         files = ({str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -273,7 +275,7 @@ def _shipped(job: BatchJob, source: GraspSource) -> ShippedJob:
             given = GivenGrasps(tuple(source.read(job.name)))
         except CgenError as exc:
             given = GivenGrasps((), str(exc))
-    return ShippedJob(job.name, job.input or str(job.path), data, job.units, given)
+    return ShippedJob(job.name, job.input or str(job.path), data, job.units, given, up=job.up)
 
 
 # -- main side ------------------------------------------------------------------------
@@ -306,8 +308,9 @@ class BatchSummary:
 def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: ExportOptions = ExportOptions(),
               workers: int = 1, units: str | None = None, progress: Callable | None = None,
               cancel: CancelToken | None = None, executor: Executor | ExecutorChoice | None = None,
-              wait: bool = False, log: Callable[[str], None] | None = None) -> BatchSummary:
-    """Run (or resume) a batch; see the module docstring. ``executor`` is an executor, or a
+              wait: bool = False, log: Callable[[str], None] | None = None, up: str | None = None) -> BatchSummary:
+    """Run (or resume) a batch; see the module docstring. ``units`` and ``up`` say how to read
+    every object file (None: from each file, see :func:`cgen_tool.objects.loading.load_object`). ``executor`` is an executor, or a
     choice of one (a local pool of ``workers`` processes by default, or Ray: then the
     model goes to the workers once, each object's file goes with its task and its results
     folder comes back, and this process writes everything). ``cancel`` stops the run
@@ -316,7 +319,7 @@ def run_batch(input_dir: Path, out_dir: Path, source: GraspSource, options: Expo
     says so) and then resume."""
     check_options(options)
     # The manifest names inputs relative to itself: no path of this machine goes into an output.
-    jobs = [BatchJob(j.name, j.path, units, os.path.relpath(j.path, out_dir)) for j in find_inputs(Path(input_dir))]
+    jobs = [BatchJob(j.name, j.path, units, os.path.relpath(j.path, out_dir), up) for j in find_inputs(Path(input_dir))]
     out_dir = ensure_writable_dir(out_dir)
     remote = isinstance(executor, ExecutorChoice) and executor.kind != "local"
     with output_lock(out_dir, inside=True, wait=wait, on_wait=log), \
@@ -332,7 +335,8 @@ def _run_batch(jobs: list[BatchJob], input_dir: Path, out_dir: Path, source: Gra
         "objects": {},
     }
     manifest["input"] = os.path.relpath(input_dir, out_dir)
-    manifest["settings"] = {**source.describe(out_dir), **asdict(options), "workers": executor.workers, "units": units}
+    manifest["settings"] = {**source.describe(out_dir), **asdict(options), "workers": executor.workers, "units": units,
+                            "up": jobs[0].up if jobs else None}   # one setting for every job
     records = manifest["objects"]
     todo, skipped = [], 0
     for job in jobs:

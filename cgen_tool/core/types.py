@@ -21,6 +21,7 @@ class ObjectMesh:
     faces: np.ndarray               # [F, 3]
     source: str = ""                # the file it came from, if any
     scale_to_metres: float = 1.0    # factor applied to the file's units
+    up_axis: str = "y"              # the file's up axis, turned to the scene's +Y (objects.loading.UP_AXES)
 
 
 @dataclass

@@ -12,12 +12,17 @@ through :func:`load_object`, which
   face indices out of range, too many faces, zero area or a flat bounding box;
 - converts to metres: ``units`` when given, else USD's ``metersPerUnit`` when the stage
   declares it, else a size rule (see :func:`detect_units`), and says what it assumed;
+- stands the object up in the tool's Y-up frame: ``up`` when given, else USD's ``upAxis``
+  when the stage declares it, else +Y (glTF's convention, and OBJ's, PLY's and STL's most
+  common one); a Z-up asset is turned by -90 degrees about X, so its +Z becomes +Y and the
+  drop test's "down" is the object's own;
 - merges duplicate vertices (UV seams split them in most files) and drops degenerate
   and duplicate faces, so that closed assets test as closed; open or non-manifold
   assets still load, with a warning in the note, because artists' assets often are.
 
-The asset keeps its own frame (no centring or rotation): grasps are exported back into
-the artist's scene and must line up with the object there.
+The asset is otherwise kept in its own frame (no centring): grasps are exported back into
+the artist's scene and must line up with the object there, and the export presets turn the
+tool's Y-up frame into the target's up axis.
 """
 
 from __future__ import annotations
@@ -48,6 +53,14 @@ TYPICAL_EXTENT_M = 0.12
 # empty, a 0.5 mm one made nonsense): an error naming the file and the units, not a warning.
 GRASPABLE_EXTENT_M = (0.001, 10.0)
 DETECTABLE_UNITS = ("m", "cm", "mm")
+# The rotation that stands an asset up in the tool's Y-up frame, by the axis that is up in the
+# file: its rows map file coordinates (x, y, z) to the tool's.
+UP_AXES: dict[str, np.ndarray] = {
+    "y": np.eye(3),
+    "z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),     # +z -> +y
+    "-y": np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]),   # -y -> +y
+    "-z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),    # -z -> +y
+}
 # Below this ratio of smallest to largest bounding-box side the asset is flat: no
 # volume to grasp, and inside tests are meaningless.
 FLAT_RATIO = 1e-6
@@ -68,20 +81,26 @@ class LoadedObject:
     detected: bool
     note: str
     is_watertight: bool
+    up: str = "y"       # the axis that was up in the file (the tool's frame is Y-up)
 
 
 def load_object(path: str | os.PathLike, units: str | None = None, max_faces: int = 1_000_000,
-                check_size: bool = True) -> LoadedObject:
-    """Read an object asset into metres; raise :class:`CgenError` naming the file on bad input.
+                check_size: bool = True, up: str | None = None) -> LoadedObject:
+    """Read an object asset into metres, standing up in the tool's Y-up frame; raise
+    :class:`CgenError` naming the file on bad input.
 
     ``units`` is one of ``m``, ``cm``, ``mm``, ``in``, or None to use the file's own
-    declaration (USD) or else the size rule of :func:`detect_units`. An object no hand can
-    grasp in those units (:data:`GRASPABLE_EXTENT_M`) is an error unless ``check_size`` is
-    off (for a caller that rescales it, as the object library does).
+    declaration (USD) or else the size rule of :func:`detect_units`. ``up`` is the file's up
+    axis (``y``, ``z``, ``-y``, ``-z``), or None for the stage's ``upAxis`` (USD) or else
+    ``y``. An object no hand can grasp in those units (:data:`GRASPABLE_EXTENT_M`) is an
+    error unless ``check_size`` is off (for a caller that rescales it, as the object
+    library does).
     """
     path = Path(path)
     if units is not None and units not in UNITS:
         raise CgenError(f"{path}: unknown units {units!r}; use one of {', '.join(UNITS)}")
+    if up is not None and up not in UP_AXES:
+        raise CgenError(f"{path}: unknown up axis {up!r}; use one of {', '.join(UP_AXES)}")
     if not path.exists():
         raise CgenError(f"{path}: file not found")
     if not path.is_file():
@@ -91,8 +110,9 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
         raise CgenError(
             f"{path}: unsupported object format {suffix or '(no suffix)'!r}; use one of {', '.join(SUPPORTED_SUFFIXES)}"
         )
+    declared_up = None
     if suffix in USD_SUFFIXES:
-        vertices, faces, declared = _read_usd(path, max_faces)
+        vertices, faces, declared, declared_up = _read_usd(path, max_faces)
     else:
         vertices, faces, declared = *_read_trimesh(path, max_faces), None
     extent = _checked_extent(path, vertices, faces, max_faces)
@@ -119,7 +139,12 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
     if check_size and not detected and not (PLAUSIBLE_EXTENT_M[0] <= size_m <= PLAUSIBLE_EXTENT_M[1]):
         notes.append(f"warning: the object is {size_m * 100:.3g} cm across {read_as}, unusual for a hand-held "
                      "object; check the units")
-    mesh = _cleaned(path, vertices * scale, faces)
+    axis = up or declared_up or "y"
+    if up is not None:
+        notes.append(f"up: {up} (given)")
+    elif declared_up is not None:
+        notes.append(f"up: {declared_up} (the stage's upAxis)")
+    mesh = _cleaned(path, vertices @ UP_AXES[axis].T * scale, faces)
     watertight = bool(mesh.is_watertight)
     if watertight:
         trimesh.repair.fix_normals(mesh, multibody=True)     # consistent winding, each body facing outwards
@@ -131,8 +156,10 @@ def load_object(path: str | os.PathLike, units: str | None = None, max_faces: in
         faces=np.asarray(mesh.faces, np.int64),
         source=str(path),
         scale_to_metres=scale,
+        up_axis=axis,
     )
-    return LoadedObject(mesh=obj, units=unit_name, detected=detected, note="; ".join(notes), is_watertight=watertight)
+    return LoadedObject(mesh=obj, units=unit_name, detected=detected, note="; ".join(notes), is_watertight=watertight,
+                        up=axis)
 
 
 def detect_units(extent: float) -> tuple[str, str]:
@@ -197,11 +224,12 @@ def _read_trimesh(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
     return _concatenate(path, [(np.asarray(p.vertices, np.float64), np.asarray(p.faces, np.int64)) for p in parts])
 
 
-def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float | None]:
+def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float | None, str | None]:
     """Every rendered ``UsdGeom.Mesh`` in world space, polygons fan-triangulated.
 
     Also returns the stage's ``metersPerUnit`` when it is authored (None otherwise:
-    USD's fallback of centimetres is too often wrong for exported assets to trust).
+    USD's fallback of centimetres is too often wrong for exported assets to trust), and its
+    ``upAxis`` as ``y`` or ``z`` when authored (None otherwise).
     Guide and proxy meshes and invisible prims are skipped: they are not the object.
     """
     from pxr import Usd, UsdGeom
@@ -246,7 +274,12 @@ def _read_usd(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, float
         declared = float(UsdGeom.GetStageMetersPerUnit(stage))
         if not (np.isfinite(declared) and declared > 0):
             raise CgenError(f"{path}: invalid metersPerUnit {declared:g} in the stage metadata")
-    return *_concatenate(path, parts), declared
+    declared_up = None
+    if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):
+        declared_up = str(stage.GetMetadata(UsdGeom.Tokens.upAxis)).lower()
+        if declared_up not in ("y", "z"):
+            raise CgenError(f"{path}: invalid upAxis {declared_up!r} in the stage metadata (USD allows Y or Z)")
+    return *_concatenate(path, parts), declared, declared_up
 
 
 def _fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:

@@ -223,7 +223,7 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
         write_mesh(partial / OBJECT_FILE, obj.vertices, obj.faces)
         source = Path(obj.source).name if obj.source else None   # never a path of this machine
         write_params(partial / GRASPS_FILE, grasps,
-                     extra={"object": obj.name, "source": source, "provenance": options.provenance})
+                     extra={"object": obj.name, "source": source, "up": obj.up_axis, "provenance": options.provenance})
         export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset,
                      options.fps, options.approach_frames, options.hold_frames, lift_frames=options.lift_frames,
                      naming=options.joint_names, provenance=options.provenance, sample_stages=options.sample_stages)

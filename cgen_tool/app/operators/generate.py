@@ -43,6 +43,9 @@ class GenerationParams:
                               maximum=20.0)
     model: Path | None = param(None, "A trained model file [default: the shipped model].")
     units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
+    up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
+                                 "object's own down [default: a USD stage's upAxis, else y].",
+                           choices=("y", "z", "-y", "-z"))
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
     stage_format: str = param("usda", "USD stage file format.", choices=("usda", "usdc"))
     mesh_format: str = param("obj", "Posed hand mesh format.", choices=("obj", "ply", "glb"))
@@ -92,7 +95,7 @@ class GenerationParams:
 
         return {"model": model_record(self.model), "seed": self.seed,
                 "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
-                             "candidates": self.candidates, "units": self.units}}
+                             "candidates": self.candidates, "units": self.units, "up": self.up}}
 
 
 @dataclass(kw_only=True)
@@ -122,7 +125,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     _warn_units(options, ctx)
     name = output_name(params.object)
     check_writable_dir(params.out)
-    loaded = load_object(params.object, units=params.units)
+    loaded = load_object(params.object, units=params.units, up=params.up)
     generate = Generator.load(params.model)
     out = ensure_writable_dir(params.out)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
@@ -168,6 +171,7 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
         load_generator(params.model)  # fail now, not once per object, when there is no model
         source = GenerateSource(params.request(), params.model)
     summary = run_batch(params.input_dir, params.out, source, params.export_options(), params.workers, params.units,
+                        up=params.up,
                         progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel,
                         executor=params.executor_choice(), wait=params.wait, log=ctx.warn)
     ctx.log(f"{summary.done} done, {summary.skipped} already done, {summary.failed} failed; "
