@@ -288,3 +288,16 @@ def test_timeline_options_reach_the_stage(monkeypatch, capsys, tmp_path):
     code, _, err = run_cli(monkeypatch, capsys, "batch", str(inputs), "--out", str(tmp_path / "o2"), "--source",
                            str(params), "--no-previews", "--workers", "1", "--hold-frames", "-1")
     assert_one_line_error(code, err, "--hold-frames")
+
+
+def test_batch_stands_every_object_up_by_the_given_axis(tmp_path):
+    inputs, params = make_inputs(tmp_path, 2, corrupt=False)
+    out = tmp_path / "out"
+    summary = run_batch(inputs, out, ParamsSource(params), ExportOptions(previews=False), workers=1, up="z")
+    assert (summary.done, summary.failed) == (2, 0)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["settings"]["up"] == "z"
+    source = trimesh.load(inputs / "obj00.obj", force="mesh", process=False)
+    written = trimesh.load(out / "obj00" / "object.obj", force="mesh", process=False)
+    assert np.allclose(np.ptp(written.vertices, 0), np.ptp(source.vertices, 0)[[0, 2, 1]], atol=1e-6)   # z became y
+    assert json.loads((out / "obj00" / "grasps.json").read_text())["extra"]["up"] == "z"
