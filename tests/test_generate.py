@@ -291,3 +291,47 @@ def test_up_z_on_a_z_up_mug_gives_the_grasps_of_the_y_up_mug(monkeypatch, capsys
     assert json.loads((written["z"] / "grasps.json").read_text())["extra"]["up"] == "z"
     stage = Usd.Stage.Open(str(written["z"] / "stage.usda"))
     assert stage.GetRootLayer().customLayerData["cgen"]["objectUpAxis"] == "z"
+
+
+def test_region_parsing_and_its_frame():
+    """ball:/box: in the asset's units and axes, turned into the scene frame as the object was."""
+    from cgen_tool.core.errors import CgenError
+    from cgen_tool.generation.region import parse_region, region_in_scene
+
+    for bad, needle in (("sphere:0,0,0,1", "write ball:"), ("ball:0,0,1", "takes 4"), ("ball:0,0,0,-1", "radius"),
+                        ("box:0,0,0,1,1,nan", "finite"), ("box:1,0,0,0,1,1", "below"), ("box:a,b", "numbers")):
+        with pytest.raises(CgenError, match=needle):
+            parse_region(bad)
+    zup_cm = ObjectMesh("mug", np.zeros((4, 3)), np.zeros((1, 3), int), scale_to_metres=0.01, up_axis="z")
+    ball = region_in_scene("ball:0,-4,10,2", zup_cm)                 # file (x, y, z) cm -> scene (x, z, -y) m
+    assert np.allclose(ball.centre, [0.0, 0.1, 0.04]) and ball.radius == pytest.approx(0.02)
+    assert ball.contains(np.array([[0.0, 0.1, 0.05], [0.0, 0.1, 0.07]])).tolist() == [True, False]
+    box = region_in_scene("box:0,0,0,1,2,3", zup_cm)
+    assert np.allclose(box.low, [0.0, 0.0, -0.02]) and np.allclose(box.high, [0.01, 0.03, 0.0])
+
+
+def test_region_keeps_grasps_held_there_and_refuses_one_off_the_object(monkeypatch, capsys, tmp_path, tiny_model):
+    """Every kept grasp has the thumb and two fingers inside the region (the shipped model: the
+    tiny one's maps are noise); a region beside the object is a one-line error naming it."""
+    from cgen_tool.generation.region import region_in_scene
+    from cgen_tool.generation.selection import holds_region
+    from cgen_tool.objects.loading import load_object
+
+    obj = tmp_path / "can.ply"
+    trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48).export(obj)
+    region = "box:-0.05,-0.05,0.0,0.05,0.05,0.07"                  # the can's upper half (its axis is z; read as y)
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "-n", "2", "--preset", "fast",
+                           "--candidates", "3", "--no-previews", "--units", "m", "--region", region,
+                           "--out", str(tmp_path / "out"))
+    assert code == 0, err
+    grasps = read_params(tmp_path / "out" / "can" / "grasps.json")
+    mesh = load_object(obj, units="m").mesh
+    hand = HandModel.builtin("right")
+    assert grasps and all(holds_region(mesh, g, hand, region_in_scene(region, mesh)) for g in grasps)
+    code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "2",
+                           "--preset", "fast", "--units", "m", "--region", "ball:1,1,1,0.01",
+                           "--out", str(tmp_path / "off"))
+    lines = err.strip().splitlines()                                  # the load note, then the error
+    assert code == 1 and "Traceback" not in err and lines[-1].startswith(f"error: {obj}: the region (ball of 1 cm")
+    assert "holds 0 of the object's 2048 surface samples" in lines[-1]
+    assert not (tmp_path / "off" / "can").exists()

@@ -28,7 +28,8 @@ from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
-from cgen_tool.generation.selection import keep_holding
+from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
+from cgen_tool.generation.selection import holds_region, keep_holding
 from cgen_tool.contact.solver import ContactSolver
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
@@ -37,6 +38,8 @@ SIDES = ("right", "left", "both")
 # Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
 # the solver's fixed cost (starts, per-step overhead) again, 3-4 s on one thread.
 MAPS_A_WORKER = 8
+# Maps drawn per map kept for a "grasp here" region: those with the most contact inside are kept.
+REGION_OVERSAMPLE = 3
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class GenerateRequest:
     lock: str | None = None
     preset: str = "balanced"
     candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
+    region: str | None = None   # "grasp here": ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 in the asset's units and axes
 
 
 def default_model_path() -> Path:
@@ -127,7 +131,11 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     points, normals, centre = object_points(obj, request.seed)
     local = points - centre
     n = max(request.samples, round(request.samples * request.candidates))
-    maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
+    region = None if request.region is None else region_in_scene(request.region, obj)
+    if region is None:
+        maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
+    else:
+        maps = maps_in_region(model, obj, local, normals, points, region, n, request)
     alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
@@ -142,9 +150,34 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         for g in solved:  # back to the object's own frame
             g.trans = g.trans + centre
             g.maps.points = g.maps.points + centre
+        if region is not None:
+            solved = [g for g in solved if holds_region(obj, g, hand_for(side), region)]
+            if not solved:
+                raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
+                                f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
+                                f"raise --candidates")
         kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
     return [g for g in in_order if g is not None]
+
+
+def maps_in_region(model: ContactGenCVAE, obj: ObjectMesh, local: np.ndarray, normals: np.ndarray,
+                   points: np.ndarray, region: Region, n: int, request: GenerateRequest) -> list[ContactMaps]:
+    """``n`` contact maps for a "grasp here" region: :data:`REGION_OVERSAMPLE` times as many
+    drawn, the ``n`` with the most of their contact inside kept, and their contact outside
+    cleared, so that the solver fits the hand to the region."""
+    inside = region.contains(points)
+    if inside.sum() < MIN_REGION_POINTS:
+        raise CgenError(f"{obj.source or obj.name}: the region ({region.describe()}) holds {int(inside.sum())} of "
+                        f"the object's {len(points)} surface samples; it must cover part of the object's surface")
+    drawn = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n * REGION_OVERSAMPLE,
+                        request.seed, request.lock)
+    held = np.array([float(np.clip(m.contact, 0, 1)[inside].sum()) for m in drawn])
+    order = [k for k in np.argsort(-held, kind="stable") if held[k] >= 1.0][:n]
+    if not order:
+        raise CgenError(f"{obj.source or obj.name}: the model puts no contact inside the region ({region.describe()})")
+    return [ContactMaps(drawn[k].points, drawn[k].normals, np.where(inside, drawn[k].contact, 0.0), drawn[k].part,
+                        drawn[k].direction) for k in sorted(order)]
 
 
 @dataclass

@@ -25,6 +25,7 @@ from cgen_tool.measure import metrics, physics
 from cgen_tool.hand.model import right_hand_keypoints
 from cgen_tool.core.forking import forked_map
 from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.generation.region import FINGERS_IN_REGION, Region
 from cgen_tool.hand.model import HandModel, HandPose
 
 # cm of drop-test displacement one cm³ of penetration costs. Since the solver keeps hands
@@ -107,3 +108,12 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
     chosen = spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep, spread_weight)
     return [grasps[i] for i in np.sort(chosen)]
+
+
+def holds_region(obj: ObjectMesh, grasp: Grasp, hand: HandModel, region: Region) -> bool:
+    """The grasp holds the object by the region: the thumb and at least
+    :data:`~cgen_tool.generation.region.FINGERS_IN_REGION` fingers touch it inside."""
+    posed = hand.skin_grasp(grasp).vertices[0].numpy()
+    contacts = metrics.digit_contacts(posed, hand.part_labels.numpy(), obj.vertices, obj.faces)
+    inside = {d for d, (points, _) in contacts.items() if region.contains(points).any()}
+    return "thumb" in inside and len(inside - {"thumb", "palm"}) >= FINGERS_IN_REGION

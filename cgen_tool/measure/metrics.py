@@ -237,15 +237,13 @@ def _bend_deg(keypoints: np.ndarray, finger: str) -> float:
     return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
-def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np.ndarray,
-               object_vertices: np.ndarray, object_faces: np.ndarray,
-               tolerance: float = CONTACT_TOLERANCE_M) -> GraspType:
-    """Which digits and whether the palm touch the object (a vertex inside or within
-    ``tolerance`` metres of it), whether the thumb opposes a finger (the mean object normal
-    under the thumb's contacts and under a finger's more than 90 degrees apart), and whether
-    the fingers are straight. ``hand_vertices [V, 3]``, ``part_labels [V]`` (0..15),
-    ``keypoints [21, 3]`` (MANO order); metres. On an open object surface "inside" is not
-    defined, and touching is being within ``tolerance`` of the surface."""
+def digit_contacts(hand_vertices: np.ndarray, part_labels: np.ndarray, object_vertices: np.ndarray,
+                   object_faces: np.ndarray, tolerance: float = CONTACT_TOLERANCE_M
+                   ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per digit (``thumb`` ... ``pinky``) and ``palm`` that touches the object (a vertex
+    inside it or within ``tolerance`` metres): the closest object points ``[K, 3]`` under its
+    touching vertices and the object's outward normals there ``[K, 3]``. On an open object
+    surface "inside" is not defined, and touching is being within ``tolerance`` of it."""
     mesh = trimesh.Trimesh(np.asarray(object_vertices, np.float64), np.asarray(object_faces, np.int64), process=True)
     scene = _raycasting_scene(mesh)
     query = o3d.core.Tensor(np.ascontiguousarray(hand_vertices, dtype=np.float32))
@@ -254,20 +252,35 @@ def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np
     else:
         distance = scene.compute_distance(query).numpy()
     touching = distance <= tolerance
-    normals = scene.compute_closest_points(query)["primitive_normals"].numpy().astype(np.float64)
+    closest = scene.compute_closest_points(query)
+    points = closest["points"].numpy().astype(np.float64)
+    normals = closest["primitive_normals"].numpy().astype(np.float64)
     labels = np.asarray(part_labels)
-    contact_normal = {}
-    for digit, parts in DIGIT_PARTS.items():
+    contacts = {}
+    for digit, parts in {**DIGIT_PARTS, "palm": (PALM_PART,)}.items():
         mask = touching & np.isin(labels, parts)
         if mask.any():
-            mean = normals[mask].mean(0)
-            contact_normal[digit] = mean / max(np.linalg.norm(mean), 1e-12)
+            contacts[digit] = (points[mask], normals[mask])
+    return contacts
+
+
+def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np.ndarray,
+               object_vertices: np.ndarray, object_faces: np.ndarray,
+               tolerance: float = CONTACT_TOLERANCE_M) -> GraspType:
+    """Which digits and whether the palm touch the object (:func:`digit_contacts`), whether
+    the thumb opposes a finger (the mean object normal under the thumb's contacts and under
+    a finger's more than 90 degrees apart), and whether the fingers are straight.
+    ``hand_vertices [V, 3]``, ``part_labels [V]`` (0..15), ``keypoints [21, 3]`` (MANO order); metres."""
+    contacts = digit_contacts(hand_vertices, part_labels, object_vertices, object_faces, tolerance)
+    contact_normal = {}
+    for digit, (_, normals) in contacts.items():
+        mean = normals.mean(0)
+        contact_normal[digit] = mean / max(np.linalg.norm(mean), 1e-12)
     limit = np.cos(np.radians(OPPOSITION_MIN_DEG))
     thumb = contact_normal.get("thumb")
-    opposed = thumb is not None and any(thumb @ n < limit for d, n in contact_normal.items() if d != "thumb")
+    opposed = thumb is not None and any(thumb @ n < limit for d, n in contact_normal.items() if d not in ("thumb", "palm"))
     straight = sum(_bend_deg(np.asarray(keypoints, np.float64), f) < EXTENDED_MAX_DEG for f in FINGER_KEYPOINTS)
-    return GraspType(tuple(contact_normal), bool((touching & (labels == PALM_PART)).any()), bool(opposed),
-                     straight >= 3)
+    return GraspType(tuple(d for d in DIGIT_PARTS if d in contacts), "palm" in contacts, bool(opposed), straight >= 3)
 
 
 # ------------------------------------------------------------------------------ diversity

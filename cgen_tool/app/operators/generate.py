@@ -42,6 +42,9 @@ class GenerationParams:
                                    "best in a drop test (1: keep every solved sample).", minimum=1.0,
                               maximum=20.0)
     model: Path | None = param(None, "A trained model file [default: the shipped model].")
+    region: str | None = param(None, "Grasp here: keep only grasps whose thumb and two fingers touch the object "
+                                     "inside ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and "
+                                     "axes), e.g. a pan by its handle.")
     units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
     up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
                                  "object's own down [default: a USD stage's upAxis, else y].",
@@ -77,7 +80,7 @@ class GenerationParams:
         from cgen_tool.generation.pipeline import GenerateRequest
 
         return GenerateRequest(samples=self.samples, side=self.side, seed=self.seed, lock=self.lock,
-                               preset=self.preset, candidates=self.candidates)
+                               preset=self.preset, candidates=self.candidates, region=self.region)
 
     def export_options(self) -> ExportOptions:
         from cgen_tool.results.folder import ExportOptions
@@ -95,7 +98,8 @@ class GenerationParams:
 
         return {"model": model_record(self.model), "seed": self.seed,
                 "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
-                             "candidates": self.candidates, "units": self.units, "up": self.up}}
+                             "candidates": self.candidates, "units": self.units, "up": self.up,
+                             "region": self.region}}
 
 
 @dataclass(kw_only=True)
@@ -118,11 +122,14 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     from cgen_tool.core.lock import output_lock
     from cgen_tool.generation.pipeline import Generator
     from cgen_tool.objects.loading import load_object
+    from cgen_tool.generation.region import parse_region
     from cgen_tool.results.folder import check_options, check_replaceable, output_name, write_object_results
 
     options = params.export_options()
     check_options(options)
     _warn_units(options, ctx)
+    if params.region is not None:
+        parse_region(params.region)   # a malformed region fails before the model loads
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units, up=params.up)
@@ -134,6 +141,9 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
             ctx.warn(f"{params.object}: {loaded.note}")
         grasps = generate(loaded.mesh, params.request())
         ctx.cancel.raise_if_cancelled()
+        if len(grasps) < params.samples:
+            ctx.warn(f"{params.object}: {len(grasps)} of {params.samples} samples hold the object by the region; "
+                     "raise --candidates for more")
         folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
@@ -164,7 +174,11 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
     from cgen_tool.app.batch import GenerateSource, ParamsSource, run_batch
     from cgen_tool.generation.pipeline import load_generator
 
+    from cgen_tool.generation.region import parse_region
+
     _warn_units(params.export_options(), ctx)
+    if params.region is not None:
+        parse_region(params.region)   # once, not once per object
     if params.source is not None:
         source = ParamsSource(params.source)
     else:
