@@ -331,3 +331,21 @@ def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downward
     assert max(caged.displacement_cm.values()) < 0.5
     assert resting.held_down and resting.directions_held == 1
     assert all(resting.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
+
+
+def test_wrench_quality_is_positive_only_for_force_closure():
+    """Contacts on all six faces of a cube hold it against any wrench; contacts on one face,
+    or on two opposite faces without friction, do not."""
+    centre = np.zeros(3)
+    faces = {f"face{k}": (np.array([axis * 0.02]) + offset, np.array([axis]))
+             for k, axis in enumerate(np.vstack([np.eye(3), -np.eye(3)]))
+             for offset in [np.zeros(3)]}
+    spread = {name: (np.concatenate([p + d for d in ([0, 0.005, 0.005], [0, -0.005, -0.005], [0.005, 0, -0.005])]),
+                     np.repeat(n, 3, 0)) for name, (p, n) in faces.items()}
+    enclosing = metrics.wrench_quality(spread, centre, 0.03, friction=0.5)
+    one_side = metrics.wrench_quality({"face0": spread["face0"]}, centre, 0.03, friction=0.5)
+    pinch = {k: spread[k] for k in ("face0", "face3")}                  # +x and -x faces
+    frictionless = metrics.wrench_quality(pinch, centre, 0.03, friction=0.0)
+    assert enclosing > 0.1 and one_side == 0.0 and frictionless == 0.0
+    assert metrics.wrench_quality(pinch, centre, 0.03, friction=1.0) > 0.0     # friction closes a two-sided pinch
+    assert metrics.wrench_quality({}, centre, 0.03) == 0.0

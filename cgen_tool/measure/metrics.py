@@ -283,6 +283,47 @@ def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np
     return GraspType(tuple(d for d in DIGIT_PARTS if d in contacts), "palm" in contacts, bool(opposed), straight >= 3)
 
 
+# ------------------------------------------------------------------------ wrench quality
+
+WRENCH_FRICTION = 1.0        # friction coefficient of the contact cones (the simulation's is 3)
+WRENCH_CONE_EDGES = 6        # edges of each polyhedral friction cone
+WRENCH_MAX_CONTACTS = 16     # contact points kept per grasp (evenly by index), for a quick hull
+
+
+def wrench_quality(contacts: dict[str, tuple[np.ndarray, np.ndarray]], centre: np.ndarray, reach: float,
+                   friction: float = WRENCH_FRICTION) -> float:
+    """The grasp's Ferrari-Canny quality: the radius of the largest ball around the origin
+    inside the convex hull of the contact wrenches (unit forces along the edges of each
+    contact's friction cone, torques about ``centre`` divided by ``reach`` metres), 0 when
+    the hull does not hold the origin (no force closure). A cheap stand-in for the
+    six-direction hold: a grasp that resists every wrench resists gravity along every axis.
+    ``contacts`` as :func:`digit_contacts` gives them (object points and outward normals)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if not contacts:
+        return 0.0
+    points = np.concatenate([p for p, _ in contacts.values()])
+    normals = np.concatenate([n for _, n in contacts.values()])
+    keep = np.linspace(0, len(points) - 1, min(len(points), WRENCH_MAX_CONTACTS)).round().astype(int)
+    points, normals = points[keep], normals[keep] / np.linalg.norm(normals[keep], axis=1, keepdims=True)
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = np.cross(normals, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(normals, t1)
+    angles = np.arange(WRENCH_CONE_EDGES) * 2 * np.pi / WRENCH_CONE_EDGES
+    forces = (-normals[:, None] + friction * (np.cos(angles)[None, :, None] * t1[:, None]
+                                              + np.sin(angles)[None, :, None] * t2[:, None]))
+    forces /= np.linalg.norm(forces, axis=2, keepdims=True)
+    torques = np.cross((points - centre)[:, None], forces) / reach
+    wrenches = np.concatenate([forces, torques], 2).reshape(-1, 6)
+    try:
+        hull = ConvexHull(wrenches)
+    except (QhullError, ValueError):    # fewer than 7 independent wrenches: flat in 6-d, no closure
+        return 0.0
+    offsets = hull.equations[:, -1]     # a.x + b <= 0 inside, |a| = 1: the origin's distance is -b
+    return float(max(0.0, -offsets.max()))
+
+
 # ------------------------------------------------------------------------------ diversity
 
 # Keypoint indices (hand_asset.KEYPOINT_NAMES): wrist, index1, middle1, pinky1.
