@@ -13,7 +13,8 @@ the candidates for a stand-in, with the time each takes:
 - ``wrench mu``: :func:`cgen_tool.measure.metrics.wrench_quality` (the Ferrari-Canny epsilon
   of the contact wrenches) for friction coefficients 0.5, 1 and 3 (higher is better);
 - ``digits``: how many of the five digits touch the object;
-- ``opposition``: the thumb opposes a finger (:func:`cgen_tool.measure.metrics.grasp_type`).
+- ``opposition``: the thumb opposes a finger (:func:`cgen_tool.measure.metrics.grasp_type`);
+- ``drop + wrench 1``: the drop test's and the wrench quality's ranks added.
 
 For each it prints the area under the ROC curve for telling "held in all six directions"
 and "held in at least three" grasps from the others (0.5: no better than chance), and
@@ -117,7 +118,13 @@ def main() -> None:
           f"in >= 3 {np.mean(held >= 3):.0%}, along -y {np.mean([r['held down'] for r in rows]):.0%} "
           f"(six-direction test {np.mean([r['t hold'] for r in rows]):.2f} s a grasp)")
     print(f"{'measure':<16} {'AUC all six':>12} {'AUC >= 3':>10} {'Spearman':>9} {'ms a grasp':>11}")
-    for key in ("drop -y 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3", "digits", "opposition"):
+    for row in rows:   # the two best alone, combined by rank: does the wrench add to the drop test?
+        row["t drop + wrench 1"] = row["t drop -y 35"] + row["t wrench mu 1"]
+    combined = rankdata([r["drop -y 35"] for r in rows]) + rankdata([r["wrench mu 1"] for r in rows])
+    for row, value in zip(rows, combined):
+        row["drop + wrench 1"] = float(value)
+    for key in ("drop -y 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3", "drop + wrench 1", "digits",
+                "opposition"):
         scores = np.array([r[key] for r in rows])
         timing = np.mean([r.get(f"t {key}", 0.0) for r in rows]) * 1000
         rho = spearmanr(scores, held).correlation

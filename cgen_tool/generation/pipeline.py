@@ -40,6 +40,7 @@ SIDES = ("right", "left", "both")
 MAPS_A_WORKER = 8
 # Maps drawn per map kept for a "grasp here" region: those with the most contact inside are kept.
 REGION_OVERSAMPLE = 3
+REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
 
 
 @dataclass(frozen=True)
@@ -132,37 +133,45 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     local = points - centre
     n = max(request.samples, round(request.samples * request.candidates))
     region = None if request.region is None else region_in_scene(request.region, obj)
-    if region is None:
-        maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, request.seed, request.lock)
-    else:
-        maps = maps_in_region(model, obj, local, normals, points, region, n, request)
     alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
-    kept: dict[str, Iterator[Grasp]] = {}
     hand_for = hand_for or hands_by_side(solver.hand)
-    for side in ("right", "left"):
-        chosen = [m for m, s in zip(maps, sides) if s == side]
-        if not chosen:
-            continue
-        solved = solve_split(solver, chosen, side, request.preset, request.seed, object_sdf)
-        for g in solved:  # back to the object's own frame
-            g.trans = g.trans + centre
-            g.maps.points = g.maps.points + centre
-        if region is not None:
-            solved = [g for g in solved if holds_region(obj, g, hand_for(side), region)]
-            if not solved:
-                raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
-                                f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
-                                f"raise --candidates")
-        kept[side] = iter(keep_holding(obj, solved, wanted.count(side), hand_for))
+    solved: dict[str, list[Grasp]] = {side: [] for side in set(sides)}
+    # Without a region, one round. With one, rounds of fresh samples until every side has as
+    # many grasps holding the region as it keeps, at most REGION_ROUNDS.
+    for attempt in range(1 if region is None else REGION_ROUNDS):
+        seed = request.seed + attempt
+        if region is None:
+            maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, seed, request.lock)
+        else:
+            maps = maps_in_region(model, obj, local, normals, points, region, n, request, seed)
+        for side in solved:
+            chosen = [m for m, s in zip(maps, sides) if s == side]
+            fresh = solve_split(solver, chosen, side, request.preset, seed, object_sdf)
+            for g in fresh:  # back to the object's own frame
+                g.trans = g.trans + centre
+                g.maps.points = g.maps.points + centre
+            if region is not None:
+                fresh = [g for g in fresh if holds_region(obj, g, hand_for(side), region)]
+            solved[side] += fresh
+        if all(len(solved[side]) >= wanted.count(side) for side in solved):
+            break
+    kept: dict[str, Iterator[Grasp]] = {}
+    for side, candidates in solved.items():
+        if not candidates and region is not None:
+            raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
+                            f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
+                            f"raise --candidates")
+        kept[side] = iter(keep_holding(obj, candidates, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
     return [g for g in in_order if g is not None]
 
 
 def maps_in_region(model: ContactGenCVAE, obj: ObjectMesh, local: np.ndarray, normals: np.ndarray,
-                   points: np.ndarray, region: Region, n: int, request: GenerateRequest) -> list[ContactMaps]:
+                   points: np.ndarray, region: Region, n: int, request: GenerateRequest,
+                   seed: int) -> list[ContactMaps]:
     """``n`` contact maps for a "grasp here" region: :data:`REGION_OVERSAMPLE` times as many
     drawn, the ``n`` with the most of their contact inside kept, and their contact outside
     cleared, so that the solver fits the hand to the region."""
@@ -171,7 +180,7 @@ def maps_in_region(model: ContactGenCVAE, obj: ObjectMesh, local: np.ndarray, no
         raise CgenError(f"{obj.source or obj.name}: the region ({region.describe()}) holds {int(inside.sum())} of "
                         f"the object's {len(points)} surface samples; it must cover part of the object's surface")
     drawn = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n * REGION_OVERSAMPLE,
-                        request.seed, request.lock)
+                        seed, request.lock)
     held = np.array([float(np.clip(m.contact, 0, 1)[inside].sum()) for m in drawn])
     order = [k for k in np.argsort(-held, kind="stable") if held[k] >= 1.0][:n]
     if not order:
