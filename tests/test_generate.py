@@ -249,7 +249,12 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
     names = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
     assert {"stage.usda", "can.usda", "shot.usda", "samples/sample_000.usda", "samples/sample_001.usda",
             "sample_000.glb", "sample_001.glb", "grasps.json"} <= names
-    extra = __import__("json").loads((folder / "grasps.json").read_text())["extra"]
+    document = __import__("json").loads((folder / "grasps.json").read_text())
+    extra = document["extra"]
+    for record in document["grasps"]:      # each kept grasp says what kind of grasp it is
+        scores = record["scores"]
+        assert {"thumb_opposition", "fingers_in_contact", "palm_contact", "open_palm"} <= set(scores)
+        assert scores["open_palm"] in (0.0, 1.0) and 0 <= scores["fingers_in_contact"] <= 4
     provenance = extra["provenance"]
     assert provenance["model"]["file"] == tiny_model.name and len(provenance["model"]["sha256"]) == 64
     assert provenance["seed"] == 5 and provenance["settings"]["side"] == "both" and extra["source"] == "can.ply"
