@@ -23,6 +23,7 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.hand_layout import NUM_JOINTS, POSE_DIM
 from cgen_tool.core.presets import load_preset
 from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_axis_angle
+from cgen_tool.core.sequence import HandTrack
 from cgen_tool.core.types import Grasp
 from exporters.rig import DEFAULT_NAMING, Rig, build_rig, joint_names
 
@@ -244,3 +245,16 @@ def check_open_pose(open_pose: np.ndarray | None) -> np.ndarray:
     if values.size != POSE_DIM or not np.isfinite(values).all():
         raise CgenError(f"open_pose must hold {POSE_DIM} finite values (MANO layout)")
     return values
+
+
+def track_sample(track: HandTrack, hand: HandModel) -> HandSample:
+    """One hand of a two-hand sequence as a :class:`HandSample`: keyed at every frame the hand
+    is present (frame ``k`` of the sequence is time code ``START_FRAME + k``), with the rig
+    and rest geometry of its first present frame's shape (a stage binds one shape a hand)."""
+    frames = np.flatnonzero(track.present)
+    shape = np.asarray(track.shape[frames[0]], np.float64)
+    rest_vertices, rest_joints = (t[0].double().numpy() for t in hand.rest(torch.as_tensor(shape, dtype=hand.dtype)[None]))
+    rig = build_rig(rest_joints, rest_vertices[hand.asset.tip_vertices], hand.asset.joint_frames)
+    rotations = _matrices(np.asarray(track.pose, np.float64)[frames])
+    return HandSample(shape, rig, rest_vertices, START_FRAME + frames, rotations,
+                      rest_joints[0] + np.asarray(track.trans, np.float64)[frames])

@@ -19,6 +19,9 @@ What an export writes (the export contract: docs/architecture.md, section 8)::
                                     optional: small stages over the main one, each selecting
                                     one sample (for DCCs that cannot switch variants)
 
+A two-hand sequence (:mod:`cgen_tool.core.sequence`) becomes a stage of the same hands without
+an object or variants, keyed over the sequence's frames (:func:`export_sequence_stage`).
+
 Frames and units. Inside the tool everything is in metres and the scene frame is Y-up
 (:mod:`exporters.animation` gives the export target and the animation). A preset's units and
 up axis are baked into every authored value by one change of basis, ``p -> s C p`` for
@@ -59,9 +62,10 @@ from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import vertex_normals
 from cgen_tool.core.hand_layout import NUM_JOINTS
+from cgen_tool.core.sequence import TwoHandSequence
 from cgen_tool.core.types import Grasp, ObjectMesh
 from exporters.animation import (START_FRAME, ExportSettings, HandSample, check_open_pose, hand_sample, keyed_frames,
-                                 lift_offsets, quaternions, resolve_settings, sample_vertices)
+                                 lift_offsets, quaternions, resolve_settings, sample_vertices, track_sample)
 from exporters.looks import OBJECT_GREY, SKIN_TONE, object_colors, object_contact, skin_colors
 from exporters.rig import MAX_INFLUENCES, joint_names, joint_paths, top_influences
 
@@ -483,3 +487,60 @@ def export_stage(path: str | os.PathLike, obj: ObjectMesh, grasps: Sequence[Gras
         with atomic_write(target) as handle:
             handle.write(data)
     return list(files)
+
+
+# -- two-hand sequences -------------------------------------------------------------------
+
+
+def build_sequence_stage(sequence: TwoHandSequence, hand_for: HandSource, settings: ExportSettings,
+                         provenance: Mapping[str, Any] | None = None) -> Sdf.Layer:
+    """A two-hand sequence's stage: ``/Root`` with a SkelRoot per hand (the rig, skin and
+    materials of an object stage), keyed at every frame its hand is present and invisible
+    where it is absent; frame ``k`` is time code ``1 + k`` at the sequence's frame rate."""
+    lookup = _hand_lookup(hand_for)
+    for side, track in sequence.tracks.items():
+        first = int(np.flatnonzero(track.present)[0])
+        lookup(side).check_fits(Grasp(side, track.pose[first], track.shape[first], track.trans[first], hand=track.hand),
+                                f"{side} hand, frame {first}")
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    stage = _new_stage(settings, layer)
+    layer.startTimeCode, layer.endTimeCode = START_FRAME, START_FRAME + sequence.frames - 1
+    layer.timeCodesPerSecond = layer.framesPerSecond = sequence.fps
+    record = {**provenance_data(settings, provenance, 0), "frames": sequence.frames, "fps": sequence.fps,
+              "source": sequence.source}
+    record.pop("samples")
+    layer.customLayerData = {"cgen": _layer_value(record)}
+    root = UsdGeom.Xform.Define(stage, "/Root")
+    Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
+    stage.SetDefaultPrim(root.GetPrim())
+    UsdGeom.Scope.Define(stage, "/Root/Looks")
+    skin = _skin_material(stage)
+    for side in (s for s in SIDE_TITLE if s in sequence.tracks):
+        hand, track = lookup(side), sequence.tracks[side]
+        prims = _author_hand_constants(stage, side, hand, skin, settings)
+        sample = track_sample(track, hand)
+        _author_rest(prims, hand, sample, settings)
+        _author_motion(prims, hand, sample, settings)
+        if not track.present.all():
+            visibility = prims.root.CreateVisibilityAttr()
+            for k in range(sequence.frames):
+                if k == 0 or track.present[k] != track.present[k - 1]:
+                    shown = UsdGeom.Tokens.inherited if track.present[k] else UsdGeom.Tokens.invisible
+                    visibility.Set(shown, float(START_FRAME + k))
+    del stage
+    return layer
+
+
+def export_sequence_stage(path: str | os.PathLike, sequence: TwoHandSequence, hand_for: HandSource,
+                          preset: str | Mapping[str, Any] = "blender", *, naming: str | None = None,
+                          provenance: Mapping[str, Any] | None = None) -> Path:
+    """Write :func:`build_sequence_stage`'s stage to ``path`` (``.usda`` or ``.usdc``) with the
+    export preset's units, up axis and joint names (its timeline is the sequence's)."""
+    path = Path(path)
+    fmt = _format_for(path)
+    settings = resolve_settings(preset, naming=naming)
+    ensure_writable_dir(path.parent)
+    data = _layer_bytes(build_sequence_stage(sequence, hand_for, settings, provenance), fmt)
+    with atomic_write(path) as handle:
+        handle.write(data)
+    return path

@@ -1,0 +1,115 @@
+"""Two-hand sequences: the JSON and NPZ forms round-trip and refuse bad files in one line, and
+a sequence's USD stage validates and skins both hands as hand.skin poses them, frame by frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pxr import Usd, UsdGeom, UsdSkel, UsdValidation
+
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence, write_sequence
+from cgen_tool.hand.model import HandModel
+from exporters.usd import export_sequence_stage
+
+FRAMES = 12
+MM = 1e-3
+
+
+@pytest.fixture(scope="module")
+def hands() -> dict[str, HandModel]:
+    return {side: HandModel.builtin(side) for side in ("right", "left")}
+
+
+@pytest.fixture(scope="module")
+def sequence(hands) -> TwoHandSequence:
+    """Both hands moving smoothly between two in-limit poses; the left absent in frames 4-6."""
+    generator = torch.Generator().manual_seed(3)
+    tracks = {}
+    for side, hand in hands.items():
+        ends = hand.project_to_limits(torch.randn(2, 48, generator=generator) * 0.3).detach().double().numpy()
+        t = np.linspace(0, 1, FRAMES)[:, None]
+        pose = (1 - t) * ends[0] + t * ends[1]
+        trans = np.array([0.0 if side == "right" else 0.15, 0.0, 0.0]) + t * np.array([0.0, 0.05, 0.0])
+        shape = np.tile(hand.asset.shape_space.default, (FRAMES, 1))
+        present = np.ones(FRAMES, bool)
+        if side == "left":
+            present[4:7] = False
+        tracks[side] = HandTrack(pose, shape, trans, present)
+    return TwoHandSequence(30.0, tracks, "test clip")
+
+
+@pytest.mark.parametrize("suffix", [".json", ".npz"])
+def test_a_sequence_round_trips(tmp_path, sequence, suffix):
+    path = write_sequence(tmp_path / f"clip{suffix}", sequence)
+    back = read_sequence(path)
+    assert back.fps == 30.0 and back.source == "test clip" and back.frames == FRAMES
+    for side, track in sequence.tracks.items():
+        got = back.tracks[side]
+        assert np.array_equal(got.present, track.present)
+        keep = track.present
+        assert np.array_equal(got.pose[keep], track.pose[keep]) and np.array_equal(got.trans[keep], track.trans[keep])
+        assert np.array_equal(got.shape[keep], track.shape[keep])
+    if suffix == ".json":
+        frames = json.loads(path.read_text())["hands"]["left"]["frames"]
+        assert frames[4] is None and frames[3] is not None
+
+
+def test_bad_sequence_files_are_one_line_errors(tmp_path, sequence):
+    good = json.loads(write_sequence(tmp_path / "clip.json", sequence).read_text())
+    cases = [({**good, "format": "other"}, "not a cgen-tool sequence"),
+             ({**good, "fps": 0}, "fps must be above 0"),
+             ({**good, "hands": {"middle": good["hands"]["right"]}}, "hands are 'right' and 'left'"),
+             ({**good, "hands": {"right": {"frames": [None, None]}}}, "absent in every frame")]
+    broken = json.loads(json.dumps(good))
+    broken["hands"]["right"]["frames"][2]["pose"] = [0.0] * 47
+    cases.append((broken, "frame 2: pose must have 48 values"))
+    broken = json.loads(json.dumps(good))
+    broken["hands"]["left"]["frames"] = broken["hands"]["left"]["frames"][:5]
+    cases.append((broken, "same number of frames"))
+    for k, (document, needle) in enumerate(cases):
+        path = tmp_path / f"bad{k}.json"
+        path.write_text(json.dumps(document))
+        with pytest.raises(CgenError, match=needle) as info:
+            read_sequence(path)
+        assert "\n" not in str(info.value) and str(path) in str(info.value)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(CgenError, match="not a readable .npz sequence"):
+        read_sequence(tmp_path / "junk.npz")
+    with pytest.raises(CgenError, match="written as .json or .npz"):
+        write_sequence(tmp_path / "clip.txt", sequence)
+
+
+def _skinned(stage: Usd.Stage, side: str, time: float) -> np.ndarray:
+    root = UsdSkel.Root(stage.GetPrimAtPath(f"/Root/{side.capitalize()}Hand"))
+    cache = UsdSkel.Cache()
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    (binding,) = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+    xforms = cache.GetSkelQuery(binding.GetSkeleton()).ComputeSkinningTransforms(time)
+    (target,) = binding.GetSkinningTargets()
+    points = UsdGeom.Mesh(target.GetPrim()).GetPointsAttr().Get(time)
+    assert target.ComputeSkinnedPoints(xforms, points, time)
+    return np.array(points, np.float64)
+
+
+def test_the_sequence_stage_validates_and_skins_both_hands_frame_by_frame(tmp_path, sequence, hands):
+    path = export_sequence_stage(tmp_path / "clip.usda", sequence, hands, "houdini", naming="mixamo")
+    stage = Usd.Stage.Open(str(path))
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = [r.GetMessage() for r in UsdValidation.ValidationContext(validators).Validate(stage)
+              if r.GetType() == UsdValidation.ValidationErrorType.Error]
+    assert errors == []
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode(), stage.GetTimeCodesPerSecond()) == (1, FRAMES, 30.0)
+    assert stage.GetRootLayer().customLayerData["cgen"]["frames"] == FRAMES
+    for side, hand in hands.items():
+        track = sequence.tracks[side]
+        for k in (0, FRAMES // 2 + 1 if side == "left" else FRAMES // 2, FRAMES - 1):
+            t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
+            expected = hand.skin(t(track.pose[k]), t(track.shape[k]), t(track.trans[k])).vertices[0].double().numpy()
+            assert np.abs(_skinned(stage, side, 1 + k) - expected).max() < MM, (side, k)
+    left = UsdGeom.Imageable(stage.GetPrimAtPath("/Root/LeftHand"))
+    assert [left.ComputeVisibility(1 + k) for k in (3, 4, 6, 7)] == ["inherited", "invisible", "invisible", "inherited"]
+    assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Root/RightHand/RightSkeleton")).GetJointNamesAttr().Get()[0] == "RightHand"
