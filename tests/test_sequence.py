@@ -113,3 +113,41 @@ def test_the_sequence_stage_validates_and_skins_both_hands_frame_by_frame(tmp_pa
     left = UsdGeom.Imageable(stage.GetPrimAtPath("/Root/LeftHand"))
     assert [left.ComputeVisibility(1 + k) for k in (3, 4, 6, 7)] == ["inherited", "invisible", "invisible", "inherited"]
     assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Root/RightHand/RightSkeleton")).GetJointNamesAttr().Get()[0] == "RightHand"
+
+
+def test_trim_and_mirror(sequence, hands):
+    from cgen_tool.core.sequence import mirrored, trimmed
+
+    part = trimmed(sequence, 4, 7)                                   # the left hand is absent there
+    assert part.frames == 3 and set(part.tracks) == {"right"}
+    assert np.array_equal(part.tracks["right"].pose, sequence.tracks["right"].pose[4:7])
+    with pytest.raises(CgenError, match="select none"):
+        trimmed(sequence, 20, 30)
+    flipped = mirrored(sequence)
+    assert set(flipped.tracks) == {"right", "left"}
+    right, left = sequence.tracks["right"], flipped.tracks["left"]
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)[None]     # noqa: E731
+    for k in (0, 5, FRAMES - 1):
+        original = hands["right"].skin(t(right.pose[k]), t(right.shape[k]), t(right.trans[k])).vertices[0].numpy()
+        reflected = hands["left"].skin(t(left.pose[k]), t(left.shape[k]), t(left.trans[k])).vertices[0].numpy()
+        assert np.abs(reflected - original * [1.0, 1.0, -1.0]).max() < 1e-5    # the mirror image, vertex for vertex
+    assert np.array_equal(flipped.tracks["right"].present, sequence.tracks["left"].present)
+
+
+def test_the_sequence_command_trims_mirrors_and_writes(monkeypatch, capsys, tmp_path, sequence):
+    from cli_run import assert_one_line_error, run_cli
+
+    source = write_sequence(tmp_path / "clip.npz", sequence)
+    code, out, err = run_cli(monkeypatch, capsys, "sequence", str(source), "--frames", "2:10", "--mirror",
+                             "--out", str(tmp_path / "edited.json"), "--stage", str(tmp_path / "clip.usdc"))
+    assert code == 0, err
+    edited = read_sequence(tmp_path / "edited.json")
+    assert edited.frames == 8 and np.array_equal(edited.tracks["right"].present, sequence.tracks["left"].present[2:10])
+    stage = Usd.Stage.Open(str(tmp_path / "clip.usdc"))
+    assert stage.GetEndTimeCode() == 8 and stage.GetPrimAtPath("/Root/LeftHand").IsValid()
+    assert "8 frames at 30 fps" in out
+    code, _, err = run_cli(monkeypatch, capsys, "sequence", str(source), "--frames", "a:b", "--out",
+                           str(tmp_path / "x.json"))
+    assert_one_line_error(code, err, "--frames 'a:b'")
+    code, _, err = run_cli(monkeypatch, capsys, "sequence", str(source))
+    assert_one_line_error(code, err, "nothing to write")

@@ -35,7 +35,7 @@ import numpy as np
 
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
+from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM, mirror_pose
 from cgen_tool.core.presets import finite_numbers, read_json
 
 FORMAT = "cgen-tool.sequence"
@@ -187,3 +187,29 @@ def read_sequence(path: str | os.PathLike) -> TwoHandSequence:
         sequence = TwoHandSequence(float(fps), tracks, str(document.get("source", "")))
     _check(sequence, str(path))
     return sequence
+
+
+def trimmed(sequence: TwoHandSequence, start: int, stop: int | None = None) -> TwoHandSequence:
+    """Frames ``start`` to ``stop`` (exclusive, Python's slice rules); a hand absent in all of
+    them is left out. Raises :class:`CgenError` for a range with no frame or no hand."""
+    frames = range(sequence.frames)[start:stop]
+    if not frames:
+        raise CgenError(f"frames {start}:{stop} select none of the sequence's {sequence.frames}")
+    part = slice(frames.start, frames.stop, frames.step)
+    tracks = {side: HandTrack(t.pose[part], t.shape[part], t.trans[part], t.present[part], t.hand)
+              for side, t in sequence.tracks.items() if t.present[part].any()}
+    if not tracks:
+        raise CgenError(f"frames {start}:{stop}: no hand is present in them")
+    return TwoHandSequence(sequence.fps, tracks, sequence.source)
+
+
+def mirrored(sequence: TwoHandSequence) -> TwoHandSequence:
+    """The sequence reflected through the z = 0 plane: each right hand becomes a left one and
+    the other way round. The left hand model is the right one reflected in z
+    (:mod:`cgen_tool.core.hand_layout`), so its root ``M (J + trans) = M J + M trans``: the
+    translation reflects as the joints do, and the pose by :func:`mirror_pose`."""
+    reflect = np.array([1.0, 1.0, -1.0])
+    other = {"right": "left", "left": "right"}
+    return TwoHandSequence(sequence.fps, {
+        other[side]: HandTrack(mirror_pose(t.pose), t.shape.copy(), t.trans * reflect, t.present.copy(), t.hand)
+        for side, t in sequence.tracks.items()}, sequence.source)

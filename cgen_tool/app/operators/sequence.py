@@ -1,0 +1,71 @@
+"""``sequence``: author a two-hand sequence (trim, mirror) and write it, or its USD stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from cgen_tool.app.registry import Context, operator, param
+from cgen_tool.core.presets import preset_names
+
+
+def _naming_names() -> list[str]:
+    from exporters.rig import naming_names
+
+    return naming_names()
+
+
+@dataclass(kw_only=True)
+class SequenceParams:
+    sequence: Path = param(help="A two-hand sequence file (.json or .npz, cgen_tool.core.sequence).", argument=True)
+    frames: str | None = param(None, "Keep frames A:B (Python slice rules: 10:, :-5, 0:300).")
+    mirror: bool = param(False, "Reflect the sequence: right hands become left ones and the other way round.",
+                         is_flag=True)
+    out: Path | None = param(None, "Write the edited sequence here (.json or .npz).")
+    stage: Path | None = param(None, "Write the sequence as a USD stage here (.usda or .usdc): both hands rigged "
+                                     "and animated over the frames.")
+    export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
+    joint_names: str | None = param(None, lambda: f"Joint naming of the rigs ({', '.join(_naming_names())}).",
+                                    choices=lambda: _naming_names())
+
+
+def _frame_range(text: str) -> tuple[int | None, int | None]:
+    from cgen_tool.core.errors import CgenError
+
+    start, colon, stop = text.partition(":")
+    try:
+        if not colon:
+            raise ValueError
+        return (int(start) if start.strip() else None), (int(stop) if stop.strip() else None)
+    except ValueError:
+        raise CgenError(f"--frames {text!r}: write A:B, A: or :B with whole numbers") from None
+
+
+@operator("sequence", SequenceParams)
+def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
+    """Edit a two-hand sequence (keep a frame range, mirror it) and write the result as a
+    sequence file and/or a USD stage with both hands rigged and animated."""
+    from cgen_tool.core.errors import CgenError
+    from cgen_tool.core.sequence import mirrored, read_sequence, trimmed, write_sequence
+    from cgen_tool.hand.model import HandModel, hands_by_side
+
+    if params.out is None and params.stage is None:
+        raise CgenError("nothing to write: give --out (a sequence file) and/or --stage (a USD stage)")
+    clip = read_sequence(params.sequence)
+    if params.frames is not None:
+        clip = trimmed(clip, *_frame_range(params.frames))
+    if params.mirror:
+        clip = mirrored(clip)
+    written = []
+    if params.out is not None:
+        written.append(write_sequence(params.out, clip))
+    if params.stage is not None:
+        from exporters.usd import export_sequence_stage
+
+        hand_for = hands_by_side(HandModel.builtin("right"))
+        written.append(export_sequence_stage(params.stage, clip, hand_for, params.export_preset,
+                                             naming=params.joint_names,
+                                             provenance={"sequence": Path(params.sequence).name}))
+    for path in written:
+        ctx.log(f"wrote {path} ({clip.frames} frames at {clip.fps:g} fps; hands: {', '.join(clip.tracks)})")
+    return written
