@@ -29,7 +29,7 @@ class SequenceParams:
                                     choices=lambda: _naming_names())
 
 
-def _frame_range(text: str) -> tuple[int | None, int | None]:
+def frame_range(text: str) -> tuple[int | None, int | None]:
     from cgen_tool.core.errors import CgenError
 
     start, colon, stop = text.partition(":")
@@ -53,7 +53,7 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
         raise CgenError("nothing to write: give --out (a sequence file) and/or --stage (a USD stage)")
     clip = read_sequence(params.sequence)
     if params.frames is not None:
-        clip = trimmed(clip, *_frame_range(params.frames))
+        clip = trimmed(clip, *frame_range(params.frames))
     if params.mirror:
         clip = mirrored(clip)
     written = []

@@ -1,0 +1,119 @@
+"""InterHand2.6M's 3D joints as a two-hand sequence, without MANO (``cgen-tool interhand-import``).
+
+The v1.0 release's ``annotations/<split>/InterHand2.6M_<split>_joint_3d.json`` maps a capture
+id and a frame index to ``world_coord`` (42 joints, millimetres, world frame), ``joint_valid``
+and ``hand_type`` (formats: ``shared/formats/interhand.md``). Joints 0-20 are the right hand
+and 21-41 the left, each thumb tip to thumb base, then index, middle, ring and pinky tip to
+base, then the wrist: :data:`INTERHAND_TO_MANO` maps them onto MANO's 21-keypoint order. Each
+hand present in a frame (its wrist and at least :data:`MIN_VALID_JOINTS` joints valid) is
+fitted with the built-in hand (:func:`cgen_tool.hand.fit.fit_keypoints`: the subject's shape
+from the bone lengths, then every frame), giving a :class:`~cgen_tool.core.sequence.TwoHandSequence`
+at the release's 30 frames a second, in metres, in the world frame or a chosen camera's.
+
+Nothing of the dataset is shipped; the tests write small files in its layout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.presets import read_json
+from cgen_tool.core.sequence import HandTrack, TwoHandSequence
+from cgen_tool.hand.model import HandModel
+
+# MANO keypoint k (16 joints, then the thumb, index, middle, ring, pinky tips) <- InterHand joint.
+INTERHAND_TO_MANO = (20, 7, 6, 5, 11, 10, 9, 19, 18, 17, 15, 14, 13, 3, 2, 1, 0, 4, 8, 12, 16)
+HAND_OFFSET = {"right": 0, "left": 21}
+MIN_VALID_JOINTS = 15
+RELEASE_FPS = 30.0
+MM_TO_M = 1e-3
+# A hand spans about 180 mm: coordinates all within this many units are metres read as millimetres.
+METRES_MISREAD_BELOW = 5.0
+
+
+def _file(annot_dir: Path, split: str, kind: str) -> Path:
+    path = Path(annot_dir) / split / f"InterHand2.6M_{split}_{kind}.json"
+    if not path.exists():
+        raise CgenError(f"{path}: not found (expected annotations/{split}/InterHand2.6M_{split}_{kind}.json)")
+    return path
+
+
+def read_joints(annot_dir: Path, split: str, capture: str, frames: tuple[int | None, int | None] = (None, None)
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(frame indices [F], world coordinates [F, 42, 3] metres, valid [F, 42])`` of one
+    capture, for frame indices ``start <= index < stop``."""
+    path = _file(annot_dir, split, "joint_3d")
+    data = read_json(path, "InterHand joint_3d")
+    if str(capture) not in data:
+        raise CgenError(f"{path}: no capture {capture} (captures: {', '.join(sorted(data, key=str)[:8])}...)")
+    records = data[str(capture)]
+    if not isinstance(records, dict):
+        raise CgenError(f"{path}: capture {capture} must map frame indices to joints")
+    start, stop = frames
+    chosen = sorted(int(k) for k in records if str(k).lstrip("-").isdigit()
+                    and (start is None or int(k) >= start) and (stop is None or int(k) < stop))
+    if not chosen:
+        raise CgenError(f"{path}: capture {capture} has no frame in {start}:{stop}")
+    coordinates = np.zeros((len(chosen), 42, 3))
+    valid = np.zeros((len(chosen), 42), bool)
+    for row, index in enumerate(chosen):
+        record = records[str(index)]
+        try:
+            coordinates[row] = np.asarray(record["world_coord"], np.float64).reshape(42, 3)
+            valid[row] = np.asarray(record["joint_valid"], np.float64).reshape(42) > 0
+        except (KeyError, TypeError, ValueError):
+            raise CgenError(f"{path}: capture {capture} frame {index}: needs world_coord (42 x 3) and "
+                            "joint_valid (42)") from None
+    valid &= np.isfinite(coordinates).all(-1)
+    if valid.any() and np.abs(coordinates[valid]).max() < METRES_MISREAD_BELOW:
+        raise CgenError(f"{path}: the joints all lie within {METRES_MISREAD_BELOW:g} units of the origin: they "
+                        "look like metres, but joint_3d.json holds millimetres")
+    return np.array(chosen), coordinates * MM_TO_M, valid
+
+
+def to_camera(annot_dir: Path, split: str, capture: str, camera: str, points: np.ndarray) -> np.ndarray:
+    """World points ``[..., 3]`` (metres) in camera ``camera``'s frame: ``R (X - campos)``."""
+    path = _file(annot_dir, split, "camera")
+    cameras = read_json(path, "InterHand camera").get(str(capture))
+    try:
+        rotation = np.asarray(cameras["camrot"][str(camera)], np.float64).reshape(3, 3)
+        position = np.asarray(cameras["campos"][str(camera)], np.float64).reshape(3) * MM_TO_M
+    except (KeyError, TypeError, ValueError):
+        raise CgenError(f"{path}: no camera {camera} for capture {capture}") from None
+    return (points - position) @ rotation.T
+
+
+def import_interhand(annot_dir: Path, split: str, capture: str, hand_for: Callable[[str], HandModel],
+                     frames: tuple[int | None, int | None] = (None, None), camera: str | None = None,
+                     log: Callable[[str], None] = lambda _: None) -> TwoHandSequence:
+    """One capture's hands as a sequence, each fitted to its joints (see the module notes)."""
+    from cgen_tool.hand.fit import fit_keypoints
+
+    indices, world, valid = read_joints(annot_dir, split, capture, frames)
+    if camera is not None:
+        world = to_camera(annot_dir, split, capture, camera, world)
+    order = np.array(INTERHAND_TO_MANO)
+    tracks = {}
+    for side, offset in HAND_OFFSET.items():
+        keypoints, seen = world[:, offset + order], valid[:, offset + order]
+        present = seen[:, 0] & (seen.sum(1) >= MIN_VALID_JOINTS)
+        if not present.any():
+            continue
+        hand = hand_for(side)
+        fit = fit_keypoints(hand, keypoints[present], seen[present])
+        pose, trans = np.zeros((len(indices), 48)), np.zeros((len(indices), 3))
+        pose[present], trans[present] = fit.pose, fit.trans
+        shape = np.zeros((len(indices), len(fit.shape)))
+        shape[present] = fit.shape
+        tracks[side] = HandTrack(pose, shape, trans, present)
+        log(f"{side} hand: {int(present.sum())} of {len(indices)} frames, mean joint error "
+            f"{fit.error_m.mean() * 1000:.1f} mm")
+    if not tracks:
+        raise CgenError(f"capture {capture}: no frame has a hand with its wrist and {MIN_VALID_JOINTS} joints valid")
+    frame_of = f"frames {indices[0]}-{indices[-1]}"
+    return TwoHandSequence(RELEASE_FPS, tracks, f"InterHand2.6M {split} capture {capture} {frame_of}"
+                           + (f" camera {camera}" if camera is not None else ""))
