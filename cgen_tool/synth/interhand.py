@@ -10,7 +10,8 @@ fitted with the built-in hand (:func:`cgen_tool.hand.fit.fit_keypoints`: the sub
 from the bone lengths, then every frame), giving a :class:`~cgen_tool.core.sequence.TwoHandSequence`
 at the release's 30 frames a second, in metres, in the world frame or a chosen camera's.
 
-Nothing of the dataset is shipped; the tests write small files in its layout.
+The joint file is streamed: one capture is built, whatever the file's size. Nothing of the
+dataset is shipped; the tests write small files in its layout.
 """
 
 from __future__ import annotations
@@ -42,15 +43,28 @@ def _file(annot_dir: Path, split: str, kind: str) -> Path:
     return path
 
 
+def _capture(path: Path, capture: str) -> object:
+    """One capture's object of a split's JSON file, built alone: the file is streamed
+    (ijson), so a train split of a few hundred MB costs the memory of one capture."""
+    import ijson
+
+    try:
+        with open(path, "rb") as handle:
+            for value in ijson.items(handle, capture, use_float=True):
+                return value
+    except ijson.JSONError as exc:
+        raise CgenError(f"{path}: not valid JSON ({' '.join(str(exc).split())[:80]})") from None
+    except OSError as exc:
+        raise CgenError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    raise CgenError(f"{path}: no capture {capture}")
+
+
 def read_joints(annot_dir: Path, split: str, capture: str, frames: tuple[int | None, int | None] = (None, None)
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(frame indices [F], world coordinates [F, 42, 3] metres, valid [F, 42])`` of one
     capture, for frame indices ``start <= index < stop``."""
     path = _file(annot_dir, split, "joint_3d")
-    data = read_json(path, "InterHand joint_3d")
-    if str(capture) not in data:
-        raise CgenError(f"{path}: no capture {capture} (captures: {', '.join(sorted(data, key=str)[:8])}...)")
-    records = data[str(capture)]
+    records = _capture(path, str(capture))
     if not isinstance(records, dict):
         raise CgenError(f"{path}: capture {capture} must map frame indices to joints")
     start, stop = frames
