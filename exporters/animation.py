@@ -148,9 +148,9 @@ def blender_scale_warning(settings: ExportSettings, preset: str | Mapping[str, A
 
 @dataclass(frozen=True)
 class HandSample:
-    """One grasp's animation, still in internal metres and axes."""
+    """One hand's keyed animation (a grasp's, or a sequence track's), in internal metres and axes."""
 
-    shape: np.ndarray           # [S] the grasp's hand shape
+    shape: np.ndarray           # [S] the hand shape
     rig: Rig                    # its skeleton
     rest_vertices: np.ndarray   # [V, 3] rest geometry of that shape
     frames: np.ndarray          # [K] the time codes that get a sample
