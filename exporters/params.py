@@ -28,7 +28,7 @@ from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp
 from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
-from cgen_tool.core.presets import finite_numbers, read_json
+from cgen_tool.core.presets import check_header, finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"
 VERSION = 1
@@ -71,11 +71,7 @@ def write_params(path: str | os.PathLike, grasps: Sequence[Grasp], extra: dict[s
 
 
 def _check_header(data: dict[str, Any], source: str) -> list[Any]:
-    if data.get("format") != FORMAT:
-        raise CgenError(f"{source}: not a cgen-tool grasp file (format {data.get('format')!r}, expected {FORMAT!r})")
-    version = data.get("version")
-    if version != VERSION:
-        raise CgenError(f"{source}: grasp file version {version!r} is not supported (this cgen-tool reads version {VERSION})")
+    check_header(data, source, FORMAT, VERSION, "grasp")
     if data.get("layout") != LAYOUT:
         raise CgenError(f"{source}: pose layout {data.get('layout')!r} is not supported (expected {LAYOUT!r})")
     records = data.get("grasps")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from pxr import Usd, UsdGeom, UsdSkel, UsdValidation
+from usd_read import skinned_points
 
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence, write_sequence
@@ -84,15 +85,7 @@ def test_bad_sequence_files_are_one_line_errors(tmp_path, sequence):
 
 
 def _skinned(stage: Usd.Stage, side: str, time: float) -> np.ndarray:
-    root = UsdSkel.Root(stage.GetPrimAtPath(f"/Root/{side.capitalize()}Hand"))
-    cache = UsdSkel.Cache()
-    cache.Populate(root, Usd.PrimDefaultPredicate)
-    (binding,) = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
-    xforms = cache.GetSkelQuery(binding.GetSkeleton()).ComputeSkinningTransforms(time)
-    (target,) = binding.GetSkinningTargets()
-    points = UsdGeom.Mesh(target.GetPrim()).GetPointsAttr().Get(time)
-    assert target.ComputeSkinnedPoints(xforms, points, time)
-    return np.array(points, np.float64)
+    return skinned_points(stage, f"/Root/{side.capitalize()}Hand", time)
 
 
 def test_the_sequence_stage_validates_and_skins_both_hands_frame_by_frame(tmp_path, sequence, hands):

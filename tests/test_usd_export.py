@@ -14,14 +14,14 @@ import trimesh
 from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation
 
 import cgen_tool
+import usd_read
 
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
 from cgen_tool.hand.model import HandModel
 from cgen_tool.core.rotations import axis_angle_to_matrix
-from exporters.rig import BONE_CHILD, JOINT_KEYS, NUM_RIG_JOINTS, RIG_PARENTS, joint_names, naming_names
 from exporters.animation import APPROACH_DISTANCE, LIFT_DISTANCE, palm_normal
-from exporters.rig import top_influences
+from exporters.rig import BONE_CHILD, JOINT_KEYS, NUM_RIG_JOINTS, RIG_PARENTS, joint_names, naming_names, top_influences
 from exporters.usd import export_stage
 
 PRESETS = {"blender": ("Z", 1.0), "maya": ("Y", 0.01), "houdini": ("Y", 1.0), "omniverse": ("Z", 0.01)}
@@ -103,15 +103,7 @@ def open_vertices(hand: HandModel, grasp: Grasp) -> np.ndarray:
 
 def skinned_points(stage: Usd.Stage, side: str, time: float) -> np.ndarray:
     """UsdSkel's own linear blend skinning of the side's mesh at ``time``, stage units."""
-    root = UsdSkel.Root(stage.GetPrimAtPath(SIDES[side]))
-    cache = UsdSkel.Cache()
-    cache.Populate(root, Usd.PrimDefaultPredicate)
-    (binding,) = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
-    xforms = cache.GetSkelQuery(binding.GetSkeleton()).ComputeSkinningTransforms(time)
-    (target,) = binding.GetSkinningTargets()
-    points = UsdGeom.Mesh(target.GetPrim()).GetPointsAttr().Get(time)
-    assert target.ComputeSkinnedPoints(xforms, points, time)
-    return np.array(points, np.float64)
+    return usd_read.skinned_points(stage, SIDES[side], time)
 
 
 def select_sample(stage: Usd.Stage, index: int) -> None:

@@ -43,6 +43,15 @@ def read_json(path: Path, what: str) -> dict[str, Any]:
     return data
 
 
+def check_header(document: dict[str, Any], source: str, format: str, version: int, what: str) -> None:
+    """A cgen-tool file's ``format`` and ``version`` fields, or a one-line error naming ``source``."""
+    if document.get("format") != format:
+        raise CgenError(f"{source}: not a cgen-tool {what} file (format {document.get('format')!r}, expected {format!r})")
+    if document.get("version") != version:
+        raise CgenError(f"{source}: {what} file version {document.get('version')!r} is not supported "
+                        f"(this cgen-tool reads version {version})")
+
+
 _SINGULAR = {"poses": "pose", "hands": "hand", "solver": "solver", "export": "export", "grasps": "grasp"}
 
 

@@ -36,7 +36,7 @@ import numpy as np
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM, mirror_pose
-from cgen_tool.core.presets import finite_numbers, read_json
+from cgen_tool.core.presets import check_header, finite_numbers, read_json
 
 FORMAT = "cgen-tool.sequence"
 VERSION = 1
@@ -173,10 +173,7 @@ def read_sequence(path: str | os.PathLike) -> TwoHandSequence:
         sequence = TwoHandSequence(float(arrays.get("fps", np.nan)), tracks, str(arrays.get("source", "")))
     else:
         document = read_json(path, "sequence")
-        if document.get("format") != FORMAT:
-            raise CgenError(f"{path}: not a cgen-tool sequence file (format {document.get('format')!r})")
-        if document.get("version") != VERSION:
-            raise CgenError(f"{path}: sequence version {document.get('version')!r} is not supported (this reads {VERSION})")
+        check_header(document, str(path), FORMAT, VERSION, "sequence")
         hands = document.get("hands")
         if not isinstance(hands, dict):
             raise CgenError(f"{path}: 'hands' must map right and left to their frames")
