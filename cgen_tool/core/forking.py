@@ -10,6 +10,7 @@ pickling it, and each runs one torch thread.
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -22,6 +23,12 @@ _SHARED: dict[str, Any] = {}   # in each forked worker: what its jobs share
 
 
 def _start(shared: Any) -> None:
+    # A fork inherits the parent's Python signal handlers (the CLI's cancel-on-SIGTERM). Those
+    # only run in a main thread that wakes up: a worker idle on its task queue, whose other
+    # thread took the pool's closing SIGTERM, never did, and the pool waited for it forever.
+    # Workers die on SIGTERM and leave Ctrl-C to the parent, which stops the pool.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _SHARED["shared"] = shared
     torch.set_num_threads(1)
 
