@@ -103,20 +103,22 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     """``keep`` grasps of ``grasps`` that hold ``obj`` well (:func:`hold_scores`) and differ
     from each other (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone),
     in their original order; all of them when there are no more than ``keep``."""
-    if keep >= len(grasps):
-        return score_grasp_types(obj, list(grasps), hand_for)
     posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
-    chosen = spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep, spread_weight)
-    return score_grasp_types(obj, [grasps[i] for i in np.sort(chosen)], hand_for)
+    if keep >= len(grasps):
+        return score_grasp_types(obj, list(grasps), posed, hand_for)
+    chosen = np.sort(spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep,
+                                   spread_weight))
+    return score_grasp_types(obj, [grasps[i] for i in chosen], [posed[i] for i in chosen], hand_for)
 
 
-def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[Grasp]:
+def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose],
+                      hand_for: Callable[[str], HandModel]) -> list[Grasp]:
     """Each grasp's type (:func:`cgen_tool.measure.metrics.grasp_type`) into its scores, 0 or 1
-    but ``fingers_in_contact`` (0 to 4): what grasps.json reports beside the drop test."""
-    for grasp in grasps:
+    but ``fingers_in_contact`` (0 to 4): what grasps.json reports beside the drop test.
+    ``posed``: each grasp's skinned hand, as the selection made it."""
+    for grasp, pose in zip(grasps, posed):
         hand = hand_for(grasp.side)
-        posed = hand.skin_grasp(grasp)
-        kind = metrics.grasp_type(posed.vertices[0].numpy(), hand.part_labels.numpy(), posed.keypoints[0].numpy(),
+        kind = metrics.grasp_type(pose.vertices[0].numpy(), hand.part_labels.numpy(), pose.keypoints[0].numpy(),
                                   obj.vertices, obj.faces)
         grasp.scores.update(thumb_opposition=float(kind.thumb_opposition),
                             fingers_in_contact=float(kind.fingers_in_contact),
