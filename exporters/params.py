@@ -3,7 +3,9 @@
 Parameters are what research code and other tools exchange (and all a grasp needs to be
 rebuilt): per grasp the side, the hand model, ``pose`` (48 values: global axis-angle then
 15 joints x 3), ``shape``, ``trans`` (3 values, metres) and the scores. Contact maps are
-not stored: they are recomputed from the parameters. The file::
+not stored in results folders. A working file (the desktop app's session) may keep each
+grasp's maps as ``"maps"``: a base64 ``.npz`` of their arrays, exact to the bit, so
+that what is exported from it shows the same predicted contact. The file::
 
     {"format": "cgen-tool.grasps", "version": 1, "layout": "mano",
      "grasps": [{"sample": 0, "side": "right", "hand": "builtin", "pose": [...48], "shape": [...],
@@ -17,23 +19,30 @@ back as NaN; a non-finite pose, shape or translation is refused either way.
 
 from __future__ import annotations
 
+import base64
+import binascii
+import io
 import json
 import math
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.types import Grasp
-from cgen_tool.core.hand_layout import MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
+from cgen_tool.core.types import ContactMaps, Grasp
+from cgen_tool.core.hand_layout import NUM_JOINTS, MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
 from cgen_tool.core.presets import check_header, finite_numbers, read_json
 
 FORMAT = "cgen-tool.grasps"
 VERSION = 1
 LAYOUT = "mano"
 SIDES = ("right", "left")
+MAP_ARRAYS = ("points", "normals", "contact", "part", "direction")
 
 
 def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
@@ -51,13 +60,43 @@ def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
     }
 
 
-def write_params(path: str | os.PathLike, grasps: Sequence[Grasp], extra: dict[str, Any] | None = None) -> Path:
-    """Write ``grasps`` (and the caller's ``extra`` metadata) to ``path`` atomically."""
+def _maps_text(maps: ContactMaps) -> str:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **{name: np.asarray(getattr(maps, name)) for name in MAP_ARRAYS})
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _maps_from_text(text: Any, where: str) -> ContactMaps:
+    try:
+        with np.load(io.BytesIO(base64.b64decode(str(text), validate=True)), allow_pickle=False) as data:
+            arrays = {name: data[name] for name in MAP_ARRAYS}
+    except (binascii.Error, ValueError, KeyError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise CgenError(f"{where}: maps are not a readable array archive ({exc})") from None
+    n = len(arrays["points"])
+    shapes = {"points": (n, 3), "normals": (n, 3), "contact": (n,), "part": (n,), "direction": (n, 3)}
+    for name, shape in shapes.items():
+        value = arrays[name]
+        if value.shape != shape or value.dtype.kind not in "fiu" or not np.isfinite(value).all():
+            raise CgenError(f"{where}: maps {name} must be {shape} finite numbers, got {value.shape} {value.dtype}")
+    if arrays["part"].dtype.kind not in "iu" or n == 0 or arrays["part"].min() < 0 or arrays["part"].max() >= NUM_JOINTS:
+        raise CgenError(f"{where}: maps part must hold part numbers 0 to {NUM_JOINTS - 1} for at least one point")
+    return ContactMaps(**arrays)
+
+
+def write_params(path: str | os.PathLike, grasps: Sequence[Grasp], extra: dict[str, Any] | None = None,
+                 with_maps: bool = False) -> Path:
+    """Write ``grasps`` (and the caller's ``extra`` metadata) to ``path`` atomically;
+    ``with_maps``: each grasp's contact maps too, where it has them."""
+    records = [_grasp_record(i, g) for i, g in enumerate(grasps)]
+    if with_maps:
+        for record, grasp in zip(records, grasps):
+            if grasp.maps is not None:
+                record["maps"] = _maps_text(grasp.maps)
     document: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
         "layout": LAYOUT,
-        "grasps": [_grasp_record(i, g) for i, g in enumerate(grasps)],
+        "grasps": records,
     }
     if extra:
         document["extra"] = extra
@@ -108,6 +147,7 @@ def _grasp_from_record(record: Any, where: str) -> Grasp:
         shape=finite_numbers(record["shape"], f"{where}: shape", bound=MAX_SHAPE),
         trans=finite_numbers(record["trans"], f"{where}: trans", 3, MAX_TRANSLATION_M),
         hand=hand,
+        maps=_maps_from_text(record["maps"], where) if "maps" in record else None,
         scores=_scores(record.get("scores", {}), where),
     )
 

@@ -25,7 +25,7 @@ import click
 from cgen_tool import __version__
 from cgen_tool.app.registry import Context, Operator, choices_of, registry
 from cgen_tool.core.cancel import cancel_on_signals
-from cgen_tool.core.errors import CgenError, one_line
+from cgen_tool.core.errors import CgenError, error_line
 
 
 def _base_type(hint: Any) -> type:
@@ -61,7 +61,9 @@ def _parameter(spec: dataclasses.Field, hint: Any) -> click.Parameter:
     required = spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING
     default = None if required else spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
     if meta.get("argument"):
-        return click.Argument([spec.name], type=_click_type(spec, base), metavar=spec.name.upper())
+        optional = {} if required else {"required": False, "default": default}
+        return click.Argument([spec.name], type=_click_type(spec, base),
+                              metavar=spec.name.upper() if required else f"[{spec.name.upper()}]", **optional)
     flags = list(meta.get("flags") or [f"--{spec.name.replace('_', '-')}"])
     if base is bool and not meta.get("is_flag"):
         long = next(f for f in flags if f.startswith("--"))
@@ -180,7 +182,7 @@ def main() -> None:
     try:
         cli.main(prog_name="cgen-tool", standalone_mode=False)
     except CgenError as exc:
-        click.echo(f"error: {' '.join(str(exc).split())}", err=True)
+        click.echo(error_line(exc), err=True)
         sys.exit(1)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
@@ -197,14 +199,12 @@ def main() -> None:
     except OSError as exc:   # disk full, read-only, a bad name: the file and the cause, not a traceback
         if debug:
             raise
-        where = exc.filename or "output"
-        click.echo(f"error: {where}: {exc.strerror or one_line(exc)}", err=True)
+        click.echo(error_line(exc), err=True)
         sys.exit(1)
     except Exception as exc:
         if debug:
             raise
-        click.echo(f"error: internal error ({one_line(exc)}); please report it, with the traceback "
-                   "that CGEN_TOOL_DEBUG=1 shows", err=True)
+        click.echo(error_line(exc), err=True)
         sys.exit(1)
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from cgen_tool.contact.maps import part_directions
+from cgen_tool.contact.maps import maps_for_grasp, part_directions
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps, Grasp
 from cgen_tool.core.hand_layout import MIRROR, NUM_JOINTS, mirror_pose
@@ -152,6 +152,42 @@ class ContactSolver:
         """One grasp per map, each with its own scores. With the object's ``object_sdf`` (in the
         maps' frame), hand vertices inside the object are penalised too: the maps' points
         alone are about a centimetre apart on a large object, and fingers slip between them."""
+        return self._solve(maps, side, preset, seed, object_sdf, starts=None)
+
+    def refine(self, grasps: list[Grasp], preset: SolverPreset | str = "balanced", seed: int = 0,
+               object_sdf: ObjectSDF | None = None) -> list[Grasp]:
+        """Each grasp solved again from its own pose, against the maps it makes where it now is.
+
+        This is the artist's "re-solve" after nudging a hand: the fingers settle onto the
+        surface the hand is near and out of the object, and the hand moves only as far as
+        that needs (no global starts). Every grasp must carry ``maps`` (see :meth:`maps_of`)
+        and all must be of one side."""
+        sides = {g.side for g in grasps}
+        if len(sides) != 1:
+            raise CgenError(f"refine takes grasps of one side, got {', '.join(sorted(sides))}")
+        side = sides.pop()
+        if any(g.maps is None for g in grasps):
+            raise CgenError("refine needs each grasp's contact maps")
+        pose = np.stack([mirror_pose(g.pose) if side == "left" else g.pose for g in grasps])
+        trans = np.stack([g.trans @ MIRROR if side == "left" else g.trans for g in grasps])
+        pose_t = torch.as_tensor(pose, dtype=self.hand.dtype)
+        starts = (pose_t[:, :3], torch.as_tensor(trans, dtype=self.hand.dtype), self.hand.angles(pose_t))
+        return self._solve([g.maps for g in grasps], side, preset, seed, object_sdf, starts=starts)
+
+    def maps_of(self, grasp: Grasp, points: np.ndarray, normals: np.ndarray) -> ContactMaps:
+        """The contact maps that ``grasp``'s hand makes on the object points ``[N, 3]``
+        (metres, the grasp's frame): what :meth:`refine` fits the hand back onto."""
+        right = grasp.side == "left"   # a left hand is looked up as the mirrored right hand
+        pose = mirror_pose(grasp.pose) if right else grasp.pose
+        trans = grasp.trans @ MIRROR if right else grasp.trans
+        posed = self.hand.skin(torch.as_tensor(pose, dtype=self.hand.dtype)[None], self.shape,
+                               torch.as_tensor(trans, dtype=self.hand.dtype)[None])
+        maps = maps_for_grasp(points @ MIRROR if right else points, normals @ MIRROR if right else normals,
+                              posed, self.sdf)
+        return _mirror_maps(maps) if right else maps
+
+    def _solve(self, maps: list[ContactMaps], side: str, preset: SolverPreset | str, seed: int,
+               object_sdf: ObjectSDF | None, starts: tuple[torch.Tensor, ...] | None) -> list[Grasp]:
         if side not in ("right", "left"):
             raise CgenError(f"side must be 'right' or 'left', got '{side}'")
         preset = load_solver_preset(preset) if isinstance(preset, str) else preset
@@ -164,7 +200,7 @@ class ContactSolver:
         if object_sdf is not None and side == "left":   # a left hand is solved on the mirrored object
             mirror = torch.as_tensor(MIRROR, dtype=self.hand.dtype)
             inside = lambda v: object_sdf(v @ mirror)  # noqa: E731
-        rot, trans, angles, terms = self._optimise(data, preset, generator, inside)
+        rot, trans, angles, terms = self._optimise(data, preset, generator, inside, starts)
         with torch.no_grad():
             pose_t = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose_t, self.shape, trans)
@@ -258,16 +294,22 @@ class ContactSolver:
 
     # -- optimisation -----------------------------------------------------------------
     def _optimise(self, data: SolverInput, preset: SolverPreset, generator: torch.Generator,
-                  object_sdf: Callable[[torch.Tensor], torch.Tensor] | None = None):
+                  object_sdf: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                  starts: tuple[torch.Tensor, ...] | None = None):
+        """Both stages from the maps' global starts; with ``starts`` (rotation [B, 3],
+        translation [B, 3], angles [B, 15, 3]) only the second, from there."""
         b, n = data.contact.shape
-        k = preset.starts
+        k = 1 if starts is not None else preset.starts
         targets = _Targets.pick(data, preset, generator).repeat(k)
         self_idx, self_cut = self._self_sample(preset.self_points_per_part)
 
-        rot0, trans0 = self.global_starts(data, k)
+        if starts is None:
+            rot0, trans0 = self.global_starts(data, k)
+            angles = self.initial_angles.expand(b * k, -1, -1).clone()
+        else:
+            rot0, trans0, angles = (t.detach().clone() for t in starts)
         rot = rot0.reshape(b * k, 3).clone().requires_grad_(True)
         trans = trans0.reshape(b * k, 3).clone().requires_grad_(True)
-        angles = self.initial_angles.expand(b * k, -1, -1).clone()
 
         def loss_terms(use_self: bool) -> dict[str, torch.Tensor]:
             pose = self.hand.pose_from_angles(rot, angles)
@@ -312,15 +354,16 @@ class ContactSolver:
                     with torch.no_grad():
                         angles.copy_(self.hand.limits.clamp(angles))
 
-        # Stage 1: global rotation and translation from every start; each sample keeps its
-        # best start once they have settled, and only that one runs to the end.
-        descend([rot], preset.start_steps, preset.global_lr, fingers=False)
-        with torch.no_grad():
-            best = total(loss_terms(False)).reshape(b, k).argmin(1) + torch.arange(b) * k
-        rot, trans = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans))
-        angles = angles[best].clone()
-        targets = targets.take(best)
-        descend([rot], preset.global_steps - preset.start_steps, preset.global_lr, fingers=False)
+        if starts is None:
+            # Stage 1: global rotation and translation from every start; each sample keeps its
+            # best start once they have settled, and only that one runs to the end.
+            descend([rot], preset.start_steps, preset.global_lr, fingers=False)
+            with torch.no_grad():
+                best = total(loss_terms(False)).reshape(b, k).argmin(1) + torch.arange(b) * k
+            rot, trans = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans))
+            angles = angles[best].clone()
+            targets = targets.take(best)
+            descend([rot], preset.global_steps - preset.start_steps, preset.global_lr, fingers=False)
 
         # Stage 2: everything, with the finger angles projected into the limits.
         angles.requires_grad_(True)

@@ -40,6 +40,18 @@ def one_line(exc: BaseException) -> str:
     return detail if len(detail) <= MAX_DETAIL else detail[:MAX_DETAIL - 3] + "..."
 
 
+def error_line(exc: BaseException) -> str:
+    """The one line a user reads for a failure, the same in the CLI and the desktop app:
+    ``error: FILE: problem`` for a :class:`CgenError` or an ``OSError`` (disk full, a bad
+    name), an "internal error" line for anything else."""
+    if isinstance(exc, CgenError):
+        return f"error: {' '.join(str(exc).split())}"
+    if isinstance(exc, OSError):
+        return f"error: {exc.filename or 'output'}: {exc.strerror or one_line(exc)}"
+    return (f"error: internal error ({one_line(exc)}); please report it, with the traceback that "
+            "CGEN_TOOL_DEBUG=1 shows")
+
+
 @contextmanager
 def folded_native_warnings(where: str) -> Iterator[None]:
     """Turn what C++ libraries (USD) print to the process's stderr inside the body into one

@@ -12,6 +12,7 @@ bimanual request splits the samples between a right and a left hand.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
-from cgen_tool.generation.selection import holds_region, keep_holding
+from cgen_tool.generation.selection import holds_region, keep_holding, rescore
 from cgen_tool.contact.solver import ContactSolver
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
@@ -119,10 +120,19 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
     return [grasp for solved in forked_map(_solve_share, shares, solve, workers) for grasp in solved]
 
 
+def generation_steps(request: GenerateRequest) -> int:
+    """How many times :func:`generate_grasps` calls its ``on_step`` without a region: sampling,
+    then solving and choosing for each side (a region may add rounds of sampling and solving)."""
+    return 1 + 2 * (2 if request.side == "both" else 1)
+
+
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
-                    hand_for: Callable[[str], HandModel] | None = None) -> list[Grasp]:
+                    hand_for: Callable[[str], HandModel] | None = None,
+                    on_step: Callable[[str], None] | None = None) -> list[Grasp]:
     """Sample maps, solve a hand for each, and return grasps in the object's frame.
-    ``hand_for`` (default: the solver's hand and its mirror) poses the candidates it keeps."""
+    ``hand_for`` (default: the solver's hand and its mirror) poses the candidates it keeps;
+    ``on_step(what)`` is told as each step starts (:func:`generation_steps`), for progress bars."""
+    on_step = on_step or (lambda what: None)
     if request.side not in SIDES:
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
     if request.samples < 1:
@@ -143,12 +153,14 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     # many grasps holding the region as it keeps, at most REGION_ROUNDS.
     for attempt in range(1 if region is None else REGION_ROUNDS):
         seed = request.seed + attempt
+        on_step("sampling contact maps")
         if region is None:
             maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, seed, request.lock)
         else:
             maps = maps_in_region(model, obj, local, normals, points, region, n, request, seed)
         for side in solved:
             chosen = [m for m, s in zip(maps, sides) if s == side]
+            on_step(f"solving {len(chosen)} {side} hands")
             fresh = solve_split(solver, chosen, side, request.preset, seed, object_sdf)
             for g in fresh:  # back to the object's own frame
                 g.trans = g.trans + centre
@@ -164,6 +176,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
             raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
                             f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
                             f"raise --candidates")
+        on_step(f"choosing the {side} grasps that hold best")
         kept[side] = iter(keep_holding(obj, candidates, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
     return [g for g in in_order if g is not None]
@@ -189,6 +202,21 @@ def maps_in_region(model: ContactGenCVAE, obj: ObjectMesh, local: np.ndarray, no
                         drawn[k].direction) for k in sorted(order)]
 
 
+def refine_grasps(obj: ObjectMesh, grasps: list[Grasp], solver: ContactSolver, preset: str = "balanced",
+                  seed: int = 0, hand_for: Callable[[str], HandModel] | None = None) -> list[Grasp]:
+    """Each grasp solved again from where it is (an artist's nudge, a changed finger) onto the
+    contact its hand makes there, then measured as generated grasps are; in input order."""
+    points, normals, _ = object_points(obj, seed)
+    object_sdf = ObjectSDF(obj.vertices, obj.faces)
+    hand_for = hand_for or hands_by_side(solver.hand)
+    refined: dict[int, Grasp] = {}
+    for side in sorted({g.side for g in grasps}):
+        order = [k for k, g in enumerate(grasps) if g.side == side]
+        starts = [dataclasses.replace(grasps[k], maps=solver.maps_of(grasps[k], points, normals)) for k in order]
+        refined.update(zip(order, solver.refine(starts, preset, seed, object_sdf)))
+    return rescore(obj, [refined[k] for k in range(len(grasps))], hand_for)
+
+
 @dataclass
 class Generator:
     """A model and a solver, loaded once and used for many objects: how every front end
@@ -208,5 +236,10 @@ class Generator:
         hand_for = hand_for or hands_by_side(HandModel.builtin("right"))
         return cls(load_generator(model_path), ContactSolver(hand_for("right")), hand_for)
 
-    def __call__(self, obj: ObjectMesh, request: GenerateRequest) -> list[Grasp]:
-        return generate_grasps(obj, self.model, self.solver, request, self.hand_for)
+    def __call__(self, obj: ObjectMesh, request: GenerateRequest,
+                 on_step: Callable[[str], None] | None = None) -> list[Grasp]:
+        return generate_grasps(obj, self.model, self.solver, request, self.hand_for, on_step)
+
+    def refine(self, obj: ObjectMesh, grasps: list[Grasp], preset: str = "balanced", seed: int = 0) -> list[Grasp]:
+        """:func:`refine_grasps` with this generator's solver and hands."""
+        return refine_grasps(obj, grasps, self.solver, preset, seed, self.hand_for)

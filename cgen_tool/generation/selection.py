@@ -111,6 +111,14 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     return score_grasp_types(obj, [grasps[i] for i in chosen], [posed[i] for i in chosen], hand_for)
 
 
+def rescore(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[Grasp]:
+    """Every score a kept grasp carries (drop test, penetration, grasp type) measured again:
+    for grasps changed after their selection, such as an artist's edit."""
+    posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
+    hold_scores(obj, grasps, posed, hand_for)
+    return score_grasp_types(obj, grasps, posed, hand_for)
+
+
 def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose],
                       hand_for: Callable[[str], HandModel]) -> list[Grasp]:
     """Each grasp's type (:func:`cgen_tool.measure.metrics.grasp_type`) into its scores, 0 or 1

@@ -131,21 +131,33 @@ class Scene:
 
     def render(self, camera: Camera, width: int = 640, height: int = 480, background: RGB = (1.0, 1.0, 1.0)) -> np.ndarray:
         """``[H, W, 3]`` uint8 image of the scene seen by ``camera``."""
+        return self.render_layers(camera, width, height, background)[0]
+
+    def render_layers(self, camera: Camera, width: int = 640, height: int = 480,
+                      background: RGB = (1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The image, and per pixel the number of the mesh it shows (-1: background) and its
+        distance to the nearest edge of its triangle in barycentric units (inf: background),
+        for views that blend a mesh or draw wireframes: ``([H, W, 3] uint8, [H, W], [H, W])``."""
         rays = camera.rays(width, height)
         hits = {k: v.numpy() for k, v in self._raycaster.cast_rays(o3d.core.Tensor(rays)).items()}
         hit = np.isfinite(hits["t_hit"])                                   # [H, W]
         image = np.empty((height, width, 3), np.uint8)
-        image[:] = _to_uint8(np.asarray(background, np.float32))
+        image[:] = to_uint8(np.asarray(background, np.float32))
+        mesh_id = np.full((height, width), -1, np.int64)
+        edge = np.full((height, width), np.inf, np.float32)
         if hit.any():
+            uvs = hits["primitive_uvs"][hit]
             color = self._shade(
                 camera,
                 view_dirs=rays[..., 3:][hit],
                 triangles=self.faces[hits["primitive_ids"][hit]],
-                uvs=hits["primitive_uvs"][hit],
+                uvs=uvs,
                 face_normals=hits["primitive_normals"][hit],
             )
-            image[hit] = _to_uint8(linear_to_srgb(color))
-        return image
+            image[hit] = to_uint8(linear_to_srgb(color))
+            mesh_id[hit] = self.mesh_of_face[hits["primitive_ids"][hit]]
+            edge[hit] = np.minimum(np.minimum(uvs[:, 0], uvs[:, 1]), 1.0 - uvs[:, 0] - uvs[:, 1])
+        return image, mesh_id, edge
 
     def _shade(
         self,
@@ -369,7 +381,7 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
-def _to_uint8(c: np.ndarray) -> np.ndarray:
+def to_uint8(c: np.ndarray) -> np.ndarray:
     """Colours in 0..1 (clipped) to 0..255."""
     return np.round(np.clip(c, 0.0, 1.0) * 255).astype(np.uint8)
 

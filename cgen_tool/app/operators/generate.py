@@ -28,27 +28,10 @@ def _naming_names() -> list[str]:
 
 
 @dataclass(kw_only=True)
-class GenerationParams:
-    """What ``generate`` and ``batch`` share: the request and the files to write."""
+class ExportParams:
+    """The files written besides the grasp parameters: what ``generate``, ``batch`` and
+    ``export`` share."""
 
-    samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
-    side: str = param("right", "Which hand; 'both' alternates right and left samples.",
-                      choices=("right", "left", "both"))
-    seed: int = seed_param("Seed of the samples.")
-    lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
-                             choices=("contact", "contact+part"))
-    preset: str = param("balanced", "Solver quality.", choices=lambda: preset_names("solver"))
-    candidates: float = param(3.0, "Solve this many times the samples and keep the grasps that hold the object "
-                                   "best in a drop test (1: keep every solved sample).", minimum=1.0,
-                              maximum=20.0)
-    model: Path | None = param(None, "A trained model file [default: the shipped model].")
-    region: str | None = param(None, "Grasp here: keep only grasps whose thumb and two fingers touch the object "
-                                     "inside ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and "
-                                     "axes), e.g. a pan by its handle.")
-    units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
-    up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
-                                 "object's own down [default: a USD stage's upAxis, else y].",
-                           choices=("y", "z", "-y", "-z"))
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
     stage_format: str = param("usda", "USD stage file format.", choices=("usda", "usdc"))
     mesh_format: str = param("obj", "Posed hand mesh format.", choices=("obj", "ply", "glb"))
@@ -73,16 +56,9 @@ class GenerationParams:
                                 is_flag=True)
     gltf: bool = param(False, "Also write sample_NNN.glb: the object and the rigged, animated hand of each sample "
                               "(glTF 2.0, for game engines and web viewers).", is_flag=True)
-    wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
-                              "failing at once.", is_flag=True)
 
-    def request(self) -> GenerateRequest:
-        from cgen_tool.generation.pipeline import GenerateRequest
-
-        return GenerateRequest(samples=self.samples, side=self.side, seed=self.seed, lock=self.lock,
-                               preset=self.preset, candidates=self.candidates, region=self.region)
-
-    def export_options(self) -> ExportOptions:
+    def export_options(self, provenance: dict[str, Any] | None = None) -> ExportOptions:
+        """The results folder's options; ``provenance`` is recorded in grasps.json and the stage."""
         from cgen_tool.results.folder import ExportOptions
 
         return ExportOptions(export_preset=self.export_preset, stage_format=self.stage_format,
@@ -90,7 +66,37 @@ class GenerationParams:
                              exporters=tuple(self.exporter), fps=self.fps, approach_frames=self.approach_frames,
                              hold_frames=self.hold_frames, lift_frames=self.lift_frames,
                              joint_names=self.joint_names, sample_stages=self.sample_stages,
-                             animated_glb=self.gltf, provenance=self.provenance())
+                             animated_glb=self.gltf, provenance=provenance or {})
+
+
+@dataclass(kw_only=True)
+class RequestParams:
+    """What to generate: the request of ``generate``, ``batch`` and the desktop app."""
+
+    samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
+    side: str = param("right", "Which hand; 'both' alternates right and left samples.",
+                      choices=("right", "left", "both"))
+    seed: int = seed_param("Seed of the samples.")
+    lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
+                             choices=("contact", "contact+part"))
+    preset: str = param("balanced", "Solver quality.", choices=lambda: preset_names("solver"))
+    candidates: float = param(3.0, "Solve this many times the samples and keep the grasps that hold the object "
+                                   "best in a drop test (1: keep every solved sample).", minimum=1.0,
+                              maximum=20.0)
+    model: Path | None = param(None, "A trained model file [default: the shipped model].")
+    region: str | None = param(None, "Grasp here: keep only grasps whose thumb and two fingers touch the object "
+                                     "inside ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and "
+                                     "axes), e.g. a pan by its handle.")
+    units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
+    up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
+                                 "object's own down [default: a USD stage's upAxis, else y].",
+                           choices=("y", "z", "-y", "-z"))
+
+    def request(self) -> GenerateRequest:
+        from cgen_tool.generation.pipeline import GenerateRequest
+
+        return GenerateRequest(samples=self.samples, side=self.side, seed=self.seed, lock=self.lock,
+                               preset=self.preset, candidates=self.candidates, region=self.region)
 
     def provenance(self) -> dict[str, Any]:
         """What the outputs record about how they were made (no path of this machine)."""
@@ -100,6 +106,17 @@ class GenerationParams:
                 "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
                              "candidates": self.candidates, "units": self.units, "up": self.up,
                              "region": self.region}}
+
+
+@dataclass(kw_only=True)
+class GenerationParams(ExportParams, RequestParams):
+    """What ``generate`` and ``batch`` share: the request and the files to write."""
+
+    wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
+                              "failing at once.", is_flag=True)
+
+    def export_options(self, provenance: dict[str, Any] | None = None) -> ExportOptions:
+        return super().export_options(self.provenance() if provenance is None else provenance)
 
 
 @dataclass(kw_only=True)
@@ -120,7 +137,7 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     stage, meshes, parameters and previews under OUT/<object name>/."""
     from cgen_tool.core.atomic import check_writable_dir, ensure_writable_dir
     from cgen_tool.core.lock import output_lock
-    from cgen_tool.generation.pipeline import Generator
+    from cgen_tool.generation.pipeline import Generator, generation_steps
     from cgen_tool.objects.loading import load_object
     from cgen_tool.generation.region import parse_region
     from cgen_tool.results.folder import check_options, check_replaceable, output_name, write_object_results
@@ -133,18 +150,30 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units, up=params.up)
-    generate = Generator.load(params.model)
-    out = ensure_writable_dir(params.out)
-    with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
-        check_replaceable(out / name)
-        if loaded.note:
-            ctx.warn(f"{params.object}: {loaded.note}")
-        grasps = generate(loaded.mesh, params.request())
-        ctx.cancel.raise_if_cancelled()
-        if len(grasps) < params.samples:
-            ctx.warn(f"{params.object}: {len(grasps)} of {params.samples} samples hold the object by the region; "
-                     "raise --candidates for more")
-        folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
+    bar = ctx.progress(total=generation_steps(params.request()) + 2, desc="generate", unit="step")
+    try:
+        bar.set_postfix_str("loading the model")
+        generate = Generator.load(params.model)
+        out = ensure_writable_dir(params.out)
+
+        def step(what: str) -> None:
+            ctx.cancel.raise_if_cancelled()
+            bar.update(1)
+            bar.set_postfix_str(what)
+
+        with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
+            check_replaceable(out / name)
+            if loaded.note:
+                ctx.warn(f"{params.object}: {loaded.note}")
+            grasps = generate(loaded.mesh, params.request(), on_step=step)
+            step("writing the results folder")
+            if len(grasps) < params.samples:
+                ctx.warn(f"{params.object}: {len(grasps)} of {params.samples} samples hold the object by the "
+                         "region; raise --candidates for more")
+            folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
+            bar.update(max(0, bar.total - bar.n))
+    finally:
+        bar.close()
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
 
