@@ -12,6 +12,10 @@ TORCH   := torch==2.13.0
 GLTF_VALIDATOR := gltf-validator@2.0.0-dev.3.10
 # Shared libraries Open3D loads, and the Debian packages that provide them.
 SYSLIBS := libGL.so.1:libgl1 libEGL.so.1:libegl1 libgomp.so.1:libgomp1 libusb-1.0.so.0:libusb-1.0-0
+# The desktop app's window under Xvfb: Open3D 0.20 draws only through Vulkan, here Mesa's CPU
+# driver (lavapipe). Debian 12's Mesa 22.3 hung at random inside a frame; Mesa 25 from
+# bookworm-backports did not, so the driver comes from there (20 smoke runs in a row passed).
+BACKPORTS := /etc/apt/sources.list.d/cgen-tool-backports.sources
 
 .PHONY: demo test fuzz test-blender bench sysdeps hand-asset dataset model clean
 
@@ -34,6 +38,16 @@ sysdeps:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	  else \
 	    echo "Open3D needs these Debian packages; install them as root: apt-get install$$missing" >&2; exit 1; \
+	  fi; \
+	fi
+	@if ! command -v Xvfb >/dev/null 2>&1 || ! dpkg-query -W -f='$${Version}' mesa-vulkan-drivers 2>/dev/null | grep -q bpo; then \
+	  if [ "$$(id -u)" = 0 ] && grep -q bookworm /etc/os-release; then \
+	    echo "installing Xvfb and Mesa's Vulkan driver (bookworm-backports) for the desktop app"; \
+	    printf 'Types: deb\nURIs: http://deb.debian.org/debian\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' > $(BACKPORTS); \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports \
+	      xvfb xauth libvulkan1 mesa-vulkan-drivers >/dev/null; \
+	  else \
+	    echo "the desktop app's tests need Xvfb and a Vulkan driver: apt-get install xvfb libvulkan1 mesa-vulkan-drivers" >&2; \
 	  fi; \
 	fi
 

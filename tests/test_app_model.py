@@ -1,0 +1,204 @@
+"""The desktop app's model, without a window: its actions run the registry's operators."""
+
+import filecmp
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cgen_tool.app.desktop.model import AppModel, Settings
+from cgen_tool.app.operators.edit import sample_list
+from cgen_tool.app.registry import registry
+from cgen_tool.core.errors import CgenError
+
+
+@pytest.fixture(scope="module")
+def mug_file(tmp_path_factory):
+    from exporters.mesh import write_mesh
+
+    from cgen_tool.objects.library import build_object, library
+
+    mesh = build_object(next(s for s in library("val") if s.name == "pybullet/mug"))
+    path = tmp_path_factory.mktemp("asset") / "mug.obj"
+    write_mesh(path, mesh.vertices, mesh.faces)
+    return path
+
+
+@pytest.fixture(scope="module")
+def generated(mug_file, tmp_path_factory):
+    """A model that generated 3 samples on the mug, and its export of all of them."""
+    root = tmp_path_factory.mktemp("app")
+    model = AppModel(config=root / "config", work_dir=root / "work")
+    assert model.open_object(mug_file, units="m")
+    model.settings.samples, model.settings.preset, model.settings.candidates, model.settings.seed = 3, "fast", 1.0, 5
+    assert model.generate()
+    assert model.wait(600), model.message
+    assert len(model.samples) == 3, model.message
+    assert model.export(root / "exported")
+    assert model.wait(600), model.message
+    yield model, root
+    model.close()
+
+
+def test_an_app_export_writes_the_files_generate_writes_for_the_same_seed(generated, mug_file):
+    model, root = generated
+    registry()["generate"](object=mug_file, out=root / "cli", samples=3, preset="fast", candidates=1.0, seed=5,
+                           units="m")
+    app_dir, cli_dir = root / "exported" / "mug", root / "cli" / "mug"
+    names = sorted(p.name for p in cli_dir.iterdir())
+    assert names == sorted(p.name for p in app_dir.iterdir())
+    assert {"stage.usda", "mug.usda", "grasps.json", "contact.png", "preview.png", "hand_002.obj"} <= set(names)
+    match, mismatch, errors = filecmp.cmpfiles(cli_dir, app_dir, names, shallow=False)
+    assert mismatch == [] and errors == [] and len(match) == len(names)
+    assert model.message.startswith(f"wrote 3 grasps to {app_dir}")
+
+
+def test_keep_discard_edits_and_the_region_undo_and_redo(generated):
+    model, _ = generated
+    model.select(1)
+    model.mark("keep")
+    model.mark("discard", 2)
+    assert [s.mark for s in model.samples] == ["", "keep", "discard"]
+    assert model.kept() == [1]
+    before = model.samples[1].grasp.trans.copy()
+    model.nudge([0.002, 0.0, -0.004])
+    assert np.allclose(model.samples[1].grasp.trans - before, [0.002, 0.0, -0.004]) and model.samples[1].edited
+    model.add_region_point(model.object.vertices[0])
+    assert len(model.region) == 1
+    for _ in range(4):
+        model.undo()
+    assert [s.mark for s in model.samples] == ["", "", ""] and not model.samples[1].edited and model.region == []
+    assert np.array_equal(model.samples[1].grasp.trans, before)
+    for _ in range(4):
+        model.redo()
+    assert [s.mark for s in model.samples] == ["", "keep", "discard"] and len(model.region) == 1
+    assert not model.can_redo
+    model.mark("keep")                      # the same mark again clears it
+    assert model.samples[1].mark == "" and model.kept() == [0, 1]
+    model.clear_region()
+    model.step(1)
+    assert model.selected == 2
+    model.step(1)
+    assert model.selected == 0
+
+
+def test_a_finger_bends_only_inside_its_joint_limits_and_a_turn_keeps_the_wrist(generated):
+    model, _ = generated
+    model.select(0)
+    hand = model.hand(model.samples[0].grasp.side)
+    for _ in range(12):                     # far past the limit: clamped there
+        model.bend("index", curl_rad=0.5)
+    angles = hand.angles(torch.as_tensor(model.samples[0].grasp.pose, dtype=hand.dtype)[None])
+    assert torch.allclose(hand.limits.clamp(angles), angles, atol=1e-5)   # pose round trip: float rounding
+    assert float(angles[0, 0, 0]) > 1.0     # the index finger's base joint curled well in
+    wrist = hand.skin_grasp(model.samples[0].grasp).joint_positions[0, 0]
+    model.turn((0, 1, 0), 30.0)
+    turned = hand.skin_grasp(model.samples[0].grasp)
+    assert torch.allclose(turned.joint_positions[0, 0], wrist, atol=1e-6)
+    model.bend("little", curl_rad=0.1)
+    assert model.message.startswith("error: little: not a finger")
+
+
+def test_the_picked_region_is_a_ball_in_the_assets_own_units_that_holds_the_picks(generated):
+    from cgen_tool.generation.region import region_in_scene
+
+    model, _ = generated
+    model.clear_region()
+    picks = model.object.vertices[[0, 5]]
+    for point in picks:
+        model.add_region_point(point)
+    text = model.region_text()
+    assert text.startswith("ball:")
+    region = region_in_scene(text, model.object)
+    assert region.contains(picks).all()
+    far = model.object.vertices.max(0) + 0.5
+    assert not region.contains(far[None]).any()
+    model.clear_region()
+    assert model.region_text() is None
+
+
+def test_re_solving_a_hand_pushed_into_the_object_takes_it_back_out(generated):
+    from cgen_tool.measure import metrics
+
+    model, _ = generated
+    model.select(0)
+    obj = model.object
+    centre = 0.5 * (obj.vertices.min(0) + obj.vertices.max(0))
+
+    def volume() -> float:
+        grasp = model.samples[0].grasp
+        hand = model.hand(grasp.side)
+        v = hand.skin_grasp(grasp).vertices[0].numpy().astype(float)
+        return metrics.penetration_volume(v, hand.faces.numpy(), obj.vertices, obj.faces)
+
+    wrist = model.hand(model.samples[0].grasp.side).skin_grasp(model.samples[0].grasp).joint_positions[0, 0].numpy()
+    inward = (centre - wrist) / np.linalg.norm(centre - wrist)
+    model.nudge(0.015 * inward)
+    pushed = volume()
+    assert model.resolve()
+    assert model.wait(300), model.message
+    assert model.message == "sample 0 re-solved"
+    assert model.samples[0].edited and "sim_displacement_cm" in model.samples[0].grasp.scores
+    assert volume() < 0.8 * pushed, (pushed, volume())   # measured: 15.6 -> 9.9 cm3 (see the issue note)
+
+
+def test_cancel_stops_a_generation_within_two_seconds_and_ends_its_processes(generated, mug_file):
+    model, _ = generated
+    model.settings.samples, model.settings.preset, model.settings.candidates = 40, "balanced", 3.0
+    assert model.generate()
+    time.sleep(4.0)
+    assert model.busy
+    pid = model.worker._process.pid
+    start = time.monotonic()
+    model.cancel()
+    assert time.monotonic() - start < 2.0
+    assert not model.busy and model.message == "generate cancelled"
+    with pytest.raises(ProcessLookupError):
+        os.killpg(pid, 0)                   # the worker and the solver processes it forked are gone
+    model.settings.samples, model.settings.preset, model.settings.candidates = 3, "fast", 1.0
+
+
+def test_failures_become_the_clis_one_line_and_never_an_exception(tmp_path):
+    model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    assert not model.open_object(tmp_path / "missing.obj")
+    assert model.message.startswith("error: ") and str(tmp_path / "missing.obj") in model.message
+    assert not model.generate() and model.message == "error: open an object first (Asset panel)"
+    assert not model.export() and model.message.startswith("error: nothing to export")
+    assert not model.open_demo("pybullet/nothing") and "not a bundled object" in model.message
+    assert model.open_demo() and model.object.name == "mug"
+    model.close()
+
+
+def test_settings_are_remembered_and_a_broken_settings_file_is_ignored(tmp_path):
+    model = AppModel(config=tmp_path, work_dir=tmp_path / "work")
+    model.settings.samples, model.settings.side = 12, "both"
+    assert model.open_demo("pybullet/duck")
+    model.close()
+    again = AppModel(config=tmp_path, work_dir=tmp_path / "work2")
+    assert again.settings.samples == 12 and again.settings.side == "both"
+    assert again.settings.recent[0].endswith("duck.obj")
+    (tmp_path / "app.json").write_text(json.dumps({"samples": "many", "side": 3, "seed": 7}))
+    assert Settings.load(tmp_path / "app.json") == Settings(seed=7)
+    (tmp_path / "app.json").write_text("{not json")
+    assert Settings.load(tmp_path / "app.json") == Settings()
+
+
+def test_sample_lists_of_the_export_command():
+    assert sample_list(None, 3) == [0, 1, 2]
+    assert sample_list("2,0-1,2", 4) == [2, 0, 1]
+    for bad, why in (("4", "does not exist"), ("a", "write sample numbers"), ("", "write sample numbers")):
+        with pytest.raises(CgenError, match=why):
+            sample_list(bad, 3)
+
+
+def test_export_of_a_results_folder_alone_uses_its_object(generated, tmp_path):
+    model, root = generated
+    result = registry()["export"](grasps=root / "exported" / "mug", samples="2,0", out=tmp_path, previews=False)
+    assert result.folder == tmp_path / "mug"
+    written = json.loads((tmp_path / "mug" / "grasps.json").read_text())
+    original = json.loads((root / "exported" / "mug" / "grasps.json").read_text())
+    assert [g["pose"] for g in written["grasps"]] == [original["grasps"][k]["pose"] for k in (2, 0)]
+    assert written["extra"]["provenance"] == original["extra"]["provenance"]
