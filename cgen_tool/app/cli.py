@@ -85,8 +85,10 @@ def command(op: Operator) -> click.Command:
         params = op.params(**values)
         from tqdm import tqdm
 
+        # Lines go through tqdm.write, which lifts a running bar out of their way.
         ctx = Context(progress=lambda **kw: tqdm(dynamic_ncols=True, file=sys.stderr, **kw),
-                      log=click.echo, warn=lambda message: click.echo(message, err=True))
+                      log=lambda message: tqdm.write(message, file=sys.stdout),
+                      warn=lambda message: tqdm.write(message, file=sys.stderr))
         # `kill PID` stops a background run as cleanly as Ctrl-C: work stopped, files whole.
         with cancel_on_signals(ctx.cancel, signal.SIGINT, signal.SIGTERM):
             status = getattr(op(params, ctx), "exit_status", 0)

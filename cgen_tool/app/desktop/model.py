@@ -121,6 +121,7 @@ class View:
     object_opacity: float = 1.0
     wireframe: bool = False
     time: float = 1.0          # 0: the open hand at the start of the approach; 1: the grasp
+    sequence: bool = False     # show the loaded two-hand sequence instead of the selected sample
 
 
 class AppModel:
@@ -353,6 +354,7 @@ class AppModel:
     def select(self, index: int | None) -> None:
         if index is None or 0 <= index < len(self.samples):
             self.selected = index
+            self.view.sequence = False
             self.revision += 1
 
     def step(self, offset: int) -> None:
@@ -515,6 +517,7 @@ class AppModel:
             from cgen_tool.core.sequence import read_sequence
 
             self.sequence, self.sequence_path, self.frame = read_sequence(Path(path)), Path(path), 0
+            self.view.sequence = True
             self._say(f"{Path(path).name}: {self.sequence.frames} frames at {self.sequence.fps:g} fps, "
                       f"hands: {', '.join(self.sequence.tracks)}")
             return True
@@ -523,6 +526,7 @@ class AppModel:
     def set_frame(self, frame: int) -> None:
         if self.sequence is not None:
             self.frame = int(np.clip(frame, 0, self.sequence.frames - 1))
+            self.view.sequence = True
             self.revision += 1
 
     def export_sequence(self, stage: Path) -> bool:

@@ -142,7 +142,7 @@ def render_view(model: AppModel, camera: OrbitCamera, width: int, height: int,
     meshes: list[render.RenderMesh] = []
     if model.object is not None:
         meshes.append(render.RenderMesh(model.object.vertices, model.object.faces, colors=object_colours(model)))
-    if model.sequence is not None and not model.samples:
+    if model.sequence is not None and model.view.sequence:
         meshes += sequence_meshes(model)
     else:
         vertices = None

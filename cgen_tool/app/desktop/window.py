@@ -50,6 +50,8 @@ class AppWindow:
         self._ctrl = False
         self._playing = False
         self.frames_drawn = 0
+        self._listed = 0
+        self._progress: tuple = ()
         em = self.window.theme.font_size
         self.em = em
 
@@ -237,7 +239,7 @@ class AppWindow:
         return section
 
     def _sequence_panel(self) -> gui.Widget:
-        section = self._section("Sequence (two hands)", open_=False)
+        section = self._section("Sequence (two hands)", open_=self.model.sequence is not None)
         self.sequence_label = gui.Label("no sequence")
         self.frame_slider = gui.Slider(gui.Slider.INT)
         self.frame_slider.set_limits(0, 1)
@@ -273,8 +275,9 @@ class AppWindow:
 
     def draw(self, scale: float = 1.0) -> np.ndarray:
         """Render the viewport now (at ``scale`` of its size) and show it; the image."""
-        if self.model.selected is not None and self._frames_of is not self.model.samples[self.model.selected]:
-            self._frames_of = self.model.samples[self.model.selected]
+        selected = self.model.samples[self.model.selected] if self.model.selected is not None else None
+        if self.model.view.time < 1.0 and selected is not None and self._frames_of is not selected:
+            self._frames_of = selected     # the approach is skinned only once the timeline is used
             self.frames = viewport.approach_frames(self.model)
         image = viewport.render_view(self.model, self.camera, *self.view_size(scale), frames=self.frames)
         self.view.update_image(o3d.geometry.Image(np.ascontiguousarray(image)))
@@ -304,17 +307,21 @@ class AppWindow:
             self.model.view.time = min(1.0, self.model.view.time + 0.04)
             self._playing = self.model.view.time < 1.0
             self.model.revision += 1
-        fraction, text = self.model.progress
-        self.bar.value = fraction
-        self.cancel_button.enabled = self.model.busy
-        if self.model.busy and text:
-            self.message.text = text
+        progress = (*self.model.progress, self.model.busy)
+        moved = progress != self._progress
+        if moved:
+            self._progress = progress
+            fraction, text, busy = progress
+            self.bar.value = fraction
+            self.cancel_button.enabled = busy
+            if busy and text:
+                self.message.text = text
         state = (self.model.revision, self._camera_state())
         if state == self._shown and not ended:
-            return self.model.busy
-        if ended and self.model.object is not None and self.model.samples and self._shown[0] < 0:
-            self.frame_object()
+            return moved   # redraw the window only for news: the solver gets the cores
         self.refresh()
+        if ended:   # the results' widgets now, their picture next tick: no tick does both
+            return True
         self.draw(DRAG_SCALE if self._drag is not None else 1.0)
         self._shown = (self.model.revision, self._camera_state())
         return True
@@ -336,6 +343,9 @@ class AppWindow:
             mark = {"keep": "[keep] ", "discard": "[x] "}.get(s.mark, "")
             items.append(f"{mark}{k:02d} {s.grasp.side[0].upper()}  drop {_number(s.score('hold'))} cm  pen "
                          f"{_number(s.score('penetration'))} cm3{'  edited' if s.edited else ''}")
+        if len(items) != self._listed:      # the list's height follows its items at the next layout
+            self._listed = len(items)
+            self.window.set_needs_layout()
         self.sample_list.set_items(items)
         if m.selected is not None and m.selected in order:
             self.sample_list.selected_index = order.index(m.selected)
@@ -354,11 +364,16 @@ class AppWindow:
 
     # -- actions ----------------------------------------------------------------------------
     def frame_object(self) -> None:
-        if self.model.object is not None:
-            v = self.model.object.vertices
-            centre = 0.5 * (v.min(0) + v.max(0))
-            w, h = self.view_size()
-            self.camera.frame(centre, 1.6 * float(np.linalg.norm(v - centre, axis=1).max()), w / h)
+        """Frame the object and the selected hand (or the object alone)."""
+        if self.model.object is None:
+            return
+        v = self.model.object.vertices
+        if self.model.selected is not None:
+            grasp = self.model.samples[self.model.selected].grasp
+            v = np.concatenate([v, self.model.hand(grasp.side).skin_grasp(grasp).vertices[0].numpy()])
+        centre = 0.5 * (v.min(0) + v.max(0))
+        w, h = self.view_size()
+        self.camera.frame(centre, float(np.linalg.norm(v - centre, axis=1).max()), w / h)
 
     def reset_view(self) -> None:
         self.camera = viewport.OrbitCamera()

@@ -150,6 +150,8 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units, up=params.up)
+    if loaded.note:
+        ctx.warn(f"{params.object}: {loaded.note}")
     bar = ctx.progress(total=generation_steps(params.request()) + 2, desc="generate", unit="step")
     try:
         bar.set_postfix_str("loading the model")
@@ -163,8 +165,6 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
 
         with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
             check_replaceable(out / name)
-            if loaded.note:
-                ctx.warn(f"{params.object}: {loaded.note}")
             grasps = generate(loaded.mesh, params.request(), on_step=step)
             step("writing the results folder")
             if len(grasps) < params.samples:
