@@ -36,8 +36,9 @@ def two_hand_clip(model, path: Path) -> Path:
 
 
 def main(out: Path) -> None:
+    from PIL import Image
+
     from cgen_tool.app.desktop.screen import read_screen, virtual_screen
-    from cgen_tool.render.scene import write_png
 
     out.mkdir(parents=True, exist_ok=True)
     with virtual_screen() as framebuffer:
@@ -56,7 +57,8 @@ def main(out: Path) -> None:
             model.revision += 1
             wait_for_frame(window)
             frame = window.window.os_frame
-            write_png(out / name, read_screen(framebuffer, (frame.x, frame.y, frame.width, frame.height)))
+            image = Image.fromarray(read_screen(framebuffer, (frame.x, frame.y, frame.width, frame.height)))
+            image.quantize(256, dither=Image.Dither.NONE).save(out / name, optimize=True)   # a quarter the size
             print(f"wrote {out / name}")
 
         window._open_demo()

@@ -118,6 +118,12 @@ def test_the_picked_region_is_a_ball_in_the_assets_own_units_that_holds_the_pick
     assert not region.contains(far[None]).any()
     model.clear_region()
     assert model.region_text() is None
+    model.add_region_point(picks[0])                  # a paint stroke: one undo step
+    for point in model.object.vertices[10:14]:
+        model.add_region_point(point, stroke=True)
+    assert len(model.region) == 5
+    model.undo()
+    assert model.region == []
 
 
 def test_re_solving_a_hand_pushed_into_the_object_takes_it_back_out(generated):

@@ -386,8 +386,11 @@ class AppModel:
         return keep or [k for k, s in enumerate(self.samples) if s.mark != "discard"]
 
     # -- region ---------------------------------------------------------------------------
-    def add_region_point(self, point: Any) -> None:
-        self._changing()
+    def add_region_point(self, point: Any, stroke: bool = False) -> None:
+        """Pick a "grasp here" point (scene metres). ``stroke``: part of the paint stroke the
+        previous point began, undone with it in one step."""
+        if not stroke:
+            self._changing()
         self.region.append(tuple(float(v) for v in np.asarray(point, float)[:3]))
         self.revision += 1
 

@@ -4,7 +4,7 @@ The window holds no state of its own but widgets and the camera: each button cal
 model action (which runs a registry operator), and every tick the window takes in the
 worker's progress and shows the model again when it changed. The viewport is a ray-cast
 image (:mod:`cgen_tool.app.desktop.viewport`); the mouse orbits (left), pans (right or
-Shift+left), zooms (wheel), and Ctrl+click picks "grasp here" points.
+Shift+left), zooms (wheel), and Ctrl+click picks "grasp here" points (Ctrl+drag paints them).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ SHORTCUTS = (
     ("Ctrl+Z / Ctrl+Y", "undo / redo"), ("arrows, PgUp/PgDn", "nudge the hand 2 mm (X, Z / Y)"),
     ("Q / E", "turn the hand 5 deg about Y"), ("R", "re-solve the edited sample"),
     ("F / Home", "frame the object / reset the view"), ("H / W / C", "heat map / wireframe / part colours"),
-    ("Ctrl+click", "pick a 'grasp here' point"), ("Esc", "cancel the running job"),
+    ("Ctrl+click / drag", "pick / paint 'grasp here' points"), ("Esc", "cancel the running job"),
 )
 MESH_FILTER = "*.obj *.ply *.stl *.off *.glb *.gltf *.usd *.usda *.usdc"
 
@@ -451,12 +451,11 @@ class AppWindow:
     def _on_mouse(self, event: gui.MouseEvent) -> Any:
         frame = self.view.frame
         x, y = event.x - frame.x, event.y - frame.y
+        painting = event.is_modifier_down(gui.KeyModifier.CTRL) and event.is_button_down(gui.MouseButton.LEFT)
+        if painting and event.type in (gui.MouseEvent.Type.BUTTON_DOWN, gui.MouseEvent.Type.DRAG):
+            self._paint(x, y, stroke=event.type == gui.MouseEvent.Type.DRAG)
+            return gui.Widget.EventCallbackResult.CONSUMED
         if event.type == gui.MouseEvent.Type.BUTTON_DOWN:
-            if event.is_modifier_down(gui.KeyModifier.CTRL) and event.is_button_down(gui.MouseButton.LEFT):
-                point = viewport.pick(self.model, self.camera, x, y, frame.width, frame.height)
-                if point is not None:
-                    self.model.add_region_point(point)
-                return gui.Widget.EventCallbackResult.CONSUMED
             self._drag = (x, y)
         elif event.type == gui.MouseEvent.Type.DRAG and self._drag is not None:
             dx, dy = x - self._drag[0], y - self._drag[1]
@@ -471,6 +470,17 @@ class AppWindow:
         elif event.type == gui.MouseEvent.Type.WHEEL:
             self.camera.zoom(-event.wheel_dy)
         return gui.Widget.EventCallbackResult.CONSUMED
+
+    def _paint(self, x: float, y: float, stroke: bool) -> None:
+        """Ctrl+click picks a region point, Ctrl+drag paints more, half a brush apart."""
+        frame = self.view.frame
+        point = viewport.pick(self.model, self.camera, x, y, frame.width, frame.height)
+        if point is None:
+            return
+        spacing = 0.5 * self.model.settings.region_radius_cm / 100.0
+        if stroke and self.model.region and np.linalg.norm(point - np.asarray(self.model.region[-1])) < spacing:
+            return
+        self.model.add_region_point(point, stroke=stroke and bool(self.model.region))
 
     def _on_key(self, event: gui.KeyEvent) -> bool:
         k = gui.KeyName
