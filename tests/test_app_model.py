@@ -2,8 +2,8 @@
 
 import filecmp
 import json
-import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,9 +162,24 @@ def test_cancel_stops_a_generation_within_two_seconds_and_ends_its_processes(gen
     model.cancel()
     assert time.monotonic() - start < 2.0
     assert not model.busy and model.message == "generate cancelled"
-    with pytest.raises(ProcessLookupError):
-        os.killpg(pid, 0)                   # the worker and the solver processes it forked are gone
+    # the worker and the solver processes it forked stop running (zombies wait for init to reap them)
+    while _running_in_group(pid) and time.monotonic() - start < 2.0:
+        time.sleep(0.05)
+    assert _running_in_group(pid) == []
     model.settings.samples, model.settings.preset, model.settings.candidates = 3, "fast", 1.0
+
+
+def _running_in_group(group: int) -> list[int]:
+    """Processes of the process group ``group`` that have not exited (read from /proc)."""
+    running = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            running.append(int(stat.parent.name))
+    return running
 
 
 def test_failures_become_the_clis_one_line_and_never_an_exception(tmp_path):

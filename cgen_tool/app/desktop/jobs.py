@@ -148,15 +148,19 @@ class OperatorWorker:
         """Stop the job now: its process group ends, and the next job starts a new worker."""
         process, self._process, self.job = self._process, None, None
         if process is not None:
-            for sig in (signal.SIGTERM, signal.SIGKILL):
-                try:
-                    os.killpg(process.pid, sig)
-                    process.wait(CANCEL_GRACE_S)
-                    break
+            try:
+                os.killpg(process.pid, signal.SIGTERM)
+                process.wait(CANCEL_GRACE_S)
+            except subprocess.TimeoutExpired:
+                pass
+            except ProcessLookupError:
+                process = None
+            if process is not None:
+                try:   # whatever of the group is left (a solver worker slow to go) ends now
+                    os.killpg(process.pid, signal.SIGKILL)
                 except ProcessLookupError:
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
+                    pass
+                process.wait()
         if self._conn is not None:
             self._conn.close()
             self._conn = None

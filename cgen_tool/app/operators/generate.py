@@ -150,21 +150,21 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     name = output_name(params.object)
     check_writable_dir(params.out)
     loaded = load_object(params.object, units=params.units, up=params.up)
-    if loaded.note:
-        ctx.warn(f"{params.object}: {loaded.note}")
-    bar = ctx.progress(total=generation_steps(params.request()) + 2, desc="generate", unit="step")
-    try:
-        bar.set_postfix_str("loading the model")
-        generate = Generator.load(params.model)
-        out = ensure_writable_dir(params.out)
+    generate = Generator.load(params.model)
+    out = ensure_writable_dir(params.out)
+    with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
+        check_replaceable(out / name)
+        # notes and the bar once the output is ours: a run refused at the door prints its line alone
+        if loaded.note:
+            ctx.warn(f"{params.object}: {loaded.note}")
+        bar = ctx.progress(total=generation_steps(params.request()) + 1, desc="generate", unit="step")
 
         def step(what: str) -> None:
             ctx.cancel.raise_if_cancelled()
             bar.update(1)
             bar.set_postfix_str(what)
 
-        with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
-            check_replaceable(out / name)
+        try:
             grasps = generate(loaded.mesh, params.request(), on_step=step)
             step("writing the results folder")
             if len(grasps) < params.samples:
@@ -172,8 +172,8 @@ def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
                          "region; raise --candidates for more")
             folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
             bar.update(max(0, bar.total - bar.n))
-    finally:
-        bar.close()
+        finally:
+            bar.close()
     ctx.log(f"wrote {len(grasps)} grasps to {folder}")
     return GenerateResult(folder, grasps)
 
