@@ -35,7 +35,10 @@ FINGER_JOINTS = {"index": (0, 1, 2), "middle": (3, 4, 5), "pinky": (6, 7, 8), "r
                  "thumb": (12, 13, 14)}   # rows of HandModel.angles, MANO's joint order
 NUDGE_M = 0.002           # one keyboard step of the hand, metres
 TURN_DEG = 5.0            # one keyboard step of its rotation
-SCORE_KEYS = {"hold": "sim_displacement_cm", "penetration": "penetration_volume_cm3", "contact": "contact"}
+# What the Samples list sorts by: the drop test (cm, lower holds better), the penetration
+# volume (cm3, lower is better) and the fingers touching the object (0 to 4, more is better).
+SCORE_KEYS = {"hold": "sim_displacement_cm", "penetration": "penetration_volume_cm3",
+              "fingers": "fingers_in_contact"}
 MAX_UNDO = 100
 SETTINGS_FILE = "app.json"
 
@@ -131,6 +134,7 @@ class AppModel:
                  operators: dict[str, Operator] | None = None) -> None:
         self.settings_path = (config or config_dir()) / SETTINGS_FILE
         self.settings = Settings.load(self.settings_path)
+        self._own_work_dir = work_dir is None   # a folder of our own is removed on close
         self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="cgen-tool-app-"))
         self.operators = operators or registry()
         self.worker = OperatorWorker()
@@ -148,7 +152,6 @@ class AppModel:
         self.sequence_path: Path | None = None
         self.frame = 0
         self.message = ""
-        self.lines: list[str] = []
         self.written: list[Path] = []
         self.revision = 0                # bumped on every change the window must show
         self._undo: list[Snapshot] = []
@@ -167,7 +170,6 @@ class AppModel:
     # -- messages -----------------------------------------------------------------------
     def _say(self, line: str) -> None:
         self.message = line
-        self.lines.append(line)
         self.revision += 1
 
     def _guarded(self, action: Callable[[], Any]) -> Any:
@@ -307,8 +309,13 @@ class AppModel:
         return (job.fraction, job.text) if job is not None else (0.0, "")
 
     def close(self) -> None:
+        """Stop the worker, save the settings, and remove the work folder if it is ours."""
         self.worker.close()
         self._guarded(lambda: self.settings.save(self.settings_path))
+        if self._own_work_dir:
+            import shutil
+
+            shutil.rmtree(self.work_dir, ignore_errors=True)
 
     # -- generate -------------------------------------------------------------------------
     def region_text(self) -> str | None:
@@ -373,7 +380,7 @@ class AppModel:
         self.revision += 1
 
     def order(self, key: str = "", descending: bool = False) -> list[int]:
-        """Sample indices sorted by a score (``hold``, ``penetration``, ``contact``); NaNs last."""
+        """Sample indices sorted by a score (``hold``, ``penetration``, ``fingers``); NaNs last."""
         indices = list(range(len(self.samples)))
         if not key:
             return indices

@@ -24,7 +24,7 @@ from cgen_tool.core.presets import preset_names
 PANEL_EM = 22              # width of the side panel, in font heights
 DRAG_SCALE = 0.5           # the view renders at this scale while the mouse drags it
 SIDES = ("right", "left", "both")
-SORT_KEYS = ("", "hold", "penetration", "contact")
+SORT_KEYS = ("", "hold", "penetration", "fingers")
 SHORTCUTS = (
     ("N / P", "next / previous sample"), ("K / D", "keep / discard the sample"),
     ("Ctrl+Z / Ctrl+Y", "undo / redo"), ("arrows, PgUp/PgDn", "nudge the hand 2 mm (X, Z / Y)"),
@@ -335,14 +335,17 @@ class AppWindow:
             self.recent.add_item(Path(path).name)
         if m.settings.recent:
             self.recent.selected_index = 0
-        order = m.order(SORT_KEYS[self.sort.selected_index], descending=SORT_KEYS[self.sort.selected_index] == "contact")
+        key = SORT_KEYS[self.sort.selected_index]
+        order = m.order(key, descending=key == "fingers")
         self._order = order
         items = []
         for k in order:
             s = m.samples[k]
             mark = {"keep": "[keep] ", "discard": "[x] "}.get(s.mark, "")
+            fingers = s.score("fingers")
             items.append(f"{mark}{k:02d} {s.grasp.side[0].upper()}  drop {_number(s.score('hold'))} cm  pen "
-                         f"{_number(s.score('penetration'))} cm3{'  edited' if s.edited else ''}")
+                         f"{_number(s.score('penetration'))} cm3  {'-' if fingers != fingers else int(fingers)} "
+                         f"fingers{'  edited' if s.edited else ''}")
         if len(items) != self._listed:      # the list's height follows its items at the next layout
             self._listed = len(items)
             self.window.set_needs_layout()
