@@ -1,4 +1,4 @@
-"""Fuzzing the operators (Hypothesis): meshes, pose files, grasp files, export presets and
+"""Fuzzing the operators (Hypothesis): meshes, pose files, grasp files (and their exports), export presets and
 option values, valid, degenerate, extreme and malformed, run in-process through the real
 entry point. The contract for every input:
 
@@ -14,6 +14,7 @@ entry point. The contract for every input:
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import math
@@ -282,6 +283,26 @@ def grasp_documents(draw, base: dict) -> dict | object:
     return document
 
 
+@st.composite
+def maps_texts(draw) -> str:
+    """A grasp's ``maps`` field: junk text, a valid archive, or one with an array of a wrong
+    shape or type, NaN, an out-of-range part, or one missing."""
+    kind = draw(st.integers(0, 3))
+    if kind == 0:
+        return draw(st.text(max_size=12))
+    n = draw(st.integers(0, 6))
+    arrays = {"points": np.zeros((n, 3)), "normals": np.zeros((n, 3)), "contact": np.zeros(n),
+              "part": np.zeros(n, np.int64), "direction": np.zeros((n, 3))}
+    if kind >= 2:
+        arrays[draw(st.sampled_from(sorted(arrays)))] = draw(st.sampled_from(
+            [np.full(n, np.nan), np.zeros((n, 2)), np.array(["a"] * n), np.full(n, 99, np.int64), np.zeros(0)]))
+    if kind == 3:
+        arrays.pop(draw(st.sampled_from(sorted(arrays))))
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
 def option_values(valid: list[str]):
     """A valid value three times in four, else an integer, a special number or a word."""
     fuzz = st.one_of(st.integers(-2**70, 2**70).map(str), st.sampled_from(["nan", "inf", "-inf", "1e308", "0", "-1",
@@ -336,6 +357,23 @@ def test_fuzzed_grasp_files(tmp_path, grasp_document, data):
         if code == 0:
             ws.run("eval", ws.out, "--no-simulate")
             assert strict_json(ws.out / "eval.json")["box"]["contact"] >= 0.0
+
+
+@fuzz_settings(20)
+@given(data=st.data(), samples=option_values(["0", "1", "0,1", "1-1", "0-1"]), maps=st.one_of(st.none(), maps_texts()))
+def test_fuzzed_exports_of_grasp_files(tmp_path, grasp_document, data, samples, maps):
+    document = data.draw(grasp_documents(grasp_document))
+    if maps is not None and isinstance(document, dict) and isinstance(document.get("grasps"), list) \
+            and document["grasps"] and isinstance(document["grasps"][0], dict):
+        document["grasps"][0]["maps"] = maps
+    with Workspace(tmp_path) as ws:
+        box = ws.box()
+        (ws.params / "box.json").write_text(_dumps(document))
+        code, _, _ = ws.run("export", ws.params / "box.json", "--object", box, "--samples", samples, "--out", ws.out,
+                            "--no-previews")
+        if code == 0:
+            written = strict_json(ws.out / "box" / "grasps.json")["grasps"]
+            assert 1 <= len(written) <= 2 and (ws.out / "box" / "stage.usda").is_file()
 
 
 @pytest.fixture(scope="module")
