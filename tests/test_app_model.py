@@ -111,11 +111,14 @@ def test_the_picked_region_is_a_ball_in_the_assets_own_units_that_holds_the_pick
     for point in picks:
         model.add_region_point(point)
     text = model.region_text()
-    assert text.startswith("ball:")
+    assert text.startswith("balls:") and text.count(";") == 1
     region = region_in_scene(text, model.object)
     assert region.contains(picks).all()
+    between = picks.mean(0)
     far = model.object.vertices.max(0) + 0.5
     assert not region.contains(far[None]).any()
+    # a painted area is its brush strokes, not one ball around them all
+    assert region.contains(between[None])[0] == (np.linalg.norm(picks - between, axis=1).min() <= 0.02)
     model.clear_region()
     assert model.region_text() is None
     model.add_region_point(picks[0])                  # a paint stroke: one undo step

@@ -299,7 +299,7 @@ def test_up_z_on_a_z_up_mug_gives_the_grasps_of_the_y_up_mug(monkeypatch, capsys
 
 
 def test_region_parsing_and_its_frame():
-    """ball:/box: in the asset's units and axes, turned into the scene frame as the object was."""
+    """ball:/balls:/box: in the asset's units and axes, turned into the scene frame as the object was."""
     from cgen_tool.core.errors import CgenError
     from cgen_tool.generation.region import parse_region, region_in_scene
 
@@ -313,6 +313,16 @@ def test_region_parsing_and_its_frame():
     assert ball.contains(np.array([[0.0, 0.1, 0.05], [0.0, 0.1, 0.07]])).tolist() == [True, False]
     box = region_in_scene("box:0,0,0,1,2,3", zup_cm)
     assert np.allclose(box.low, [0.0, 0.0, -0.02]) and np.allclose(box.high, [0.01, 0.03, 0.0])
+    # a painted area: the union of its balls, each turned and scaled as one ball is
+    painted = region_in_scene("balls:0,-4,10,2;0,-4,20,1", zup_cm)
+    assert np.allclose(painted.balls, [[0.0, 0.1, 0.04, 0.02], [0.0, 0.2, 0.04, 0.01]])
+    assert painted.contains(np.array([[0.0, 0.1, 0.05], [0.0, 0.205, 0.04], [0.0, 0.15, 0.04]])).tolist() == \
+        [True, True, False]
+    assert np.allclose(painted.low, [-0.02, 0.08, 0.02]) and np.allclose(painted.high, [0.02, 0.21, 0.06])
+    for bad, needle in (("balls:0,0,0,1;0,0,1", "takes 4"), ("balls:0,0,0,1;0,0,0,0", "radius"),
+                        ("balls:" + ";".join(["0,0,0,1"] * 1001), "at most 1000")):
+        with pytest.raises(CgenError, match=needle):
+            parse_region(bad)
 
 
 def test_region_keeps_grasps_held_there_and_refuses_one_off_the_object(monkeypatch, capsys, tmp_path, tiny_model):

@@ -319,18 +319,18 @@ class AppModel:
 
     # -- generate -------------------------------------------------------------------------
     def region_text(self) -> str | None:
-        """The picked region as the generate operator's ``ball:X,Y,Z,R``, in the asset's own
-        units and axes: one ball around every picked point, their spread plus the brush."""
+        """The picked or painted region as the generate operator's ``--region``, in the asset's
+        own units and axes: ``ball:X,Y,Z,R`` for one point, ``balls:...;...`` for a stroke,
+        each point with the brush's radius."""
         if not self.region or self.object is None:
             return None
         from cgen_tool.objects.loading import UP_AXES
 
-        points = np.asarray(self.region)
-        centre = points.mean(0)
-        radius = float(np.linalg.norm(points - centre, axis=1).max()) + self.settings.region_radius_cm / 100.0
         turn, scale = UP_AXES[self.object.up_axis], self.object.scale_to_metres
-        local = turn.T @ centre / scale
-        return "ball:" + ",".join(f"{v:.6g}" for v in (*local, radius / scale))
+        radius = self.settings.region_radius_cm / 100.0 / scale
+        local = np.asarray(self.region) @ turn / scale          # turn.T @ p per row: back to the file's axes
+        balls = ";".join(",".join(f"{v:.6g}" for v in (*point, radius)) for point in local)
+        return f"{'balls' if len(self.region) > 1 else 'ball'}:{balls}"
 
     def generate_params(self) -> Any:
         from cgen_tool.app.operators.generate import GenerateParams

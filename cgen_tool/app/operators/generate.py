@@ -85,8 +85,9 @@ class RequestParams:
                               maximum=20.0)
     model: Path | None = param(None, "A trained model file [default: the shipped model].")
     region: str | None = param(None, "Grasp here: keep only grasps whose thumb and two fingers touch the object "
-                                     "inside ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and "
-                                     "axes), e.g. a pan by its handle.")
+                                     "inside ball:X,Y,Z,R, balls:X,Y,Z,R;X,Y,Z,R;... (a painted area) or "
+                                     "box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and axes), e.g. a pan by its "
+                                     "handle.")
     units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
     up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
                                  "object's own down [default: a USD stage's upAxis, else y].",
