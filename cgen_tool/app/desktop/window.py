@@ -343,9 +343,9 @@ class AppWindow:
             s = m.samples[k]
             mark = {"keep": "[keep] ", "discard": "[x] "}.get(s.mark, "")
             fingers = s.score("fingers")
+            touching = "- fingers" if fingers != fingers else f"{int(fingers)} finger{'' if fingers == 1 else 's'}"
             items.append(f"{mark}{k:02d} {s.grasp.side[0].upper()}  drop {_number(s.score('hold'))} cm  pen "
-                         f"{_number(s.score('penetration'))} cm3  {'-' if fingers != fingers else int(fingers)} "
-                         f"fingers{'  edited' if s.edited else ''}")
+                         f"{_number(s.score('penetration'))} cm3  {touching}{'  edited' if s.edited else ''}")
         if len(items) != self._listed:      # the list's height follows its items at the next layout
             self._listed = len(items)
             self.window.set_needs_layout()
