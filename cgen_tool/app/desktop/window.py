@@ -58,21 +58,14 @@ class AppWindow:
         self.view = gui.ImageWidget()
         self.view.set_on_mouse(self._on_mouse)
         self.panel = gui.ScrollableVert(0.3 * em, gui.Margins(0.5 * em, 0.5 * em, 0.5 * em, 0.5 * em))
-        self.status = gui.Horiz(0.5 * em, gui.Margins(0.5 * em, 0.25 * em, 0.5 * em, 0.25 * em))
-        self.status_bar = gui.Vert(0, gui.Margins(0, int(0.45 * em), 0, 0))
         self.message = gui.Label("Open an object (Asset) or a bundled one, then Generate.")
         self.bar = gui.ProgressBar()
         self.cancel_button = self._button("Cancel", self.model.cancel)
-        self.status_bar.add_child(self.bar)
-        self.status_bar.preferred_width = 12 * em
-        self.status.add_child(self.status_bar)
-        self.status.add_child(self.cancel_button)
-        self.status.add_child(self.message)
         for build in (self._asset_panel, self._generate_panel, self._samples_panel, self._view_panel,
                       self._region_panel, self._edit_panel, self._export_panel, self._sequence_panel,
                       self._help_panel):
             self.panel.add_child(build())
-        for widget in (self.view, self.panel, self.status):
+        for widget in (self.view, self.panel, self.bar, self.cancel_button, self.message):
             self.window.add_child(widget)
         self.window.set_on_layout(self._layout)
         self.window.set_on_key(self._on_key)
@@ -266,7 +259,13 @@ class AppWindow:
         status_h = int(2.2 * self.em)
         self.view.frame = gui.Rect(r.x, r.y, r.width - panel_w, r.height - status_h)
         self.panel.frame = gui.Rect(r.get_right() - panel_w, r.y, panel_w, r.height - status_h)
-        self.status.frame = gui.Rect(r.x, r.get_bottom() - status_h, r.width, status_h)
+        # the status line: progress bar, Cancel, then the message across the rest of the width
+        em, top = int(self.em), r.get_bottom() - status_h
+        self.bar.frame = gui.Rect(r.x + em // 2, top + int(0.8 * em), 12 * em, int(0.6 * em))
+        cancel_w = self.cancel_button.calc_preferred_size(context, gui.Widget.Constraints()).width
+        self.cancel_button.frame = gui.Rect(r.x + 13 * em, top + em // 4, cancel_w, status_h - em // 2)
+        left = r.x + 14 * em + cancel_w
+        self.message.frame = gui.Rect(left, top + em // 2, r.get_right() - left - em // 2, status_h - em // 2)
         self._shown = (-1, None)
 
     def view_size(self, scale: float = 1.0) -> tuple[int, int]:
