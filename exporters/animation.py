@@ -22,7 +22,7 @@ import torch
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.hand_layout import NUM_JOINTS, POSE_DIM
 from cgen_tool.core.presets import load_preset
-from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_axis_angle
+from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_axis_angle, slerp
 from cgen_tool.core.sequence import HandTrack
 from cgen_tool.core.types import Grasp
 from exporters.rig import DEFAULT_NAMING, Rig, build_rig, joint_names
@@ -179,20 +179,6 @@ def palm_normal(hand: HandModel) -> np.ndarray:
     return axes / np.linalg.norm(axes)
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    """Row-wise spherical interpolation of unit quaternions ``[N, 4]``, along the short arc."""
-    dot = np.sum(q0 * q1, -1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), -1.0, 1.0)
-    theta = np.arccos(dot)
-    sin = np.sin(theta)
-    near = sin < 1e-6
-    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(near, 1.0, sin))
-    w1 = np.where(near, t, np.sin(t * theta) / np.where(near, 1.0, sin))
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def _ease(t: float) -> float:
     """Smoothstep: the hand starts and lands gently instead of at constant speed."""
     return t * t * (3.0 - 2.0 * t)
@@ -222,7 +208,7 @@ def hand_sample(grasp: Grasp, hand: HandModel, open_pose: np.ndarray, settings: 
     grasp_root = rest_joints[0] + grasp.trans
     open_root = grasp_root - APPROACH_DISTANCE * (grasp_rotations[0] @ palm_normal(hand))
     steps = [_ease(k / settings.approach_frames) for k in range(settings.approach_frames + 1)]
-    quats = np.stack([_slerp(open_q, grasp_q, t) for t in steps] + [grasp_q] * settings.lift_frames)
+    quats = np.stack([slerp(open_q, grasp_q, t) for t in steps] + [grasp_q] * settings.lift_frames)
     roots = np.stack([(1.0 - t) * open_root + t * grasp_root for t in steps] + [grasp_root] * settings.lift_frames)
     rotations = axis_angle_to_matrix(quaternion_to_axis_angle(torch.as_tensor(quats))).numpy()
     return HandSample(np.asarray(grasp.shape, np.float64), rig, rest_vertices, keyed_frames(settings), rotations, roots + lift_offsets(settings))

@@ -127,6 +127,34 @@ def test_trim_and_mirror(sequence, hands):
     assert np.array_equal(flipped.tracks["right"].present, sequence.tracks["left"].present)
 
 
+def test_retime_slerps_between_frames_and_keeps_the_old_ones(sequence, hands):
+    from cgen_tool.core.rotations import axis_angle_to_matrix
+    from cgen_tool.core.sequence import retimed
+
+    right = sequence.tracks["right"]
+    double = retimed(sequence, 60.0)                               # 30 -> 60 fps: 2n - 1 frames, same duration
+    assert double.fps == 60.0 and double.frames == 2 * FRAMES - 1
+    fast = double.tracks["right"]
+    assert np.allclose(fast.pose[::2], right.pose, atol=1e-6) and np.allclose(fast.trans[::2], right.trans)
+    # between two frames every joint turns half way: the midpoint rotation R satisfies R0^T R = R^T R1
+    rot = lambda pose: axis_angle_to_matrix(torch.as_tensor(pose.reshape(-1, 3)))  # noqa: E731
+    r0, r1, mid = rot(right.pose[3]), rot(right.pose[4]), rot(fast.pose[7])
+    assert torch.allclose(r0.transpose(-1, -2) @ mid, mid.transpose(-1, -2) @ r1, atol=1e-6)
+    assert np.allclose(fast.trans[7], 0.5 * (right.trans[3] + right.trans[4]))
+    # the left hand is absent in frames 4-6, so at 60 fps from 3.5 to 6.5
+    left = double.tracks["left"].present
+    assert not left[7:14].any() and left[6] and left[14]
+    assert (double.tracks["left"].pose[~left] == 0).all()
+    half = retimed(sequence, 15.0)                                 # every other frame
+    assert half.frames == (FRAMES - 1) // 2 + 1
+    assert np.allclose(half.tracks["right"].pose, right.pose[::2][:half.frames], atol=1e-6)
+    same = retimed(sequence, 30.0)
+    assert same.frames == FRAMES and np.allclose(same.tracks["right"].pose, right.pose, atol=1e-6)
+    for bad in (0.0, float("nan"), 5000.0):
+        with pytest.raises(CgenError, match="fps"):
+            retimed(sequence, bad)
+
+
 def test_the_sequence_command_trims_mirrors_and_writes(monkeypatch, capsys, tmp_path, sequence):
     from cli_run import assert_one_line_error, run_cli
 
@@ -139,6 +167,10 @@ def test_the_sequence_command_trims_mirrors_and_writes(monkeypatch, capsys, tmp_
     stage = Usd.Stage.Open(str(tmp_path / "clip.usdc"))
     assert stage.GetEndTimeCode() == 8 and stage.GetPrimAtPath("/Root/LeftHand").IsValid()
     assert "8 frames at 30 fps" in out
+    code, out, err = run_cli(monkeypatch, capsys, "sequence", str(source), "--fps", "60", "--out",
+                             str(tmp_path / "smooth.npz"))
+    assert code == 0, err
+    assert read_sequence(tmp_path / "smooth.npz").frames == 2 * FRAMES - 1 and "at 60 fps" in out
     code, _, err = run_cli(monkeypatch, capsys, "sequence", str(source), "--frames", "a:b", "--out",
                            str(tmp_path / "x.json"))
     assert_one_line_error(code, err, "--frames 'a:b'")

@@ -7,6 +7,7 @@ differentiable, including near the identity where naive formulas divide by zero.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 _EPS = 1e-8
@@ -99,3 +100,18 @@ def matrix_to_anatomical(matrix: torch.Tensor) -> torch.Tensor:
     f = torch.atan2(matrix[..., 2, 1], matrix[..., 1, 1])
     t = torch.atan2(matrix[..., 0, 2], matrix[..., 0, 0])
     return torch.stack([f, a, t], -1)
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+    """Row-wise spherical interpolation of unit quaternions ``[..., 4]`` along the short arc;
+    ``t`` a number or an array that broadcasts against ``[..., 1]``."""
+    dot = np.sum(q0 * q1, -1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.clip(np.abs(dot), -1.0, 1.0)
+    theta = np.arccos(dot)
+    sin = np.sin(theta)
+    near = sin < 1e-6
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(near, 1.0, sin))
+    w1 = np.where(near, t, np.sin(t * theta) / np.where(near, 1.0, sin))
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)

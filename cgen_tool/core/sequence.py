@@ -200,6 +200,40 @@ def trimmed(sequence: TwoHandSequence, start: int, stop: int | None = None) -> T
     return TwoHandSequence(sequence.fps, tracks, sequence.source)
 
 
+def retimed(sequence: TwoHandSequence, fps: float) -> TwoHandSequence:
+    """The sequence resampled at ``fps`` over the same duration (the last frame kept where the
+    new rate lands on it): at each new time each hand's joint rotations are slerped and its
+    translation and shape interpolated between the two frames around it. A hand is present
+    at a new frame where both of those frames have it (on an old frame exactly: where it has)."""
+    import torch
+
+    from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_axis_angle, slerp
+
+    if not (np.isfinite(fps) and 0 < fps <= MAX_FPS):
+        raise CgenError(f"fps {fps}: must be above 0 and at most {MAX_FPS:g}")
+    n = sequence.frames
+    count = int(np.floor((n - 1) * fps / sequence.fps + 1e-9)) + 1
+    times = np.arange(count) * (sequence.fps / fps)                 # [count] in old frames
+    lo = np.minimum(np.floor(times + 1e-9).astype(int), n - 1)
+    hi = np.minimum(lo + 1, n - 1)
+    w = np.clip(times - lo, 0.0, 1.0)
+    on_frame = w < 1e-9
+    tracks = {}
+    for side, t in sequence.tracks.items():
+        matrices = axis_angle_to_matrix(torch.as_tensor(t.pose.reshape(n, -1, 3), dtype=torch.float64))
+        q = matrix_to_quaternion(matrices).numpy()                      # [n, 16, 4]
+        between = slerp(q[lo], q[hi], w[:, None, None])
+        pose = quaternion_to_axis_angle(torch.as_tensor(between)).numpy().reshape(count, -1)
+        present = np.where(on_frame, t.present[lo], t.present[lo] & t.present[hi])
+        lerp = lambda a: (1.0 - w[:, None]) * a[lo] + w[:, None] * a[hi]  # noqa: E731
+        pose, trans, shape = (np.where(present[:, None], v, 0.0) for v in (pose, lerp(t.trans), lerp(t.shape)))
+        if present.any():
+            tracks[side] = HandTrack(pose, shape, trans, present, t.hand)
+    if not tracks:
+        raise CgenError(f"fps {fps:g}: no hand is present at any of the new frames")
+    return TwoHandSequence(float(fps), tracks, sequence.source)
+
+
 def mirrored(sequence: TwoHandSequence) -> TwoHandSequence:
     """The sequence reflected through the z = 0 plane: each right hand becomes a left one and
     the other way round. The left hand model is the right one reflected in z

@@ -1,4 +1,4 @@
-"""``sequence``: author a two-hand sequence (trim, mirror) and write it, or its USD stage."""
+"""``sequence``: author a two-hand sequence (trim, retime, mirror) and write it, or its USD stage."""
 
 from __future__ import annotations
 
@@ -19,6 +19,8 @@ def _naming_names() -> list[str]:
 class SequenceParams:
     sequence: Path = param(help="A two-hand sequence file (.json or .npz, cgen_tool.core.sequence).", argument=True)
     frames: str | None = param(None, "Keep frames A:B (Python slice rules: 10:, :-5, 0:300).")
+    fps: float | None = param(None, "Resample the sequence at this frame rate, over the same duration (joint "
+                                    "rotations slerped, translations interpolated).", minimum=1.0, maximum=1000.0)
     mirror: bool = param(False, "Reflect the sequence: right hands become left ones and the other way round.",
                          is_flag=True)
     out: Path | None = param(None, "Write the edited sequence here (.json or .npz).")
@@ -43,10 +45,10 @@ def frame_range(text: str) -> tuple[int | None, int | None]:
 
 @operator("sequence", SequenceParams)
 def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
-    """Edit a two-hand sequence (keep a frame range, mirror it) and write the result as a
+    """Edit a two-hand sequence (keep a frame range, retime it, mirror it) and write the result as a
     sequence file and/or a USD stage with both hands rigged and animated."""
     from cgen_tool.core.errors import CgenError
-    from cgen_tool.core.sequence import mirrored, read_sequence, trimmed, write_sequence
+    from cgen_tool.core.sequence import mirrored, read_sequence, retimed, trimmed, write_sequence
     from cgen_tool.hand.model import HandModel, hands_by_side
 
     if params.out is None and params.stage is None:
@@ -54,6 +56,8 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     clip = read_sequence(params.sequence)
     if params.frames is not None:
         clip = trimmed(clip, *frame_range(params.frames))
+    if params.fps is not None:
+        clip = retimed(clip, params.fps)
     if params.mirror:
         clip = mirrored(clip)
     written = []
