@@ -3,7 +3,6 @@
 import filecmp
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,15 +173,9 @@ def test_cancel_stops_a_generation_within_two_seconds_and_ends_its_processes(gen
 
 def _running_in_group(group: int) -> list[int]:
     """Processes of the process group ``group`` that have not exited (read from /proc)."""
-    running = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == group and fields[0] != "Z":
-            running.append(int(stat.parent.name))
-    return running
+    from proc_table import processes
+
+    return [p.pid for p in processes() if p.group == group and p.state != "Z"]
 
 
 def test_failures_become_the_clis_one_line_and_never_an_exception(tmp_path):

@@ -428,15 +428,9 @@ def test_help_documents_the_exit_statuses(monkeypatch, capsys):
 
 def child_pids(parent: int) -> list[str]:
     """The processes whose parent is ``parent``, from /proc."""
-    found = []
-    for stat_file in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat_file.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if fields[1] == str(parent):
-            found.append(stat_file.parent.name)
-    return found
+    from proc_table import processes
+
+    return [str(p.pid) for p in processes() if p.parent == parent]
 
 
 def running(pid: str) -> bool:
