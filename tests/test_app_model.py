@@ -118,8 +118,13 @@ def test_the_picked_region_is_a_ball_in_the_assets_own_units_that_holds_the_pick
     assert not region.contains(far[None]).any()
     # a painted area is its brush strokes, not one ball around them all
     assert region.contains(between[None])[0] == (np.linalg.norm(picks - between, axis=1).min() <= 0.02)
+    from cgen_tool.generation.selection import holds_region
+
+    holding = model.holding_region()
+    assert holding == [k for k, s in enumerate(model.samples)
+                       if holds_region(model.object, s.grasp, model.hand(s.grasp.side), region)]
     model.clear_region()
-    assert model.region_text() is None
+    assert model.region_text() is None and model.holding_region() == [0, 1, 2]
     model.add_region_point(picks[0])                  # a paint stroke: one undo step
     for point in model.object.vertices[10:14]:
         model.add_region_point(point, stroke=True)
@@ -219,3 +224,30 @@ def test_export_of_a_results_folder_alone_uses_its_object(generated, tmp_path):
     original = json.loads((root / "exported" / "mug" / "grasps.json").read_text())
     assert [g["pose"] for g in written["grasps"]] == [original["grasps"][k]["pose"] for k in (2, 0)]
     assert written["extra"]["provenance"] == original["extra"]["provenance"]
+
+
+def test_the_viewport_draws_the_object_and_picks_the_surface_under_the_cursor(tmp_path):
+    import open3d as o3d
+
+    from cgen_tool.app.desktop import viewport
+
+    model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    assert model.open_demo()
+    v = model.object.vertices
+    camera = viewport.OrbitCamera()
+    camera.frame(0.5 * (v.min(0) + v.max(0)), float(np.linalg.norm(v.max(0) - v.min(0))) / 2)
+    image = viewport.render_view(model, camera, 160, 120)
+    grey = np.abs(image.astype(int) - np.array(viewport.OBJECT_GREY) * 255).max(-1) < 60
+    assert image.shape == (120, 160, 3) and grey[40:80, 60:100].mean() > 0.5   # the mug fills the middle
+    assert (image[0, 0] == viewport.render.to_uint8(np.array(viewport.BACKGROUND))).all()
+    pick = viewport.Picker()
+    point = pick(model, camera, 80, 60, 160, 120)
+    surface = o3d.t.geometry.RaycastingScene()
+    surface.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(model.object.faces.astype(np.uint32)))
+    assert point is not None
+    distance = surface.compute_distance(o3d.core.Tensor(point[None].astype(np.float32))).numpy()[0]
+    assert distance < 1e-5                                                      # on the mug's surface
+    origin, direction = camera.ray(80, 60, 160, 120)
+    assert np.allclose(np.cross(point - origin, direction), 0.0, atol=1e-6)   # on the ray through that pixel
+    assert pick(model, camera, 1, 1, 160, 120) is None                          # the corner sees no mug
+    model.close()

@@ -168,23 +168,27 @@ class ContactSolver:
         side = sides.pop()
         if any(g.maps is None for g in grasps):
             raise CgenError("refine needs each grasp's contact maps")
-        pose = np.stack([mirror_pose(g.pose) if side == "left" else g.pose for g in grasps])
-        trans = np.stack([g.trans @ MIRROR if side == "left" else g.trans for g in grasps])
-        pose_t = torch.as_tensor(pose, dtype=self.hand.dtype)
-        starts = (pose_t[:, :3], torch.as_tensor(trans, dtype=self.hand.dtype), self.hand.angles(pose_t))
+        pose_t, trans_t = (torch.stack(values) for values in zip(*(self._in_right_frame(g) for g in grasps)))
+        starts = (pose_t[:, :3], trans_t, self.hand.angles(pose_t))
         return self._solve([g.maps for g in grasps], side, preset, seed, object_sdf, starts=starts)
 
     def maps_of(self, grasp: Grasp, points: np.ndarray, normals: np.ndarray) -> ContactMaps:
         """The contact maps that ``grasp``'s hand makes on the object points ``[N, 3]``
         (metres, the grasp's frame): what :meth:`refine` fits the hand back onto."""
-        right = grasp.side == "left"   # a left hand is looked up as the mirrored right hand
-        pose = mirror_pose(grasp.pose) if right else grasp.pose
-        trans = grasp.trans @ MIRROR if right else grasp.trans
-        posed = self.hand.skin(torch.as_tensor(pose, dtype=self.hand.dtype)[None], self.shape,
-                               torch.as_tensor(trans, dtype=self.hand.dtype)[None])
-        maps = maps_for_grasp(points @ MIRROR if right else points, normals @ MIRROR if right else normals,
+        mirrored = grasp.side == "left"   # a left hand is looked up as the mirrored right hand
+        pose, trans = self._in_right_frame(grasp)
+        posed = self.hand.skin(pose[None], self.shape, trans[None])
+        maps = maps_for_grasp(points @ MIRROR if mirrored else points, normals @ MIRROR if mirrored else normals,
                               posed, self.sdf)
-        return _mirror_maps(maps) if right else maps
+        return _mirror_maps(maps) if mirrored else maps
+
+    def _in_right_frame(self, grasp: Grasp) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(pose [48], trans [3])`` of the grasp as this right hand solves it: a left one mirrored."""
+        left = grasp.side == "left"
+        pose = mirror_pose(grasp.pose) if left else grasp.pose
+        trans = grasp.trans @ MIRROR if left else grasp.trans
+        return (torch.as_tensor(np.asarray(pose), dtype=self.hand.dtype),
+                torch.as_tensor(np.asarray(trans), dtype=self.hand.dtype))
 
     def _solve(self, maps: list[ContactMaps], side: str, preset: SolverPreset | str, seed: int,
                object_sdf: ObjectSDF | None, starts: tuple[torch.Tensor, ...] | None) -> list[Grasp]:

@@ -239,7 +239,3 @@ class Generator:
     def __call__(self, obj: ObjectMesh, request: GenerateRequest,
                  on_step: Callable[[str], None] | None = None) -> list[Grasp]:
         return generate_grasps(obj, self.model, self.solver, request, self.hand_for, on_step)
-
-    def refine(self, obj: ObjectMesh, grasps: list[Grasp], preset: str = "balanced", seed: int = 0) -> list[Grasp]:
-        """:func:`refine_grasps` with this generator's solver and hands."""
-        return refine_grasps(obj, grasps, self.solver, preset, seed, self.hand_for)

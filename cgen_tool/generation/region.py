@@ -74,11 +74,9 @@ def parse_region(text: str) -> tuple[str, np.ndarray]:
         rows = [[float(v) for v in group.split(",")] for group in groups]
     except ValueError:
         raise CgenError(f"region {text!r}: the values must be numbers") from None
-    if any(len(row) != sizes[kind] for row in rows):
+    if any(len(row) != sizes[kind] or not np.isfinite(row).all() for row in rows):
         raise CgenError(f"region {text!r}: a {kind.rstrip('s')} takes {sizes[kind]} finite numbers")
     values = np.array(rows, np.float64)
-    if not np.isfinite(values).all():
-        raise CgenError(f"region {text!r}: a {kind.rstrip('s')} takes {sizes[kind]} finite numbers")
     if kind in ("ball", "balls") and (values[:, 3] <= 0).any():
         raise CgenError(f"region {text!r}: the radius must be above 0")
     values = values if kind == "balls" else values[0]

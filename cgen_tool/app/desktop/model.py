@@ -407,16 +407,18 @@ class AppModel:
             self.region = []
             self.revision += 1
 
-    def in_region(self, index: int) -> bool:
-        """Whether a sample holds the object by the picked region (thumb and two fingers in it)."""
+    def holding_region(self) -> list[int]:
+        """The samples that hold the object by the picked region (thumb and two fingers in
+        it); every sample when there is no region."""
         text = self.region_text()
         if text is None:
-            return True
+            return list(range(len(self.samples)))
         from cgen_tool.generation.region import region_in_scene
         from cgen_tool.generation.selection import holds_region
-        grasp = self.samples[index].grasp
-        hand = self.hand(grasp.side)
-        return holds_region(self.object, grasp, hand, region_in_scene(text, self.object))
+
+        region = region_in_scene(text, self.object)
+        return [k for k, s in enumerate(self.samples)
+                if holds_region(self.object, s.grasp, self.hand(s.grasp.side), region)]
 
     # -- edit -----------------------------------------------------------------------------
     def _edit(self, change: Callable[[Grasp], Grasp]) -> None:

@@ -165,17 +165,26 @@ def render_view(model: AppModel, camera: OrbitCamera, width: int, height: int,
     return image
 
 
-def pick(model: AppModel, camera: OrbitCamera, x_px: float, y_px: float, width: int,
-         height: int) -> np.ndarray | None:
-    """The object's surface point under the pixel ``(x, y)``, or None where the ray misses it."""
-    import open3d as o3d
+class Picker:
+    """Surface points under the cursor: one ray each through the view's camera, cast into the
+    object's ray-casting scene, built once per object (a paint stroke picks many times)."""
 
-    if model.object is None:
-        return None
-    origin, direction = camera.ray(x_px, y_px, width, height)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(model.object.vertices.astype(np.float32)),
-                        o3d.core.Tensor(model.object.faces.astype(np.uint32)))
-    ray = np.concatenate([origin, direction]).astype(np.float32)[None]
-    t_hit = float(scene.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0])
-    return origin + t_hit * direction if math.isfinite(t_hit) else None
+    def __init__(self) -> None:
+        self._object: object = None
+        self._scene = None
+
+    def __call__(self, model: AppModel, camera: OrbitCamera, x_px: float, y_px: float, width: int,
+                 height: int) -> np.ndarray | None:
+        """The object's surface point under the pixel ``(x, y)``, or None where the ray misses it."""
+        import open3d as o3d
+
+        if model.object is None:
+            return None
+        if self._object is not model.object:
+            self._object, self._scene = model.object, o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(o3d.core.Tensor(model.object.vertices.astype(np.float32)),
+                                      o3d.core.Tensor(model.object.faces.astype(np.uint32)))
+        origin, direction = camera.ray(x_px, y_px, width, height)
+        ray = np.concatenate([origin, direction]).astype(np.float32)[None]
+        t_hit = float(self._scene.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0])
+        return origin + t_hit * direction if math.isfinite(t_hit) else None

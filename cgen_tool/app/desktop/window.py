@@ -43,6 +43,7 @@ class AppWindow:
         self.app = gui.Application.instance
         self.window = self.app.create_window("cgen-tool", width, height)
         self.camera = viewport.OrbitCamera()
+        self.pick = viewport.Picker()
         self.frames: np.ndarray | None = None       # the selected sample's approach animation
         self._frames_of: Any = None
         self._shown = (-1, None)                    # (model revision, camera state) last drawn
@@ -417,7 +418,7 @@ class AppWindow:
             self.model.select(self._order[index])
 
     def _filter_region(self) -> None:
-        holding = [k for k in range(len(self.model.samples)) if self.model.in_region(k)]
+        holding = self.model.holding_region()
         self.model.message = f"{len(holding)} samples hold the region: {', '.join(map(str, holding)) or 'none'}"
         if holding:
             self.model.select(holding[0])
@@ -476,7 +477,7 @@ class AppWindow:
     def _paint(self, x: float, y: float, stroke: bool) -> None:
         """Ctrl+click picks a region point, Ctrl+drag paints more, half a brush apart."""
         frame = self.view.frame
-        point = viewport.pick(self.model, self.camera, x, y, frame.width, frame.height)
+        point = self.pick(self.model, self.camera, x, y, frame.width, frame.height)
         if point is None:
             return
         spacing = 0.5 * self.model.settings.region_radius_cm / 100.0

@@ -12,16 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cgen_tool.app.operators.generate import ExportParams
+from cgen_tool.app.operators.generate import UNITS, UP_AXES, ExportParams, wait_param
 from cgen_tool.app.registry import Context, operator, param, seed_param
 from cgen_tool.core.presets import preset_names
 
 if TYPE_CHECKING:
     from cgen_tool.core.types import Grasp
     from cgen_tool.objects.loading import LoadedObject
-
-UNITS = ("m", "cm", "mm", "in")
-UP_AXES = ("y", "z", "-y", "-z")
 
 
 @dataclass(kw_only=True)
@@ -139,15 +136,17 @@ def refine(params: RefineParams, ctx: Context) -> RefineResult:
     Writes the file with that grasp replaced and its scores measured again."""
     from exporters.params import write_params
 
+    from cgen_tool.contact.solver import ContactSolver
     from cgen_tool.core.errors import CgenError
-    from cgen_tool.generation.pipeline import Generator
+    from cgen_tool.generation.pipeline import refine_grasps
+    from cgen_tool.hand.model import HandModel
 
     grasps, extra, loaded = params.read()
     if params.sample >= len(grasps):
         raise CgenError(f"--sample {params.sample}: {params.grasp_file()} holds samples 0 to {len(grasps) - 1}")
-    generator = Generator.load()
+    solver = ContactSolver(HandModel.builtin("right"))   # the solver alone: re-solving samples no maps
     ctx.cancel.raise_if_cancelled()
-    refined = generator.refine(loaded.mesh, [grasps[params.sample]], params.preset, params.seed)[0]
+    refined = refine_grasps(loaded.mesh, [grasps[params.sample]], solver, params.preset, params.seed)[0]
     grasps = grasps[:params.sample] + [refined] + grasps[params.sample + 1:]
     path = write_params(params.out, grasps, extra=extra, with_maps=True)
     scores = refined.scores
@@ -161,8 +160,7 @@ def refine(params: RefineParams, ctx: Context) -> RefineResult:
 class ExportGraspsParams(ExportParams, GraspFileParams):
     samples: str | None = param(None, "Export these samples, e.g. 0,2,5-7 [default: all].", flags=("-n", "--samples"))
     out: Path = param(Path("out/export"), "Output folder; results go to OUT/<object name>/.")
-    wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
-                              "failing at once.", is_flag=True)
+    wait: bool = wait_param()
 
 
 @dataclass

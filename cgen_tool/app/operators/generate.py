@@ -27,6 +27,16 @@ def _naming_names() -> list[str]:
     return naming_names()
 
 
+UNITS = ("m", "cm", "mm", "in")          # what --units takes (objects.loading's unit names)
+UP_AXES = ("y", "z", "-y", "-z")         # what --up takes (objects.loading.UP_AXES)
+
+
+def wait_param() -> Any:
+    """A ``--wait`` switch for operators that lock their output."""
+    return param(False, "When another run is writing the same output, wait for it to finish instead of "
+                        "failing at once.", is_flag=True)
+
+
 @dataclass(kw_only=True)
 class ExportParams:
     """The files written besides the grasp parameters: what ``generate``, ``batch`` and
@@ -88,10 +98,10 @@ class RequestParams:
                                      "inside ball:X,Y,Z,R, balls:X,Y,Z,R;X,Y,Z,R;... (a painted area) or "
                                      "box:X0,Y0,Z0,X1,Y1,Z1 (the asset's own units and axes), e.g. a pan by its "
                                      "handle.")
-    units: str | None = param(None, "Units of the assets (default: detect).", choices=("m", "cm", "mm", "in"))
+    units: str | None = param(None, "Units of the assets (default: detect).", choices=UNITS)
     up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
                                  "object's own down [default: a USD stage's upAxis, else y].",
-                           choices=("y", "z", "-y", "-z"))
+                           choices=UP_AXES)
 
     def request(self) -> GenerateRequest:
         from cgen_tool.generation.pipeline import GenerateRequest
@@ -113,8 +123,7 @@ class RequestParams:
 class GenerationParams(ExportParams, RequestParams):
     """What ``generate`` and ``batch`` share: the request and the files to write."""
 
-    wait: bool = param(False, "When another run is writing the same output, wait for it to finish instead of "
-                              "failing at once.", is_flag=True)
+    wait: bool = wait_param()
 
     def export_options(self, provenance: dict[str, Any] | None = None) -> ExportOptions:
         return super().export_options(self.provenance() if provenance is None else provenance)
