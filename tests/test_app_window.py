@@ -41,6 +41,7 @@ def test_the_window_opens_generates_selects_keeps_and_exports(tmp_path):
     assert report["selected"] == 2 and report["marks"] == ["", "", "keep", ""]
     assert report["list_index"] == 2 and report["list_items"].startswith("[keep] 02 R")
     assert report["message"] == "4 samples on mug"
+    assert report["samples_widget"] == 4 and report["preset_widget"] == "fast"   # the panel shows the settings
     folder = tmp_path / "export" / "mug"
     assert report["export_message"].startswith(f"wrote 1 grasps to {folder}")
     assert {"stage.usda", "grasps.json", "hand_000.obj", "preview.png"} <= set(report["written"])

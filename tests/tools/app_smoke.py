@@ -48,6 +48,8 @@ def main(out: Path, framebuffer: Path) -> None:
     report["list_items"] = window.sample_list.selected_value
     report["list_index"] = window.sample_list.selected_index
     report["message"] = window.message.text
+    report["samples_widget"] = window.samples_edit.int_value
+    report["preset_widget"] = window.preset.selected_text
     frame, view = window.window.os_frame, window.view.frame
     screen = read_screen(framebuffer, (frame.x, frame.y, frame.width, frame.height))
     write_png(out / "app.png", screen)

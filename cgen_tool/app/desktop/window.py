@@ -352,6 +352,11 @@ class AppWindow:
         self.sample_list.set_items(items)
         if m.selected is not None and m.selected in order:
             self.sample_list.selected_index = order.index(m.selected)
+        s = m.settings   # the Generate panel shows the settings, whoever changed them
+        self.samples_edit.int_value, self.seed_edit.int_value = s.samples, s.seed
+        for combo, items, value in ((self.side, SIDES, s.side), (self.preset, tuple(preset_names("solver")), s.preset)):
+            if value in items:
+                combo.selected_index = items.index(value)
         self.heat.checked, self.parts.checked, self.wire.checked = (m.view.heat_map, m.view.part_colours,
                                                                     m.view.wireframe)
         self.timeline.double_value = m.view.time
