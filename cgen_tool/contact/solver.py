@@ -30,7 +30,6 @@ from cgen_tool.core.types import ContactMaps, Grasp
 from cgen_tool.core.hand_layout import MIRROR, NUM_JOINTS, mirror_pose
 from cgen_tool.hand.asset import parts_that_may_overlap
 from cgen_tool.hand.model import HandModel, HandPose
-from cgen_tool.core.sampling import farthest_point_sample
 from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
@@ -382,15 +381,8 @@ class ContactSolver:
         at rest: no stretch of a finger goes unwatched), and their SDF cutoffs ``[1, S, 16]``:
         0 for the parts each may not enter (exact for depth), -inf (skipped) for the others."""
         if per_part not in self._self_points:
-            labels = self.hand.part_labels
-            rest = self.hand.rest(self.shape)[0][0].detach()
-            chosen = []
-            for p in range(NUM_JOINTS):
-                part_idx = torch.nonzero(labels == p)[:, 0]
-                spread = farthest_point_sample(rest[part_idx][None], min(per_part, len(part_idx)))[0]
-                chosen.append(part_idx[spread])
-            idx = torch.cat(chosen)
-            allowed = torch.as_tensor(parts_that_may_overlap())[labels[idx]]
+            idx = self.hand.spread_vertices(per_part, self.shape)
+            allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels[idx]]
             self._self_points[per_part] = (idx, pair_cutoffs(~allowed, dtype=self.hand.dtype)[None])
         return self._self_points[per_part]
 

@@ -111,10 +111,12 @@ def fit_keypoints(hand: HandModel, keypoints: np.ndarray, valid: np.ndarray | No
     trans = trans0.clone().requires_grad_(True)
     optimiser = torch.optim.Adam([angles, global_rotation, trans], lr=0.02)
     weight = mask.to(hand.dtype)
+    no_vertices = torch.zeros(0, dtype=torch.long)   # keypoints are all the fit looks at
     with torch.enable_grad():
         for _ in range(POSE_STEPS):
             optimiser.zero_grad()
-            posed = hand.skin(hand.pose_from_angles(global_rotation, angles), fitted_shape, trans).keypoints
+            posed = hand.skin(hand.pose_from_angles(global_rotation, angles), fitted_shape, trans,
+                              only=no_vertices).keypoints
             error = (((posed - torch.nan_to_num(target)) ** 2).sum(-1) * weight).sum() / weight.sum().clamp(min=1)
             loss = error + LIMIT_WEIGHT * hand.limits.violation(angles).mean()
             if frames > 1:
@@ -123,7 +125,7 @@ def fit_keypoints(hand: HandModel, keypoints: np.ndarray, valid: np.ndarray | No
             optimiser.step()
     with torch.no_grad():
         pose = hand.pose_from_angles(global_rotation, hand.limits.clamp(angles))
-        posed = hand.skin(pose, fitted_shape, trans).keypoints
+        posed = hand.skin(pose, fitted_shape, trans, only=no_vertices).keypoints
         distance = (posed - torch.nan_to_num(target)).norm(dim=-1)
         error_m = (distance * weight).sum(1) / weight.sum(1).clamp(min=1)
     return KeypointFit(pose.double().numpy(), fitted_shape[0].double().numpy(), trans.detach().double().numpy(),

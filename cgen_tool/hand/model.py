@@ -20,6 +20,7 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.hand_layout import JOINT_PARENTS, MIRROR, NUM_JOINTS, POSE_DIM
 from cgen_tool.hand.asset import HandAsset, load_builtin_asset
 from cgen_tool.core.rotations import axis_angle_to_matrix
+from cgen_tool.core.sampling import farthest_point_sample
 
 if TYPE_CHECKING:
     from cgen_tool.core.types import Grasp
@@ -94,6 +95,17 @@ class HandModel:
             if not np.isfinite(values).all():
                 raise CgenError(f"{where}: {field} contains NaN or infinite values")
 
+    def spread_vertices(self, per_part: int, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """Up to ``per_part`` vertex indices of each part, spread evenly over it (farthest
+        point sampling at rest, so no stretch of a finger goes unwatched): ``[<= 16 per_part]``
+        long, part by part. Penetration terms watch these instead of every vertex."""
+        rest = self.rest(shape)[0][0].detach()
+        chosen = []
+        for part in range(NUM_JOINTS):
+            index = torch.nonzero(self.part_labels == part)[:, 0]
+            chosen.append(index[farthest_point_sample(rest[index][None], min(per_part, len(index)))[0]])
+        return torch.cat(chosen)
+
     def default_shape(self, batch: int = 1) -> torch.Tensor:
         return torch.as_tensor(self.asset.shape_space.default, dtype=self.dtype, device=self.device).expand(batch, -1).clone()
 
@@ -117,8 +129,13 @@ class HandModel:
         with torch.no_grad():
             return self.skin(batch(grasp.pose), batch(grasp.shape), batch(grasp.trans))
 
-    def skin(self, pose: torch.Tensor, shape: torch.Tensor | None = None, trans: torch.Tensor | None = None) -> HandPose:
-        """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` (or ``[1, S]`` for all) or None, ``trans [B, 3]`` or None."""
+    def skin(self, pose: torch.Tensor, shape: torch.Tensor | None = None, trans: torch.Tensor | None = None,
+             only: torch.Tensor | None = None) -> HandPose:
+        """Pose the hand: ``pose [B, 48]``, ``shape [B, S]`` (or ``[1, S]`` for all) or None, ``trans [B, 3]`` or None.
+
+        With ``only`` (vertex indices ``[K]``), just those vertices are skinned and returned
+        (``vertices [B, K, 3]``; the keypoints are complete): an optimiser that watches a few
+        hundred vertices then pays for those alone."""
         if pose.ndim != 2 or pose.shape[1] != POSE_DIM:
             raise ValueError(f"pose must be [B, {POSE_DIM}], got {tuple(pose.shape)}")
         pose = pose.to(self.dtype)
@@ -132,6 +149,11 @@ class HandModel:
             eye = torch.eye(3, dtype=pose.dtype, device=pose.device)
             feature = (local[:, 1:] - eye).reshape(b, -1)
             verts = verts + (feature @ self.pose_blendshapes).reshape(b, -1, 3)
+        weights, tips = self.weights, self.tip_vertices
+        if only is not None:   # the tips are skinned too, for the keypoints, after the chosen ones
+            chosen = torch.cat([only, self.tip_vertices])
+            verts, weights = verts[:, chosen], weights[chosen]
+            tips = torch.arange(len(only), len(chosen), device=chosen.device)
 
         rot_of = {0: local[:, 0]}
         pos_of = {0: joints[:, 0]}
@@ -150,13 +172,15 @@ class HandModel:
         # Skinning transform of joint j: x -> R_j (x - J_j) + P_j; blend the 3x4 matrices.
         shift = pos - (rot @ joints[..., None])[..., 0]
         affine = torch.cat([rot.reshape(b, NUM_JOINTS, 9), shift], -1)            # [B, 16, 12]
-        blended = (self.weights @ affine).reshape(b, -1, 12)                      # [B, V, 12]
+        blended = (weights @ affine).reshape(b, -1, 12)                           # [B, V, 12]
         lin = blended[..., :9].reshape(b, -1, 3, 3)
         vertices = (lin @ verts[..., None])[..., 0] + blended[..., 9:]
         if trans is not None:
             vertices = vertices + trans[:, None]
             pos = pos + trans[:, None]
-        keypoints = torch.cat([pos, vertices[:, self.tip_vertices]], 1)
+        keypoints = torch.cat([pos, vertices[:, tips]], 1)
+        if only is not None:
+            vertices = vertices[:, :len(only)]
         return HandPose(vertices=vertices, joint_rotations=rot, joint_positions=pos, keypoints=keypoints)
 
     __call__ = skin

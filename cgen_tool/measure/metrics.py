@@ -10,6 +10,8 @@ papers report: volumes in cm³, distances in cm, ratios and AUC in [0, 1].
 - grasp type: :func:`grasp_type` (which digits touch, palm contact, thumb opposition,
   straight fingers, the "resting on an open palm" flag); the six-direction hold test is in
   :mod:`cgen_tool.measure.physics`;
+- two hands: :func:`hand_hand_penetration` (shared volume, deepest vertex, gap) and
+  :func:`keypoint_acceleration` (how smooth a track moves);
 - diversity: :func:`diversity` (HALO's K-means cluster evaluation on 21 keypoints);
 - recovery from ground-truth maps: :func:`epe_cm`, :func:`auc`, :func:`f_score`,
   :func:`recovery_metrics`;
@@ -93,17 +95,22 @@ def penetration_volume(
     Raises:
         ValueError: if either mesh is not watertight (inside is then undefined).
     """
-    hand = _closed_mesh(hand_vertices, hand_faces, "hand")
-    obj = _closed_mesh(object_vertices, object_faces, "object")
-    lo = np.maximum(hand.bounds[0], obj.bounds[0])
-    hi = np.minimum(hand.bounds[1], obj.bounds[1])
+    return _shared_volume(_closed_mesh(hand_vertices, hand_faces, "hand"),
+                          _closed_mesh(object_vertices, object_faces, "object"), voxel)
+
+
+def _shared_volume(a: trimesh.Trimesh, b: trimesh.Trimesh, voxel: float) -> float:
+    """cm³ inside both closed meshes, counted on a grid of spacing ``voxel`` (metres) over
+    the intersection of their bounding boxes (see :func:`penetration_volume`)."""
+    lo = np.maximum(a.bounds[0], b.bounds[0])
+    hi = np.minimum(a.bounds[1], b.bounds[1])
     if np.any(hi <= lo):
         return 0.0
-    axes = [np.arange(a + voxel / 2, b, voxel) for a, b in zip(lo, hi)]
+    axes = [np.arange(low + voxel / 2, high, voxel) for low, high in zip(lo, hi)]
     if any(len(axis) == 0 for axis in axes):
         return 0.0
-    in_hand = _inside_on_grid(_raycasting_scene(hand), axes, voxel)
-    in_both = _inside_on_grid(_raycasting_scene(obj), axes, voxel, wanted=in_hand)
+    in_a = _inside_on_grid(_raycasting_scene(a), axes, voxel)
+    in_both = _inside_on_grid(_raycasting_scene(b), axes, voxel, wanted=in_a)
     return int(in_both.sum()) * voxel**3 * M3_TO_CM3
 
 
@@ -145,15 +152,21 @@ def _inside_on_grid(scene: o3d.t.geometry.RaycastingScene, axes: Sequence[np.nda
     return inside
 
 
+def signed_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``[N]`` signed distance (metres, negative inside) of ``points [N, 3]`` to the closed mesh
+    ``vertices [V, 3]`` + ``faces [F, 3]`` (ValueError if it is open)."""
+    scene = _raycasting_scene(_closed_mesh(vertices, faces, "object"))
+    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+    return scene.compute_signed_distance(query, nsamples=_INSIDE_RAYS).numpy().astype(np.float64)
+
+
 def contact_distance(hand_vertices: np.ndarray, object_vertices: np.ndarray, object_faces: np.ndarray) -> float:
     """Smallest signed distance (metres) from any hand vertex to the object surface.
 
     Negative when some hand vertex lies inside the object. ``hand_vertices`` ``[V, 3]``,
     object ``[Vo, 3]`` + ``[Fo, 3]`` closed (ValueError otherwise), all in metres.
     """
-    scene = _raycasting_scene(_closed_mesh(object_vertices, object_faces, "object"))
-    query = o3d.core.Tensor(np.ascontiguousarray(hand_vertices, dtype=np.float32))
-    return float(scene.compute_signed_distance(query, nsamples=_INSIDE_RAYS).numpy().min())
+    return float(signed_distances(hand_vertices, object_vertices, object_faces).min())
 
 
 def in_contact(
@@ -196,6 +209,47 @@ def contact_ratios(grasps: Sequence[ContactCase]) -> dict[str, float]:
         "contact_ratio": float(np.mean(distances <= 0.0)),
         "contact_ratio_2mm": float(np.mean(distances <= CONTACT_TOLERANCE_M)),
     }
+
+
+# ------------------------------------------------------------------------------- two hands
+
+
+@dataclass(frozen=True)
+class HandHandPenetration:
+    """How far two hands are inside each other."""
+
+    volume_cm3: float   # inside both closed hand meshes
+    depth_mm: float     # the deepest vertex of either hand inside the other (0 when none is)
+    gap_mm: float       # the nearest vertex of either hand to the other: <= 0 touching or inside
+
+    def touching(self, tolerance_m: float = CONTACT_TOLERANCE_M) -> bool:
+        return self.gap_mm <= tolerance_m * 1000.0
+
+
+def hand_hand_penetration(a_vertices: np.ndarray, a_faces: np.ndarray, b_vertices: np.ndarray,
+                          b_faces: np.ndarray, voxel: float = 0.001) -> HandHandPenetration:
+    """The two hand meshes' shared volume (as :func:`penetration_volume`, ``voxel`` metres),
+    deepest vertex inside the other and nearest gap, both ways. Meshes ``[V, 3]`` metres +
+    ``[F, 3]``, closed (ValueError otherwise)."""
+    a = _closed_mesh(a_vertices, a_faces, "first hand")
+    b = _closed_mesh(b_vertices, b_faces, "second hand")
+    nearest = min(signed_distances(a_vertices, b_vertices, b_faces).min(),
+                  signed_distances(b_vertices, a_vertices, a_faces).min())
+    return HandHandPenetration(volume_cm3=_shared_volume(a, b, voxel), depth_mm=max(0.0, -nearest) * 1000.0,
+                               gap_mm=nearest * 1000.0)
+
+
+def keypoint_acceleration(keypoints: np.ndarray, fps: float, present: np.ndarray | None = None) -> float:
+    """Mean keypoint acceleration (m/s²) over a track: ``keypoints [F, K, 3]`` metres, second
+    differences times ``fps²``, counted where the frame and both neighbours are ``present [F]``.
+    NaN for a track with no such frame."""
+    keypoints = np.asarray(keypoints, np.float64)
+    present = np.ones(len(keypoints), dtype=bool) if present is None else np.asarray(present, dtype=bool)
+    valid = present[:-2] & present[1:-1] & present[2:]
+    if not valid.any():
+        return float("nan")
+    second = keypoints[:-2] - 2 * keypoints[1:-1] + keypoints[2:]
+    return float(np.linalg.norm(second[valid], axis=-1).mean() * fps ** 2)
 
 
 # ------------------------------------------------------------------------------ grasp type

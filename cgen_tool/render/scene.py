@@ -27,6 +27,8 @@ from cgen_tool.core.geometry import unit, vertex_normals
 
 RGB = tuple[float, float, float]
 SKIN_COLOR: RGB = (0.86, 0.66, 0.55)   # every preview's hands, in sRGB
+# Where two hands are drawn together, the left one a shade darker, so each reads as one hand.
+HAND_COLORS: dict[str, RGB] = {"right": SKIN_COLOR, "left": (0.72, 0.55, 0.48)}
 
 # Lighting, in linear light. The headlight keeps every visible surface lit whatever the
 # view; the key light from the camera's upper left gives the form; the specular term is

@@ -118,8 +118,8 @@ def sequence_meshes(model: AppModel) -> list[render.RenderMesh]:
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=hand.dtype)[None]  # noqa: E731
         with torch.no_grad():
             posed = hand.skin(t(track.pose[model.frame]), t(track.shape[model.frame]), t(track.trans[model.frame]))
-        colour = render.SKIN_COLOR if side == "right" else (0.72, 0.55, 0.48)
-        meshes.append(render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=colour))
+        meshes.append(render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(),
+                                        base_color=render.HAND_COLORS[side]))
     return meshes
 
 

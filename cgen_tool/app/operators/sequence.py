@@ -1,4 +1,5 @@
-"""``sequence``: author a two-hand sequence (trim, retime, mirror) and write it, or its USD stage."""
+"""``sequence``: author a two-hand sequence (trim, retime, mirror, clean up) and write it, its
+USD stage or its pictures."""
 
 from __future__ import annotations
 
@@ -7,6 +8,11 @@ from pathlib import Path
 
 from cgen_tool.app.registry import Context, operator, param
 from cgen_tool.core.presets import preset_names
+
+
+SHEET_FRAMES = 8
+MAX_GIF_FRAMES = 150     # a longer sequence is shown by frames spread over it, at a rate that keeps its duration
+MAX_GIF_FPS = 30.0
 
 
 def _naming_names() -> list[str]:
@@ -23,9 +29,14 @@ class SequenceParams:
                                     "rotations slerped, translations interpolated).", minimum=1.0, maximum=1000.0)
     mirror: bool = param(False, "Reflect the sequence: right hands become left ones and the other way round.",
                          is_flag=True)
+    clean_up: bool = param(False, "Move the hands out of each other in every frame, keeping the contacts they "
+                                  "had (near-contacts snap to touching) and the motion smooth.", is_flag=True)
     out: Path | None = param(None, "Write the edited sequence here (.json or .npz).")
     stage: Path | None = param(None, "Write the sequence as a USD stage here (.usda or .usdc): both hands rigged "
                                      "and animated over the frames.")
+    sheet: Path | None = param(None, "Write a contact sheet of frames spread over the sequence here (.png); "
+                                     "where the hands touch is coloured, right red and left blue.")
+    gif: Path | None = param(None, "Write the sequence as an animated GIF here (.gif).")
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
     joint_names: str | None = param(None, lambda: f"Joint naming of the rigs ({', '.join(_naming_names())}).",
                                     choices=lambda: _naming_names())
@@ -51,8 +62,11 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     from cgen_tool.core.sequence import mirrored, read_sequence, retimed, trimmed, write_sequence
     from cgen_tool.hand.model import HandModel, hands_by_side
 
-    if params.out is None and params.stage is None:
-        raise CgenError("nothing to write: give --out (a sequence file) and/or --stage (a USD stage)")
+    if params.out is None and params.stage is None and params.sheet is None and params.gif is None:
+        raise CgenError("nothing to write: give --out (a sequence file), --stage (a USD stage), --sheet or --gif")
+    for option, path, suffix in (("--sheet", params.sheet, ".png"), ("--gif", params.gif, ".gif")):
+        if path is not None and path.suffix.lower() != suffix:
+            raise CgenError(f"{path}: {option} writes a {suffix} file")
     clip = read_sequence(params.sequence)
     if params.frames is not None:
         clip = trimmed(clip, *frame_range(params.frames))
@@ -60,16 +74,48 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
         clip = retimed(clip, params.fps)
     if params.mirror:
         clip = mirrored(clip)
+    hand_for = hands_by_side(HandModel.builtin("right"))
+    if params.clean_up:
+        from cgen_tool.contact.sequence_cleanup import CleanUpSettings, clean_up_sequence
+
+        settings = CleanUpSettings()
+        bar = ctx.progress(total=settings.steps, desc="clean-up", unit="step")
+        done = 0
+
+        def advance(steps: int) -> None:
+            nonlocal done
+            ctx.cancel.raise_if_cancelled()
+            bar.update(steps - done)
+            done = steps
+
+        try:
+            clip, report = clean_up_sequence(clip, hand_for, settings, progress=advance)
+        finally:
+            bar.close()
+        ctx.log(report.summary())
     written = []
     if params.out is not None:
         written.append(write_sequence(params.out, clip))
     if params.stage is not None:
         from exporters.usd import export_sequence_stage
 
-        hand_for = hands_by_side(HandModel.builtin("right"))
         written.append(export_sequence_stage(params.stage, clip, hand_for, params.export_preset,
                                              naming=params.joint_names,
                                              provenance={"sequence": Path(params.sequence).name}))
+    if params.sheet is not None or params.gif is not None:
+        from cgen_tool.render.scene import contact_sheet, write_gif, write_png
+        from cgen_tool.render.sequence_preview import sequence_images, spread_frames
+
+        if params.sheet is not None:
+            shown = spread_frames(SHEET_FRAMES, clip.frames)
+            images = sequence_images(clip, hand_for, shown)
+            write_png(params.sheet, contact_sheet(images, columns=4, labels=[f"frame {f}" for f in shown]))
+            written.append(params.sheet)
+        if params.gif is not None:
+            shown = spread_frames(MAX_GIF_FRAMES, clip.frames)
+            write_gif(params.gif, sequence_images(clip, hand_for, shown),
+                      fps=min(MAX_GIF_FPS, clip.fps * len(shown) / clip.frames))
+            written.append(params.gif)
     for path in written:
         ctx.log(f"wrote {path} ({clip.frames} frames at {clip.fps:g} fps; hands: {', '.join(clip.tracks)})")
     return written
