@@ -251,3 +251,35 @@ def test_the_viewport_draws_the_object_and_picks_the_surface_under_the_cursor(tm
     assert np.allclose(np.cross(point - origin, direction), 0.0, atol=1e-6)   # on the ray through that pixel
     assert pick(model, camera, 1, 1, 160, 120) is None                          # the corner sees no mug
     model.close()
+
+
+def test_clean_up_of_a_sequence_takes_the_hands_apart_and_undo_brings_them_back(tmp_path):
+    from two_hand_clips import pressed_hands
+
+    from cgen_tool.core.sequence import write_sequence
+    from cgen_tool.measure.metrics import hand_hand_penetration
+    from cgen_tool.render.sequence_preview import posed_tracks
+
+    write_sequence(tmp_path / "pressed.npz", pressed_hands(7, 10.0, facing="backs"))
+    model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    try:
+        assert model.open_sequence(tmp_path / "pressed.npz")
+        model.set_frame(3)
+        original = model.sequence
+
+        def volume(sequence) -> float:
+            posed = posed_tracks(sequence, model.hand)
+            return hand_hand_penetration(posed["right"][3], model.hand("right").faces.numpy(),
+                                         posed["left"][3], model.hand("left").faces.numpy()).volume_cm3
+
+        assert model.clean_up_sequence()
+        assert model.wait(300), model.message
+        assert model.sequence is not original and model.sequence_path.parent == tmp_path / "work" / "sequences"
+        assert model.message.startswith("clean-up over 7 two-hand frames") and "touching kept in" in model.message
+        assert volume(original) > 2.0 and volume(model.sequence) < 0.1 * volume(original)
+        model.undo()
+        assert model.sequence is original and model.sequence_path == tmp_path / "pressed.npz"
+        model.redo()
+        assert volume(model.sequence) < 0.1 * volume(original)
+    finally:
+        model.close()

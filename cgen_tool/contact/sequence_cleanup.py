@@ -2,19 +2,21 @@
 
 Captured and fitted hands pass into each other by millimetres to centimetres where they
 touch (marker noise, a fitted hand's other proportions). :func:`clean_up_sequence` moves both
-hands of every frame a little, all frames at once, minimising
+hands of every frame a little, all frames at once, minimising (distances in mm)
 
-    Σ max(-d, 0)                      no watched vertex inside the other hand (both ways)
-  + λc Σ_{v near at input} max(d, 0)  vertices that touched, were inside or were within
-                                      ``snap_m`` of the other hand end up touching it
-  + λk |Δ|²                           stay near the input (translation in mm, rotations in cm of arc)
-  + λs Σ |Δ²_t (x - x_input)|²        corrections change smoothly over time (keypoints, mm)
+    λp Σ max(-d, 0)                    no watched vertex inside the other hand (both ways)
+  + λt Σ_f max(gap_f, 0)               a frame whose hands touched, or nearly, still touches
+  + λc Σ_{f, held part} max(d_part, 0) ... and so does each part that touched (_held_parts)
+  + λk |Δ|²                            stay near the input (translation in mm, rotations in cm of arc)
+  + λs Σ ρ(Δ²_t (x - x_input))         corrections change smoothly over time (keypoints)
+  + λm Σ ρ(Δ²_t x)                     and the motion is no rougher than it was
   + λl max(limits(θ) - limits(θ_input), 0)   no finger bent further outside its limits
 
-with ``d`` the :class:`~cgen_tool.contact.hand_hand.HandHandTerm` distances (mm). The
-smoothness term acts on the corrections, not on the motion, so a frame far from the other
-hand keeps its pose unless its neighbours needed a correction. Each hand's SDF is built at
-its mean shape over the sequence (a subject's shape does not change during a capture).
+with ``d`` the :class:`~cgen_tool.contact.hand_hand.HandHandTerm` distances and ``ρ`` a
+smoothness cost that is squared for small second differences and about linear for large
+ones (:func:`_robust`), so a press that lasts a frame or two is still taken out. Each hand's
+SDF is built at its mean shape over the sequence (a subject's shape does not change during a
+capture).
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ M_TO_MM = 1000.0
 # Hands this close (metres) count as touching, as the contact metric's tolerance.
 TOUCHING_M = 0.002
 FINAL_LR = 0.05
+# The report counts a frame as inside when a vertex is this deep (metres): skin pressed on skin.
+INSIDE_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -45,10 +49,11 @@ class CleanUpSettings:
     steps: int = 200
     lr_trans_m: float = 3e-4     # Adam step of the translations, metres (decays to FINAL_LR of it)
     lr_rot: float = 3e-3         # Adam step of the joint rotations, radians
+    w_penetration: float = 1.0   # per mm of each watched vertex inside the other hand
     w_touch: float = 1.0         # a frame whose hands touched keeps touching
     w_contact: float = 0.1       # ... and so does each part that touched (see _held_parts)
     w_keep: float = 0.02
-    w_smooth: float = 0.3
+    w_smooth: float = 0.1
     w_motion: float = 0.1
     w_limits: float = 1e4        # per squared radian outside the limits (1 cm of arc = 0.1 rad at 10 cm)
     per_part: int = WATCH_PER_PART
@@ -59,7 +64,7 @@ class CleanUpReport:
     """Frames with both hands, before and after, as the term measures them (watched vertices)."""
 
     frames_together: int
-    inside_before: int           # frames with a watched vertex inside the other hand
+    inside_before: int           # frames with a watched vertex more than INSIDE_M inside the other hand
     inside_after: int
     deepest_before_mm: float
     deepest_after_mm: float
@@ -69,7 +74,7 @@ class CleanUpReport:
     def summary(self) -> str:
         if not self.frames_together:
             return "clean-up: no frame has both hands; nothing to do"
-        return (f"clean-up over {self.frames_together} two-hand frames: hands inside each other in "
+        return (f"clean-up over {self.frames_together} two-hand frames: hands over {INSIDE_M * 1000:g} mm inside each other in "
                 f"{self.inside_before} -> {self.inside_after} frames (deepest {self.deepest_before_mm:.1f} -> "
                 f"{self.deepest_after_mm:.1f} mm); touching kept in {self.touching_kept} of {self.touching_before}")
 
@@ -134,6 +139,13 @@ def _off(distances: torch.Tensor, labels: torch.Tensor, held: torch.Tensor) -> t
     return torch.where(held, torch.relu(nearest), torch.zeros_like(nearest)).sum()
 
 
+def _robust(second_mm: torch.Tensor, knee_mm: float = 1.0) -> torch.Tensor:
+    """Squared below ``knee_mm``, about linear beyond (Charbonnier): a smoothness cost whose pull
+    is bounded, so it evens out small wobbles but never holds a hand inside the other one
+    where the hands press together in a frame or two."""
+    return knee_mm * (torch.sqrt(second_mm ** 2 + knee_mm ** 2) - knee_mm) * 2
+
+
 def _smooth_mask(present: torch.Tensor) -> torch.Tensor:
     """``[F - 2]``: frames f - 1, f, f + 1 all present (where a second difference means something)."""
     return present[:-2] & present[1:-1] & present[2:]
@@ -174,21 +186,20 @@ def clean_up_sequence(sequence: TwoHandSequence, hand_for: Callable[[str], HandM
         for group, base in zip(optimiser.param_groups, bases):
             group["lr"] = base * decay
         optimiser.zero_grad()
-        posed = {id(h): h.posed() for h in hands}
-        d = term.distances(_frames(posed[id(right)], together), _frames(posed[id(left)], together), reach,
-                           watched_only=True)
-        loss = M_TO_MM * d.penetration().sum()
+        posed = [h.posed() for h in hands]
+        d = term.distances(*(_frames(p, together) for p in posed), reach, watched_only=True)
+        loss = settings.w_penetration * M_TO_MM * d.penetration().sum()
         loss = loss + settings.w_touch * M_TO_MM * (torch.relu(d.gap()) * touching).sum()
         loss = loss + settings.w_contact * M_TO_MM * (_off(d.a_in_b, parts_a, held_a) + _off(d.b_in_a, parts_b, held_b))
-        for h in hands:
+        for h, p in zip(hands, posed):
             present = h.present[:, None].to(h.pose0.dtype)
             keep = (M_TO_MM * h.d_trans) ** 2 + 0.1 * ((100.0 * h.d_pose) ** 2).sum(1, keepdim=True) / 16
             loss = loss + settings.w_keep * (present * keep).sum()
-            offset = M_TO_MM * (posed[id(h)].keypoints - h.keypoints0)                   # [F, 21, 3] mm
+            offset = M_TO_MM * (p.keypoints - h.keypoints0)                              # [F, 21, 3] mm
             jerk = offset[:-2] - 2 * offset[1:-1] + offset[2:]
-            keypoints = M_TO_MM * posed[id(h)].keypoints
+            keypoints = M_TO_MM * p.keypoints
             motion = keypoints[:-2] - 2 * keypoints[1:-1] + keypoints[2:]
-            loss = loss + (((settings.w_smooth * jerk ** 2 + settings.w_motion * motion ** 2).sum((1, 2)))
+            loss = loss + (((settings.w_smooth * _robust(jerk) + settings.w_motion * _robust(motion)).sum((1, 2)))
                            * _smooth_mask(h.present)).sum()
             worse = torch.relu(h.hand.limit_violation(h.pose()) - h.limits0) * h.present
             loss = loss + settings.w_limits * worse.sum()
@@ -202,7 +213,7 @@ def clean_up_sequence(sequence: TwoHandSequence, hand_for: Callable[[str], HandM
     touching_before = before.gap() < TOUCHING_M
     report = CleanUpReport(
         frames_together=len(together),
-        inside_before=int((before.depth() > 0).sum()), inside_after=int((after.depth() > 0).sum()),
+        inside_before=int((before.depth() > INSIDE_M).sum()), inside_after=int((after.depth() > INSIDE_M).sum()),
         deepest_before_mm=float(before.depth().max()) * M_TO_MM, deepest_after_mm=float(after.depth().max()) * M_TO_MM,
         touching_before=int(touching_before.sum()),
         touching_kept=int((touching_before & (after.gap() < TOUCHING_M)).sum()))

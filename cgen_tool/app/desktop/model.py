@@ -40,6 +40,7 @@ TURN_DEG = 5.0            # one keyboard step of its rotation
 SCORE_KEYS = {"hold": "sim_displacement_cm", "penetration": "penetration_volume_cm3",
               "fingers": "fingers_in_contact"}
 MAX_UNDO = 100
+MAX_LOG = 200
 SETTINGS_FILE = "app.json"
 
 
@@ -108,11 +109,13 @@ class Sample:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """What undo and redo restore: the samples, the selection and the region."""
+    """What undo and redo restore: the samples, the selection, the region and the sequence."""
 
     samples: tuple[Sample, ...]
     selected: int | None
     region: tuple[tuple[float, float, float], ...]
+    sequence: Any = None
+    sequence_path: Path | None = None
 
 
 @dataclass
@@ -148,6 +151,7 @@ class AppModel:
         self.selected: int | None = None
         self.region: list[tuple[float, float, float]] = []   # picked points, scene frame, metres
         self.view = View()
+        self.log: list[str] = []          # the status lines so far, the latest last
         self.sequence: Any = None        # a TwoHandSequence when one is loaded
         self.sequence_path: Path | None = None
         self.frame = 0
@@ -170,6 +174,7 @@ class AppModel:
     # -- messages -----------------------------------------------------------------------
     def _say(self, line: str) -> None:
         self.message = line
+        self.log = (self.log + [line])[-MAX_LOG:]
         self.revision += 1
 
     def _guarded(self, action: Callable[[], Any]) -> Any:
@@ -185,10 +190,13 @@ class AppModel:
 
     # -- undo -----------------------------------------------------------------------------
     def _snapshot(self) -> Snapshot:
-        return Snapshot(tuple(self.samples), self.selected, tuple(self.region))
+        return Snapshot(tuple(self.samples), self.selected, tuple(self.region), self.sequence, self.sequence_path)
 
     def _restore(self, snap: Snapshot) -> None:
         self.samples, self.selected, self.region = list(snap.samples), snap.selected, list(snap.region)
+        self.sequence, self.sequence_path = snap.sequence, snap.sequence_path
+        if self.sequence is not None:
+            self.frame = min(self.frame, self.sequence.frames - 1)
         self.revision += 1
 
     def _changing(self) -> None:
@@ -540,6 +548,30 @@ class AppModel:
             self.frame = int(np.clip(frame, 0, self.sequence.frames - 1))
             self.view.sequence = True
             self.revision += 1
+
+    def clean_up_sequence(self) -> bool:
+        """Move the sequence's hands out of each other, keeping their contacts (the ``sequence``
+        operator's clean-up). The cleaned sequence, written to the work folder, replaces the
+        loaded one; undo brings the loaded one back."""
+        if self.sequence_path is None:
+            self._say("error: open a sequence first (Sequence panel)")
+            return False
+        from cgen_tool.app.operators.sequence import SequenceParams
+
+        out = self.work_dir / "sequences" / f"{self.sequence_path.stem}_clean.npz"
+        out.parent.mkdir(parents=True, exist_ok=True)
+
+        def done(written: Any) -> None:
+            from cgen_tool.core.sequence import read_sequence
+
+            cleaned = read_sequence(out)
+            self._changing()
+            self.sequence, self.sequence_path = cleaned, out
+            self.view.sequence = True
+            summary = next((line for line in reversed(self.log) if line.startswith("clean-up")), None)
+            if summary is not None:
+                self._say(summary)
+        return self._run("sequence", SequenceParams(sequence=self.sequence_path, clean_up=True, out=out), done)
 
     def export_sequence(self, stage: Path) -> bool:
         """The loaded sequence as a USD stage (the ``sequence`` operator)."""

@@ -239,6 +239,7 @@ class AppWindow:
         self.frame_slider.set_limits(0, 1)
         self.frame_slider.set_on_value_changed(lambda value: self.model.set_frame(int(value)))
         section.add_child(self._row(self._button("Open sequence...", self._open_sequence_dialog),
+                                    self._button("Clean up", self.model.clean_up_sequence),
                                     self._button("Export stage", self._export_sequence)))
         section.add_child(self.sequence_label)
         section.add_child(self._row(gui.Label("frame"), self.frame_slider))
