@@ -493,10 +493,13 @@ def export_stage(path: str | os.PathLike, obj: ObjectMesh, grasps: Sequence[Gras
 
 
 def build_sequence_stage(sequence: TwoHandSequence, hand_for: HandSource, settings: ExportSettings,
-                         provenance: Mapping[str, Any] | None = None) -> Sdf.Layer:
+                         provenance: Mapping[str, Any] | None = None,
+                         contacts: Mapping[str, np.ndarray] | None = None) -> Sdf.Layer:
     """A two-hand sequence's stage: ``/Root`` with a SkelRoot per hand (the rig, skin and
     materials of an object stage), keyed at every frame its hand is present and invisible
-    where it is absent; frame ``k`` is time code ``1 + k`` at the sequence's frame rate."""
+    where it is absent; frame ``k`` is time code ``1 + k`` at the sequence's frame rate.
+    ``contacts`` (``{side: [F, V]}`` in 0..1) become each hand mesh's time-sampled ``contact``
+    primvar: where it touches the other hand."""
     lookup = _hand_lookup(hand_for)
     for side, track in sequence.tracks.items():
         first = int(np.flatnonzero(track.present)[0])
@@ -521,6 +524,8 @@ def build_sequence_stage(sequence: TwoHandSequence, hand_for: HandSource, settin
         sample = track_sample(track, hand)
         _author_rest(prims, hand, sample, settings)
         _author_motion(prims, hand, sample, settings)
+        if contacts is not None and side in contacts:
+            _author_contact(prims.mesh, np.asarray(contacts[side], np.float32))
         if not track.present.all():
             visibility = prims.root.CreateVisibilityAttr()
             for k in range(sequence.frames):
@@ -531,16 +536,29 @@ def build_sequence_stage(sequence: TwoHandSequence, hand_for: HandSource, settin
     return layer
 
 
+def _author_contact(mesh: UsdGeom.Mesh, contact: np.ndarray) -> None:
+    """``contact [F, V]`` as a vertex primvar sampled at the frames where it changes: a frame
+    is skipped where it and both its neighbours touch nothing (the zeros around it hold)."""
+    primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("contact", Sdf.ValueTypeNames.FloatArray,
+                                                      UsdGeom.Tokens.vertex)
+    touching = (contact > 0).any(1)
+    near = touching | np.r_[touching[1:], False] | np.r_[False, touching[:-1]]
+    for k in range(len(contact)):
+        if near[k] or k in (0, len(contact) - 1):
+            primvar.Set(Vt.FloatArray.FromNumpy(np.round(contact[k], 3)), float(START_FRAME + k))
+
+
 def export_sequence_stage(path: str | os.PathLike, sequence: TwoHandSequence, hand_for: HandSource,
                           preset: str | Mapping[str, Any] = "blender", *, naming: str | None = None,
-                          provenance: Mapping[str, Any] | None = None) -> Path:
+                          provenance: Mapping[str, Any] | None = None,
+                          contacts: Mapping[str, np.ndarray] | None = None) -> Path:
     """Write :func:`build_sequence_stage`'s stage to ``path`` (``.usda`` or ``.usdc``) with the
     export preset's units, up axis and joint names (its timeline is the sequence's)."""
     path = Path(path)
     fmt = _format_for(path)
     settings = resolve_settings(preset, naming=naming)
     ensure_writable_dir(path.parent)
-    data = _layer_bytes(build_sequence_stage(sequence, hand_for, settings, provenance), fmt)
+    data = _layer_bytes(build_sequence_stage(sequence, hand_for, settings, provenance, contacts), fmt)
     with atomic_write(path) as handle:
         handle.write(data)
     return path

@@ -258,7 +258,7 @@ def test_clean_up_of_a_sequence_takes_the_hands_apart_and_undo_brings_them_back(
 
     from cgen_tool.core.sequence import write_sequence
     from cgen_tool.measure.metrics import hand_hand_penetration
-    from cgen_tool.render.sequence_preview import posed_tracks
+    from cgen_tool.measure.touch import posed_tracks
 
     write_sequence(tmp_path / "pressed.npz", pressed_hands(7, 10.0, facing="backs"))
     model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")

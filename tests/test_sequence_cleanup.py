@@ -19,7 +19,8 @@ from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence, t
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.measure.metrics import hand_hand_penetration, keypoint_acceleration
-from cgen_tool.render.sequence_preview import CONTACT_COLORS, frame_meshes, posed_tracks
+from cgen_tool.measure.touch import posed_tracks
+from cgen_tool.render.sequence_preview import CONTACT_COLORS, frame_meshes
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +165,8 @@ def test_the_cli_cleans_up_and_draws_a_sequence(monkeypatch, capsys, tmp_path):
     write_sequence(tmp_path / "pressed.npz", pressed_hands(12, 20.0, curl=0.2))
     code, out, err = run_cli(monkeypatch, capsys, "sequence", str(tmp_path / "pressed.npz"), "--clean-up",
                              "--out", str(tmp_path / "clean.json"), "--sheet", str(tmp_path / "sheet.png"),
-                             "--gif", str(tmp_path / "clip.gif"))
+                             "--gif", str(tmp_path / "clip.gif"), "--stage", str(tmp_path / "clip.usda"),
+                             "--meshes", str(tmp_path / "meshes"))
     assert code == 0, err
     assert "clean-up over 12 two-hand frames" in out and "touching kept in" in out
     clean = read_sequence(tmp_path / "clean.json")
@@ -173,6 +175,22 @@ def test_the_cli_cleans_up_and_draws_a_sequence(monkeypatch, capsys, tmp_path):
         assert sheet.size == (4 * 320, 2 * (240 + 20))
     with Image.open(tmp_path / "clip.gif") as gif:
         assert gif.n_frames == 12 and gif.size == (320, 240)
+    meshes = sorted((tmp_path / "meshes").iterdir())
+    assert len(meshes) == 24 and meshes[0].name == "pressed_left_0000.obj" and "wrote 24 hand meshes" in out
+    # The stage's contact primvar: in every frame the cleaned hands' contact, nothing while apart.
+    from pxr import Usd, UsdGeom
+
+    from cgen_tool.measure.touch import sequence_contacts
+
+    expected = sequence_contacts(clean, hands_by_side(HandModel.builtin("right")))
+    stage = Usd.Stage.Open(str(tmp_path / "clip.usda"))
+    for side in ("right", "left"):
+        title = side.title()
+        contact = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(f"/Root/{title}Hand/{title}HandMesh")).GetPrimvar("contact")
+        assert contact.GetInterpolation() == UsdGeom.Tokens.vertex
+        for frame in range(12):
+            np.testing.assert_allclose(contact.Get(float(1 + frame)), expected[side][frame], atol=6e-4)
+        assert expected[side][0].max() == 0.0 and expected[side][6].max() > 0.5
 
 
 def test_touching_skin_is_drawn_in_its_hands_contact_colour(hand_for):

@@ -1,10 +1,9 @@
 """Pictures of a two-hand sequence: frames with both hands, where they touch coloured by hand.
 
 Every frame is seen from one camera that frames the hands over all the frames drawn, so a
-contact sheet or a GIF shows the motion, not a camera that follows it. A vertex touches
-when it lies within :data:`TOUCH_M` of the other hand's surface (or inside it); touching
-skin is drawn in its hand's contact colour, right red and left blue, as the contact sheets of
-generated pairs are.
+contact sheet or a GIF shows the motion, not a camera that follows it. Skin in contact with
+the other hand (:mod:`cgen_tool.measure.touch`) is drawn in its hand's contact colour, right
+red and left blue.
 """
 
 from __future__ import annotations
@@ -12,43 +11,24 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
-import torch
 
 from cgen_tool.core.sequence import TwoHandSequence
 from cgen_tool.hand.model import HandModel
-from cgen_tool.measure.metrics import signed_distances
+from cgen_tool.measure.touch import frame_contacts, posed_tracks
 from cgen_tool.render.scene import HAND_COLORS, RenderMesh, Scene, orbit_camera
 
-TOUCH_M = 0.002
 PREFERRED_VIEW = (30.0, 25.0)   # azimuth and elevation (degrees) of the previews' usual view
 CONTACT_COLORS = {"right": (0.85, 0.18, 0.12), "left": (0.12, 0.35, 0.88)}
-
-
-def posed_tracks(sequence: TwoHandSequence, hand_for: Callable[[str], HandModel]) -> dict[str, np.ndarray]:
-    """``{side: [F, V, 3]}`` each hand's skinned vertices over the frames (metres; rows of
-    frames where the hand is absent hold its rest pose and are never drawn)."""
-    out = {}
-    for side, track in sequence.tracks.items():
-        hand = hand_for(side)
-        t = lambda a: torch.as_tensor(np.asarray(a), dtype=hand.dtype)  # noqa: E731
-        with torch.no_grad():
-            out[side] = hand.skin(t(track.pose), t(track.shape), t(track.trans)).vertices.double().numpy()
-    return out
 
 
 def frame_meshes(sequence: TwoHandSequence, hand_for: Callable[[str], HandModel], posed: dict[str, np.ndarray],
                  frame: int) -> list[RenderMesh]:
     """The hands present at ``frame``, their touching skin in the contact colours."""
-    here = {side: posed[side][frame] for side, track in sequence.tracks.items() if track.present[frame]}
     meshes = []
-    for side, vertices in here.items():
-        faces = hand_for(side).faces.numpy()
-        colours = np.tile(HAND_COLORS[side], (len(vertices), 1))
-        for other, other_vertices in here.items():
-            if other != side:
-                distance = signed_distances(vertices, other_vertices, hand_for(other).faces.numpy())
-                colours[distance < TOUCH_M] = CONTACT_COLORS[side]
-        meshes.append(RenderMesh(vertices, faces, colors=colours))
+    for side, contact in frame_contacts(sequence, hand_for, posed, frame).items():
+        colours = np.tile(HAND_COLORS[side], (len(contact), 1))
+        colours[contact > 0] = CONTACT_COLORS[side]
+        meshes.append(RenderMesh(posed[side][frame], hand_for(side).faces.numpy(), colors=colours))
     return meshes
 
 

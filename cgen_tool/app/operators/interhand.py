@@ -36,10 +36,10 @@ def interhand_import(params: InterhandParams, ctx: Context) -> list[Path]:
                             log=ctx.log)
     written = [write_sequence(params.out, clip)]
     if params.stage is not None:
-        from exporters.usd import export_sequence_stage
+        from cgen_tool.app.operators.sequence import write_sequence_stage
 
-        written.append(export_sequence_stage(params.stage, clip, hand_for, params.export_preset,
-                                             provenance={"source": clip.source}))
+        written.append(write_sequence_stage(params.stage, clip, hand_for, params.export_preset, None,
+                                            {"source": clip.source}))
     for path in written:
         ctx.log(f"wrote {path} ({clip.frames} frames, hands: {', '.join(clip.tracks)})")
     return written

@@ -3,11 +3,17 @@ USD stage or its pictures."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cgen_tool.app.registry import Context, operator, param
 from cgen_tool.core.presets import preset_names
+
+if TYPE_CHECKING:
+    from cgen_tool.core.sequence import TwoHandSequence
+    from cgen_tool.hand.model import HandModel
 
 
 SHEET_FRAMES = 8
@@ -37,6 +43,9 @@ class SequenceParams:
     sheet: Path | None = param(None, "Write a contact sheet of frames spread over the sequence here (.png); "
                                      "where the hands touch is coloured, right red and left blue.")
     gif: Path | None = param(None, "Write the sequence as an animated GIF here (.gif).")
+    meshes: Path | None = param(None, "Write each hand's posed mesh in every frame into this folder "
+                                      "(<name>_<side>_<frame>.<format>).", dir_only=True)
+    mesh_format: str = param("obj", "Format of the --meshes files.", choices=("obj", "ply", "glb"))
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
     joint_names: str | None = param(None, lambda: f"Joint naming of the rigs ({', '.join(_naming_names())}).",
                                     choices=lambda: _naming_names())
@@ -62,8 +71,9 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     from cgen_tool.core.sequence import mirrored, read_sequence, retimed, trimmed, write_sequence
     from cgen_tool.hand.model import HandModel, hands_by_side
 
-    if params.out is None and params.stage is None and params.sheet is None and params.gif is None:
-        raise CgenError("nothing to write: give --out (a sequence file), --stage (a USD stage), --sheet or --gif")
+    if all(getattr(params, name) is None for name in ("out", "stage", "sheet", "gif", "meshes")):
+        raise CgenError("nothing to write: give --out (a sequence file), --stage (a USD stage), --sheet, --gif "
+                        "or --meshes")
     for option, path, suffix in (("--sheet", params.sheet, ".png"), ("--gif", params.gif, ".gif")):
         if path is not None and path.suffix.lower() != suffix:
             raise CgenError(f"{path}: {option} writes a {suffix} file")
@@ -97,11 +107,10 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     if params.out is not None:
         written.append(write_sequence(params.out, clip))
     if params.stage is not None:
-        from exporters.usd import export_sequence_stage
-
-        written.append(export_sequence_stage(params.stage, clip, hand_for, params.export_preset,
-                                             naming=params.joint_names,
-                                             provenance={"sequence": Path(params.sequence).name}))
+        written.append(write_sequence_stage(params.stage, clip, hand_for, params.export_preset, params.joint_names,
+                                            {"sequence": Path(params.sequence).name}))
+    if params.meshes is not None:
+        written += write_frame_meshes(params.meshes, Path(params.sequence).stem, clip, hand_for, params.mesh_format)
     if params.sheet is not None or params.gif is not None:
         from cgen_tool.render.scene import contact_sheet, write_gif, write_png
         from cgen_tool.render.sequence_preview import sequence_images, spread_frames
@@ -116,6 +125,38 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
             write_gif(params.gif, sequence_images(clip, hand_for, shown),
                       fps=min(MAX_GIF_FPS, clip.fps * len(shown) / clip.frames))
             written.append(params.gif)
-    for path in written:
+    shown = [p for p in written if params.meshes is None or p.parent != params.meshes]
+    for path in shown:
         ctx.log(f"wrote {path} ({clip.frames} frames at {clip.fps:g} fps; hands: {', '.join(clip.tracks)})")
+    if len(shown) < len(written):
+        ctx.log(f"wrote {len(written) - len(shown)} hand meshes to {params.meshes}")
+    return written
+
+
+def write_sequence_stage(path: Path, clip: TwoHandSequence, hand_for: Callable[[str], HandModel], preset: str,
+                         naming: str | None, provenance: dict) -> Path:
+    """The sequence's USD stage, each hand mesh's ``contact`` primvar where it touches the other."""
+    from cgen_tool.measure.touch import sequence_contacts
+    from exporters.usd import export_sequence_stage
+
+    return export_sequence_stage(path, clip, hand_for, preset, naming=naming, provenance=provenance,
+                                 contacts=sequence_contacts(clip, hand_for))
+
+
+def write_frame_meshes(folder: Path, name: str, clip: TwoHandSequence, hand_for: Callable[[str], HandModel],
+                       mesh_format: str) -> list[Path]:
+    """Each present hand's mesh in every frame, as ``folder/<name>_<side>_<frame>.<format>``."""
+    import numpy as np
+
+    from cgen_tool.measure.touch import posed_tracks
+    from exporters.mesh import write_mesh
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for side, vertices in posed_tracks(clip, hand_for).items():
+        faces = hand_for(side).faces.numpy()
+        for frame in np.flatnonzero(clip.tracks[side].present):
+            path = folder / f"{name}_{side}_{frame:04d}.{mesh_format}"
+            write_mesh(path, vertices[frame], faces)
+            written.append(path)
     return written
