@@ -9,9 +9,10 @@ else is refused with :class:`RefusedGlobal`.
 from __future__ import annotations
 
 import codecs
+import collections
 import pickle
 from collections.abc import Mapping
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -54,3 +55,30 @@ class RestrictedUnpickler(pickle.Unpickler):
         if found is None:
             raise RefusedGlobal(f"{module}.{name}")
         return found
+
+
+class ArrayUnpickler(RestrictedUnpickler):
+    """What object arrays in ``.npy`` files need: numpy's arrays and a few plain containers."""
+
+    allowed = {**DATA_GLOBALS, ("builtins", "bytearray"): bytearray, ("builtins", "complex"): complex,
+               ("builtins", "slice"): slice, ("collections", "OrderedDict"): collections.OrderedDict}
+
+
+def read_npy(handle: IO[bytes]) -> np.ndarray:
+    """One ``.npy`` stream as an array; an object array (a pickled dict, as datasets save
+    them with ``np.save``) is unpickled by :class:`ArrayUnpickler`. Raises :class:`RefusedGlobal`
+    for a pickle that names anything else, ``ValueError`` for a bad header."""
+    start = handle.tell() if handle.seekable() else None
+    version = np.lib.format.read_magic(handle)
+    if version == (1, 0):
+        _, _, dtype = np.lib.format.read_array_header_1_0(handle)
+    elif version in ((2, 0), (3, 0)):
+        _, _, dtype = np.lib.format.read_array_header_2_0(handle)
+    else:
+        raise ValueError(f"unsupported .npy version {version}")
+    if dtype.hasobject:
+        return np.asarray(ArrayUnpickler(handle, encoding="latin1").load())
+    if start is None:
+        raise ValueError("a numeric .npy stream must be seekable")
+    handle.seek(start)
+    return np.lib.format.read_array(handle, allow_pickle=False)

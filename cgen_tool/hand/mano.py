@@ -15,6 +15,8 @@ about y) into that convention. A pose written for MANO's own left model converts
 ``axis_angle -> LEFT_FILE_ROTATION @ axis_angle`` for each of the 16 joints and
 ``trans -> LEFT_FILE_ROTATION @ trans``. The zero pose is MANO's flat hand
 (``v_template``): poses from tools that add MANO's ``hands_mean`` need it added first.
+:func:`from_mano_layer` converts the values datasets store (InterHand2.6M's NeuralAnnot,
+ARCTIC: smplx's layer with ``flat_hand_mean=False``, world frame) into this model's.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import copyreg
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse
@@ -34,12 +36,19 @@ from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS, PART_NAMES
 from cgen_tool.hand.asset import HandAsset, LinearShapes
 from cgen_tool.core.safe_pickle import DATA_GLOBALS, RefusedGlobal, RestrictedUnpickler
 
+if TYPE_CHECKING:
+    from cgen_tool.hand.model import HandModel
+
 MANO_FILES = {"right": "MANO_RIGHT.pkl", "left": "MANO_LEFT.pkl"}
 MANO_VERTEX_COUNT = 778
 # Fingertip vertices of MANO's mesh, in keypoint order: thumb, index, middle, ring, pinky.
 MANO_TIP_VERTICES = (745, 317, 444, 556, 673)
 # Turns MANO_LEFT.pkl (right hand reflected along x) into the right hand reflected along z.
 LEFT_FILE_ROTATION = np.diag([-1.0, 1.0, -1.0])
+# Datasets' MANO trans is metres (a capture space spans a few): a median beyond this was millimetres.
+TRANS_MISREAD_ABOVE_M = 20.0
+# Reflecting a rotation along x turns its axis-angle (x, y, z) into (x, -y, -z): -diag(-1, 1, 1).
+_X_REFLECT = np.array([-1.0, 1.0, 1.0])
 LICENCE = (
     "MANO model data read from the user's own copy of MANO (mano.is.tue.mpg.de). MANO's "
     "licence applies and binds the user; it forbids redistribution, and cgen-tool ships "
@@ -357,6 +366,57 @@ def _build_asset(path: Path, side: str, m: dict[str, np.ndarray], provenance: st
         provenance=provenance,
         licence=LICENCE,
     )
+
+
+def read_hands_mean(mano_dir: Path, side: str) -> np.ndarray:
+    """``[45]`` MANO's mean finger pose for ``side``, in its own file's frame (axis-angle per
+    joint). Without MANO_LEFT.pkl the left one is the right one reflected along x, as MANO
+    made its left hand."""
+    path = Path(mano_dir) / MANO_FILES[side]
+    if side == "left" and not path.is_file():
+        return (read_hands_mean(mano_dir, "right").reshape(15, 3) * -_X_REFLECT).reshape(45)
+    data = _read_pickle(path)
+    try:
+        mean = _plain_array(data["hands_mean"]).astype(np.float64).reshape(45)
+    except KeyError:
+        raise CgenError(f"{path}: no hands_mean (MANO's mean finger pose); is it a MANO model file?") from None
+    except (TypeError, ValueError):
+        raise CgenError(f"{path}: hands_mean must hold 45 numbers") from None
+    if not np.isfinite(mean).all():
+        raise CgenError(f"{path}: hands_mean contains NaN or infinite values")
+    return mean
+
+
+def from_mano_layer(hand: HandModel, pose: np.ndarray, shape: np.ndarray, trans: np.ndarray,
+                    hands_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(pose [F, 48], trans [F, 3])`` for ``hand`` (a model of :func:`load_mano_asset`) from
+    parameters of MANO's own layer as datasets store them (smplx's MANO with
+    ``use_pca=False, flat_hand_mean=False``): the finger values are offsets from
+    ``hands_mean`` (:func:`read_hands_mean`), ``trans`` is added after skinning about the root
+    joint, and a left hand's values are for MANO_LEFT.pkl's frame.
+
+    A left hand here is MANO_LEFT.pkl turned by ``Q`` = :data:`LEFT_FILE_ROTATION`, with the world
+    left where it is: each finger rotation conjugates (axis-angle ``a -> Q a``), the root's
+    world rotation ``G`` becomes ``G Q`` (it is applied to rest points already turned by Q), and
+    the root joint ``J`` of the shape, which the rotation pivots about, moves to ``Q J``, so
+    ``trans -> trans + (Q - I) J_here`` keeps every vertex where MANO puts it.
+    """
+    import torch
+
+    from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+    pose = np.array(pose, np.float64, copy=True)
+    pose[:, 3:] += hands_mean
+    trans = np.asarray(trans, np.float64)
+    if hand.side == "right":
+        return pose, trans.copy()
+    q = np.diag(LEFT_FILE_ROTATION)
+    pose[:, 3:] = (pose[:, 3:].reshape(-1, 15, 3) * q).reshape(-1, 45)
+    root = axis_angle_to_matrix(torch.as_tensor(pose[:, :3])) @ torch.as_tensor(LEFT_FILE_ROTATION)
+    pose[:, :3] = matrix_to_axis_angle(root).numpy()
+    with torch.no_grad():
+        root_joint = hand.rest(torch.as_tensor(shape, dtype=hand.dtype), len(shape))[1][:, 0].double().numpy()
+    return pose, trans + root_joint * (q - 1.0)
 
 
 def load_mano_asset(mano_dir: Path, side: str) -> HandAsset:

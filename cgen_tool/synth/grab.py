@@ -66,7 +66,6 @@ an unpickler that resolves only numpy's array classes, so a file can run no code
 
 from __future__ import annotations
 
-import collections
 import json
 import time
 import zipfile
@@ -80,7 +79,7 @@ from scipy.spatial.transform import Rotation
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.hand.asset import HandAsset
-from cgen_tool.core.safe_pickle import DATA_GLOBALS, RefusedGlobal, RestrictedUnpickler
+from cgen_tool.core.safe_pickle import RefusedGlobal, read_npy
 
 RIGHT_HAND_CONTACT_IDS = np.array([22, *range(41, 56)])
 SUMMARY = "grab_import.json"
@@ -95,13 +94,6 @@ _REQUIRED = {
 
 
 # -- reading sequence files without running code -------------------------------------------
-class _ArrayUnpickler(RestrictedUnpickler):
-    """Resolves numpy's array reconstruction and a few plain containers, nothing else."""
-
-    allowed = {**DATA_GLOBALS, ("builtins", "bytearray"): bytearray, ("builtins", "complex"): complex,
-               ("builtins", "slice"): slice, ("collections", "OrderedDict"): collections.OrderedDict}
-
-
 def read_npz(path: Path) -> dict[str, Any]:
     """All entries of an ``.npz``, 0-d arrays unwrapped (``.item()``), object arrays unpickled safely."""
     out: dict[str, Any] = {}
@@ -111,20 +103,7 @@ def read_npz(path: Path) -> dict[str, Any]:
                 if not member.endswith(".npy"):
                     continue
                 with archive.open(member) as handle:
-                    version = np.lib.format.read_magic(handle)
-                    if version == (1, 0):
-                        _, _, dtype = np.lib.format.read_array_header_1_0(handle)
-                    elif version == (2, 0):
-                        _, _, dtype = np.lib.format.read_array_header_2_0(handle)
-                    else:
-                        raise ValueError(f"unsupported .npy version {version} in {member}")
-                    if dtype.hasobject:
-                        array = _ArrayUnpickler(handle, encoding="latin1").load()
-                    else:
-                        array = None
-                if array is None:
-                    with archive.open(member) as handle:
-                        array = np.lib.format.read_array(handle, allow_pickle=False)
+                    array = read_npy(handle)
                 array = np.asarray(array)
                 out[member[:-4]] = array.item() if array.ndim == 0 else array
     except RefusedGlobal as exc:

@@ -25,6 +25,7 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.presets import read_json
 from cgen_tool.core.sequence import HandTrack, TwoHandSequence
 from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.mano import TRANS_MISREAD_ABOVE_M
 
 # MANO keypoint k (16 joints, then the thumb, index, middle, ring, pinky tips) <- InterHand joint.
 INTERHAND_TO_MANO = (20, 7, 6, 5, 11, 10, 9, 19, 18, 17, 15, 14, 13, 3, 2, 1, 0, 4, 8, 12, 16)
@@ -34,6 +35,7 @@ RELEASE_FPS = 30.0
 MM_TO_M = 1e-3
 # A hand spans about 180 mm: coordinates all within this many units are metres read as millimetres.
 METRES_MISREAD_BELOW = 5.0
+
 
 
 def _file(annot_dir: Path, split: str, kind: str) -> Path:
@@ -89,8 +91,9 @@ def read_joints(annot_dir: Path, split: str, capture: str, frames: tuple[int | N
     return np.array(chosen), coordinates * MM_TO_M, valid
 
 
-def to_camera(annot_dir: Path, split: str, capture: str, camera: str, points: np.ndarray) -> np.ndarray:
-    """World points ``[..., 3]`` (metres) in camera ``camera``'s frame: ``R (X - campos)``."""
+def camera_pose(annot_dir: Path, split: str, capture: str, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(rotation [3, 3], position [3] metres)`` of camera ``camera``: world -> camera is
+    ``X_cam = rotation (X - position)``."""
     path = _file(annot_dir, split, "camera")
     cameras = read_json(path, "InterHand camera").get(str(capture))
     try:
@@ -98,6 +101,14 @@ def to_camera(annot_dir: Path, split: str, capture: str, camera: str, points: np
         position = np.asarray(cameras["campos"][str(camera)], np.float64).reshape(3) * MM_TO_M
     except (KeyError, TypeError, ValueError):
         raise CgenError(f"{path}: no camera {camera} for capture {capture}") from None
+    if not (np.isfinite(rotation).all() and np.isfinite(position).all()):
+        raise CgenError(f"{path}: camera {camera} of capture {capture} holds NaN or infinite values")
+    return rotation, position
+
+
+def to_camera(annot_dir: Path, split: str, capture: str, camera: str, points: np.ndarray) -> np.ndarray:
+    """World points ``[..., 3]`` (metres) in camera ``camera``'s frame: ``R (X - campos)``."""
+    rotation, position = camera_pose(annot_dir, split, capture, camera)
     return (points - position) @ rotation.T
 
 
@@ -131,3 +142,78 @@ def import_interhand(annot_dir: Path, split: str, capture: str, hand_for: Callab
     frame_of = f"frames {indices[0]}-{indices[-1]}"
     return TwoHandSequence(RELEASE_FPS, tracks, f"InterHand2.6M {split} capture {capture} {frame_of}"
                            + (f" camera {camera}" if camera is not None else ""))
+
+
+def read_mano_fits(annot_dir: Path, split: str, capture: str, frames: tuple[int | None, int | None] = (None, None)
+                   ) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]]:
+    """``(frame indices [F], {side: (pose [F, 48], shape [F, 10], trans [F, 3], present [F])})``
+    of one capture's ``MANO_NeuralAnnot.json``: MANO's own layer values, a ``null`` hand absent."""
+    path = _file(annot_dir, split, "MANO_NeuralAnnot")
+    records = _capture(path, str(capture))
+    if not isinstance(records, dict):
+        raise CgenError(f"{path}: capture {capture} must map frame indices to MANO fits")
+    start, stop = frames
+    chosen = sorted(int(k) for k in records if str(k).lstrip("-").isdigit()
+                    and (start is None or int(k) >= start) and (stop is None or int(k) < stop))
+    if not chosen:
+        raise CgenError(f"{path}: capture {capture} has no frame in {start}:{stop}")
+    out = {}
+    for side in HAND_OFFSET:
+        pose, shape, trans = np.zeros((len(chosen), 48)), np.zeros((len(chosen), 10)), np.zeros((len(chosen), 3))
+        present = np.zeros(len(chosen), bool)
+        for row, index in enumerate(chosen):
+            record = records[str(index)]
+            fit = record.get(side) if isinstance(record, dict) else None
+            if fit is None:
+                continue
+            try:
+                pose[row], shape[row], trans[row] = (np.asarray(fit[key], np.float64).reshape(size)
+                                                     for key, size in (("pose", 48), ("shape", 10), ("trans", 3)))
+            except (KeyError, TypeError, ValueError):
+                raise CgenError(f"{path}: capture {capture} frame {index} {side}: needs pose (48 values), shape (10) "
+                                "and trans (3), or null") from None
+            if not all(np.isfinite(a[row]).all() for a in (pose, shape, trans)):
+                raise CgenError(f"{path}: capture {capture} frame {index} {side}: NaN or infinite values")
+            present[row] = True
+        if present.any():
+            if np.median(np.abs(trans[present])) > TRANS_MISREAD_ABOVE_M:
+                raise CgenError(f"{path}: the {side} hand's trans lies {np.median(np.abs(trans[present])):.0f} units "
+                                "from the origin: it looks like millimetres, but NeuralAnnot's trans is in metres")
+            out[side] = (pose, shape, trans, present)
+    return np.array(chosen), out
+
+
+def import_interhand_mano(annot_dir: Path, split: str, capture: str, hand_for: Callable[[str], HandModel],
+                          mano_dir: Path, frames: tuple[int | None, int | None] = (None, None),
+                          camera: str | None = None, log: Callable[[str], None] = lambda _: None) -> TwoHandSequence:
+    """One capture's NeuralAnnot MANO fits applied exactly with the user's MANO (``hand_for``
+    gives its models; ``mano_dir`` their files, for ``hands_mean``): see
+    :func:`~cgen_tool.hand.mano.from_mano_layer`. World frame, or camera ``camera``'s: there
+    the root's rotation is turned and its joint moved as every vertex is, ``R (X - campos)``."""
+    import torch
+
+    from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+    from cgen_tool.hand.mano import from_mano_layer, read_hands_mean
+
+    indices, fits = read_mano_fits(annot_dir, split, capture, frames)
+    if not fits:
+        raise CgenError(f"capture {capture}: every hand is null in the MANO fits of frames {indices[0]}-{indices[-1]}")
+    view = camera_pose(annot_dir, split, capture, camera) if camera is not None else None
+    tracks = {}
+    for side, (mano_pose, shape, mano_trans, present) in fits.items():
+        hand = hand_for(side)
+        pose, trans = np.zeros_like(mano_pose), np.zeros_like(mano_trans)
+        pose[present], trans[present] = from_mano_layer(hand, mano_pose[present], shape[present], mano_trans[present],
+                                                        read_hands_mean(mano_dir, side))
+        if view is not None:
+            rotation, position = view
+            with torch.no_grad():
+                root = hand.rest(torch.as_tensor(shape, dtype=hand.dtype), len(shape))[1][:, 0].double().numpy()
+            turned = torch.as_tensor(rotation) @ axis_angle_to_matrix(torch.as_tensor(pose[:, :3]))
+            pose[:, :3] = matrix_to_axis_angle(turned).numpy()
+            trans = (root + trans - position) @ rotation.T - root
+        tracks[side] = HandTrack(np.where(present[:, None], pose, 0.0), np.where(present[:, None], shape, 0.0),
+                                 np.where(present[:, None], trans, 0.0), present, hand.asset.name)
+        log(f"{side} hand: {int(present.sum())} of {len(indices)} frames (MANO fits)")
+    return TwoHandSequence(RELEASE_FPS, tracks, f"InterHand2.6M {split} capture {capture} frames "
+                           f"{indices[0]}-{indices[-1]}, MANO fits" + (f" camera {camera}" if camera else ""))

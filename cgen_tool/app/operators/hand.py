@@ -11,6 +11,8 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.presets import preset_names
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import numpy as np
 
     from cgen_tool.hand.model import HandModel, HandPose
@@ -37,6 +39,25 @@ def make_hand(side: str = "right", kind: str = "builtin", mano_dir: Path | None 
 
         return HandModel(load_mano_asset(Path(mano_dir), side))
     raise CgenError(f"unknown hand '{kind}' (known: builtin, mano)")
+
+
+def sequence_hands(kinds: set[str], mano_dir: Path | None, where: str) -> Callable[[str], HandModel]:
+    """``hand_for(side)`` for a sequence whose tracks are posed for the hands named in ``kinds``
+    (``builtin`` or ``mano``, the tracks' ``hand``); each model made once, when first asked for."""
+    if len(kinds) != 1:
+        raise CgenError(f"{where}: its hands are posed for different models ({', '.join(sorted(kinds))})")
+    kind = kinds.pop()
+    if kind == "mano" and mano_dir is None:
+        raise CgenError(f"{where}: its hands are posed for MANO; pass --mano-dir, the folder holding "
+                        "MANO_RIGHT.pkl / MANO_LEFT.pkl")
+    made: dict[str, HandModel] = {}
+
+    def hand_for(side: str) -> HandModel:
+        if side not in made:
+            made[side] = make_hand(side, kind, mano_dir)
+        return made[side]
+
+    return hand_for
 
 
 def pose_hand(hand: HandModel, pose: str, shape: str = "average") -> HandPose:

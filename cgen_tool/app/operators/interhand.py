@@ -1,4 +1,5 @@
-"""``interhand-import``: an InterHand2.6M capture's 3D joints as a two-hand sequence (no MANO needed)."""
+"""``interhand-import`` (an InterHand2.6M capture, with or without MANO) and ``arctic-import``
+(an ARCTIC sequence, with MANO): two-hand sequences from datasets."""
 
 from __future__ import annotations
 
@@ -16,28 +17,71 @@ class InterhandParams:
     frames: str | None = param(None, "Frame indices A:B (A <= index < B; A: or :B for open ends).")
     camera: str | None = param(None, "Express the hands in this camera's frame instead of the world's.")
     out: Path = param(help="The sequence file to write (.json or .npz).")
+    mano_dir: Path | None = param(None, "Your MANO folder (MANO_RIGHT.pkl / MANO_LEFT.pkl): apply the capture's "
+                                        "MANO_NeuralAnnot fits exactly with MANO instead of fitting the built-in "
+                                        "hand to the joints.")
     stage: Path | None = param(None, "Also write the sequence as a USD stage (.usda or .usdc).")
     export_preset: str = param("blender", "USD target of --stage.")
 
 
 @operator("interhand-import", InterhandParams)
 def interhand_import(params: InterhandParams, ctx: Context) -> list[Path]:
-    """Import one InterHand2.6M capture from its joint_3d.json: the built-in hand is fitted to
-    each hand's 21 joints (the subject's shape from its bone lengths, then every frame, inside
-    the joint limits), giving a two-hand sequence file and optionally its USD stage."""
+    """Import one InterHand2.6M capture as a two-hand sequence file, and optionally its USD stage.
+    Without MANO, the built-in hand is fitted to each hand's 21 joints of joint_3d.json (the
+    subject's shape from its bone lengths, then every frame, inside the joint limits); with
+    --mano-dir, the MANO_NeuralAnnot fits are applied with your MANO as the dataset made them."""
+    from cgen_tool.app.operators.hand import sequence_hands
     from cgen_tool.app.operators.sequence import frame_range
     from cgen_tool.core.sequence import write_sequence
-    from cgen_tool.hand.model import HandModel, hands_by_side
-    from cgen_tool.synth.interhand import import_interhand
+    from cgen_tool.synth.interhand import import_interhand, import_interhand_mano
 
     frames = frame_range(params.frames) if params.frames is not None else (None, None)
-    hand_for = hands_by_side(HandModel.builtin("right"))
-    clip = import_interhand(params.annot_dir, params.split, params.capture, hand_for, frames, params.camera,
-                            log=ctx.log)
+    if params.mano_dir is None:
+        hand_for = sequence_hands({"builtin"}, None, str(params.annot_dir))
+        clip = import_interhand(params.annot_dir, params.split, params.capture, hand_for, frames, params.camera,
+                                log=ctx.log)
+    else:
+        hand_for = sequence_hands({"mano"}, params.mano_dir, str(params.annot_dir))
+        clip = import_interhand_mano(params.annot_dir, params.split, params.capture, hand_for, params.mano_dir,
+                                     frames, params.camera, log=ctx.log)
     written = [write_sequence(params.out, clip)]
     if params.stage is not None:
         from cgen_tool.app.operators.sequence import write_sequence_stage
 
+        written.append(write_sequence_stage(params.stage, clip, hand_for, params.export_preset, None,
+                                            {"source": clip.source}))
+    for path in written:
+        ctx.log(f"wrote {path} ({clip.frames} frames, hands: {', '.join(clip.tracks)})")
+    return written
+
+
+@dataclass(kw_only=True)
+class ArcticParams:
+    mano_file: Path = param(help="An ARCTIC sequence's MANO fits: raw_seqs/sNN/<sequence>.mano.npy.", argument=True)
+    mano_dir: Path = param(help="Your MANO folder (MANO_RIGHT.pkl / MANO_LEFT.pkl).")
+    fps: float = param(30.0, "The sequence's frame rate.", minimum=1.0, maximum=1000.0)
+    frames: str | None = param(None, "Keep frames A:B (Python slice rules).")
+    out: Path = param(help="The sequence file to write (.json or .npz).")
+    stage: Path | None = param(None, "Also write the sequence as a USD stage (.usda or .usdc).")
+    export_preset: str = param("blender", "USD target of --stage.")
+
+
+@operator("arctic-import", ArcticParams)
+def arctic_import(params: ArcticParams, ctx: Context) -> list[Path]:
+    """Import an ARCTIC sequence's two hands from its .mano.npy, applied exactly with your MANO
+    (finger values as offsets from hands_mean, world frame, metres), as a two-hand sequence file
+    and optionally its USD stage."""
+    from cgen_tool.app.operators.hand import sequence_hands
+    from cgen_tool.app.operators.sequence import frame_range, write_sequence_stage
+    from cgen_tool.core.sequence import trimmed, write_sequence
+    from cgen_tool.synth.arctic import import_arctic
+
+    hand_for = sequence_hands({"mano"}, params.mano_dir, str(params.mano_file))
+    clip = import_arctic(params.mano_file, hand_for, params.mano_dir, params.fps, log=ctx.log)
+    if params.frames is not None:
+        clip = trimmed(clip, *frame_range(params.frames))
+    written = [write_sequence(params.out, clip)]
+    if params.stage is not None:
         written.append(write_sequence_stage(params.stage, clip, hand_for, params.export_preset, None,
                                             {"source": clip.source}))
     for path in written:

@@ -46,6 +46,8 @@ class SequenceParams:
     meshes: Path | None = param(None, "Write each hand's posed mesh in every frame into this folder "
                                       "(<name>_<side>_<frame>.<format>).", dir_only=True)
     mesh_format: str = param("obj", "Format of the --meshes files.", choices=("obj", "ply", "glb"))
+    mano_dir: Path | None = param(None, "Your MANO folder, for a sequence posed for MANO hands "
+                                        "(interhand-import --mano-dir).")
     export_preset: str = param("blender", lambda: f"USD target ({', '.join(preset_names('export'))}).")
     joint_names: str | None = param(None, lambda: f"Joint naming of the rigs ({', '.join(_naming_names())}).",
                                     choices=lambda: _naming_names())
@@ -68,8 +70,8 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     """Edit a two-hand sequence (keep a frame range, retime it, mirror it) and write the result as a
     sequence file and/or a USD stage with both hands rigged and animated."""
     from cgen_tool.core.errors import CgenError
+    from cgen_tool.app.operators.hand import sequence_hands
     from cgen_tool.core.sequence import mirrored, read_sequence, retimed, trimmed, write_sequence
-    from cgen_tool.hand.model import HandModel, hands_by_side
 
     if all(getattr(params, name) is None for name in ("out", "stage", "sheet", "gif", "meshes")):
         raise CgenError("nothing to write: give --out (a sequence file), --stage (a USD stage), --sheet, --gif "
@@ -84,7 +86,7 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
         clip = retimed(clip, params.fps)
     if params.mirror:
         clip = mirrored(clip)
-    hand_for = hands_by_side(HandModel.builtin("right"))
+    hand_for = sequence_hands({t.hand for t in clip.tracks.values()}, params.mano_dir, str(params.sequence))
     if params.clean_up:
         from cgen_tool.contact.sequence_cleanup import CleanUpSettings, clean_up_sequence
 
