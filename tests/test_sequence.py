@@ -89,7 +89,11 @@ def _skinned(stage: Usd.Stage, side: str, time: float) -> np.ndarray:
 
 
 def test_the_sequence_stage_validates_and_skins_both_hands_frame_by_frame(tmp_path, sequence, hands):
-    path = export_sequence_stage(tmp_path / "clip.usda", sequence, hands, "houdini", naming="mixamo")
+    from cgen_tool.measure.touch import sequence_contacts
+
+    contacts = sequence_contacts(sequence, hands.__getitem__)
+    path = export_sequence_stage(tmp_path / "clip.usda", sequence, hands, "houdini", naming="mixamo",
+                                 contacts=contacts)
     stage = Usd.Stage.Open(str(path))
     validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
     errors = [r.GetMessage() for r in UsdValidation.ValidationContext(validators).Validate(stage)
@@ -106,6 +110,9 @@ def test_the_sequence_stage_validates_and_skins_both_hands_frame_by_frame(tmp_pa
     left = UsdGeom.Imageable(stage.GetPrimAtPath("/Root/LeftHand"))
     assert [left.ComputeVisibility(1 + k) for k in (3, 4, 6, 7)] == ["inherited", "invisible", "invisible", "inherited"]
     assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Root/RightHand/RightSkeleton")).GetJointNamesAttr().Get()[0] == "RightHand"
+    contact = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/Root/RightHand/RightHandMesh")).GetPrimvar("contact")
+    for k in (0, FRAMES // 2, FRAMES - 1):
+        np.testing.assert_allclose(contact.Get(1 + k), contacts["right"][k], atol=6e-4)
 
 
 def test_trim_and_mirror(sequence, hands):
