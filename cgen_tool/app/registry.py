@@ -25,7 +25,7 @@ from cgen_tool.core.errors import CgenError
 OPERATOR_GROUP = "cgen_tool.operators"
 # The built-in operators' modules, in the order `cgen-tool --help` lists them.
 BUILTIN_MODULES = ("hand", "generate", "evaluate", "demo", "objects", "synth", "maps", "train",
-                   "grab_import", "sequence", "interhand", "edit", "desktop")
+                   "grab_import", "sequence", "interhand", "hand_on_hand", "edit", "desktop")
 
 
 def param(default: Any = dataclasses.MISSING, help: str = "", *, flags: Sequence[str] = (),

@@ -69,6 +69,7 @@ class SolverPreset:
     w_regular: float = 0.01
     w_self: float = 3.0
     w_object: float = 3.0
+    object_depth_m: float = OBJECT_DEPTH_ALLOWED   # how far the skin may press into what it holds
 
     def __post_init__(self):
         if not 0 <= self.start_steps <= self.global_steps:
@@ -338,7 +339,7 @@ class ContactSolver:
                 # skipped pairs hold the sphere bound, which may be negative: count looked-up ones only
                 terms["self"] = (torch.relu(-sdf[:, m + p:]) * (self_cut == 0)).sum((1, 2))
             if object_sdf is not None:
-                terms["object"] = torch.relu(-object_sdf(posed.vertices[:, self_idx]) - OBJECT_DEPTH_ALLOWED).sum(1)
+                terms["object"] = torch.relu(-object_sdf(posed.vertices[:, self_idx]) - preset.object_depth_m).sum(1)
             return terms
 
         def total(terms: dict[str, torch.Tensor]) -> torch.Tensor:

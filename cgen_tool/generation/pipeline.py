@@ -31,7 +31,7 @@ from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
 from cgen_tool.generation.selection import holds_region, keep_holding, rescore
-from cgen_tool.contact.solver import ContactSolver
+from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
 POINTS = 2048
@@ -53,6 +53,7 @@ class GenerateRequest:
     preset: str = "balanced"
     candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
     region: str | None = None   # "grasp here": ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 in the asset's units and axes
+    object_depth_m: float | None = None   # the solver preset's depth into the object, changed (skin on skin: less)
 
 
 def default_model_path() -> Path:
@@ -106,7 +107,7 @@ def _solve_share(solve: Callable[[list[ContactMaps]], list[Grasp]], maps: list[C
     return solve(maps)
 
 
-def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, preset: str, seed: int,
+def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, preset: SolverPreset | str, seed: int,
                 object_sdf: ObjectSDF | None = None, processes: int | None = None) -> list[Grasp]:
     """``solver.solve(maps, side, preset, seed, object_sdf)`` with the maps shared out over
     forked workers (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
@@ -147,6 +148,9 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     sides = [request.side] * n if request.side != "both" else alternate[:n]
     wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
     object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
+    solver_preset = load_solver_preset(request.preset)
+    if request.object_depth_m is not None:
+        solver_preset = dataclasses.replace(solver_preset, object_depth_m=request.object_depth_m)
     hand_for = hand_for or hands_by_side(solver.hand)
     solved: dict[str, list[Grasp]] = {side: [] for side in set(sides)}
     # Without a region, one round. With one, rounds of fresh samples until every side has as
@@ -161,7 +165,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         for side in solved:
             chosen = [m for m, s in zip(maps, sides) if s == side]
             on_step(f"solving {len(chosen)} {side} hands")
-            fresh = solve_split(solver, chosen, side, request.preset, seed, object_sdf)
+            fresh = solve_split(solver, chosen, side, solver_preset, seed, object_sdf)
             for g in fresh:  # back to the object's own frame
                 g.trans = g.trans + centre
                 g.maps.points = g.maps.points + centre

@@ -11,6 +11,7 @@ from cgen_tool.core.presets import preset_names
 
 if TYPE_CHECKING:
     from cgen_tool.app.batch import BatchSummary
+    from cgen_tool.core.types import ObjectMesh
     from cgen_tool.generation.pipeline import GenerateRequest
     from cgen_tool.results.folder import ExportOptions
 
@@ -145,42 +146,62 @@ class GenerateResult:
 def generate(params: GenerateParams, ctx: Context) -> GenerateResult:
     """Generate grasps for one object (OBJ, PLY, STL, OFF, GLB/GLTF or USD) and write a USD
     stage, meshes, parameters and previews under OUT/<object name>/."""
-    from cgen_tool.core.atomic import check_writable_dir, ensure_writable_dir
-    from cgen_tool.core.lock import output_lock
-    from cgen_tool.generation.pipeline import Generator, generation_steps
     from cgen_tool.objects.loading import load_object
+    from cgen_tool.results.folder import output_name
+
+    check_generation(params, params.out, ctx)
+    loaded = load_object(params.object, units=params.units, up=params.up)
+    return generate_into(params.out, output_name(params.object), loaded.mesh, loaded.note, params, ctx,
+                         what=str(params.object))
+
+
+def check_generation(params: GenerationParams, out_dir: Path, ctx: Context) -> None:
+    """What is refused before anything is read or loaded: the export options, a malformed
+    region, an output folder that cannot be written; warns of a scale Blender misreads."""
+    from cgen_tool.core.atomic import check_writable_dir
     from cgen_tool.generation.region import parse_region
-    from cgen_tool.results.folder import check_options, check_replaceable, output_name, write_object_results
+    from cgen_tool.results.folder import check_options
 
     options = params.export_options()
     check_options(options)
     _warn_units(options, ctx)
     if params.region is not None:
-        parse_region(params.region)   # a malformed region fails before the model loads
-    name = output_name(params.object)
-    check_writable_dir(params.out)
-    loaded = load_object(params.object, units=params.units, up=params.up)
+        parse_region(params.region)
+    check_writable_dir(out_dir)
+
+
+def generate_into(out_dir: Path, name: str, mesh: ObjectMesh, note: str, params: GenerationParams, ctx: Context,
+                  what: str) -> GenerateResult:
+    """Generate on ``mesh`` and write ``out_dir/name/`` (after :func:`check_generation`): the
+    ``generate`` operator once the object is read, shared with ``hand-on-hand`` (whose object
+    is a posed hand). ``what`` names the input in warnings."""
+    from cgen_tool.core.atomic import ensure_writable_dir
+    from cgen_tool.core.lock import output_lock
+    from cgen_tool.generation.pipeline import Generator, generation_steps
+    from cgen_tool.results.folder import check_replaceable, write_object_results
+
+    options = params.export_options()
     generate = Generator.load(params.model)
-    out = ensure_writable_dir(params.out)
+    out = ensure_writable_dir(out_dir)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
         check_replaceable(out / name)
         # notes and the bar once the output is ours: a run refused at the door prints its line alone
-        if loaded.note:
-            ctx.warn(f"{params.object}: {loaded.note}")
+        if note:
+            ctx.warn(f"{what}: {note}")
         bar = ctx.progress(total=generation_steps(params.request()) + 1, desc="generate", unit="step")
 
-        def step(what: str) -> None:
+        def step(text: str) -> None:
             ctx.cancel.raise_if_cancelled()
             bar.update(1)
-            bar.set_postfix_str(what)
+            bar.set_postfix_str(text)
 
         try:
-            grasps = generate(loaded.mesh, params.request(), on_step=step)
+            grasps = generate(mesh, params.request(), on_step=step)
             step("writing the results folder")
             if len(grasps) < params.samples:
-                ctx.warn(f"{params.object}: {len(grasps)} of {params.samples} samples hold the object by the "
+                ctx.warn(f"{what}: {len(grasps)} of {params.samples} samples hold the object by the "
                          "region; raise --candidates for more")
-            folder = write_object_results(out, name, loaded.mesh, grasps, generate.hand_for, options)
+            folder = write_object_results(out, name, mesh, grasps, generate.hand_for, options)
             bar.update(max(0, bar.total - bar.n))
         finally:
             bar.close()
