@@ -19,7 +19,6 @@ mean keypoint acceleration (m/s²).
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
@@ -31,12 +30,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from two_hand_clips import pressed_hands  # noqa: E402
+from two_hand_clips import pressed_hands, write_interhand_joints  # noqa: E402
 
 from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence  # noqa: E402
 from cgen_tool.hand.model import HandModel, hands_by_side  # noqa: E402
 from cgen_tool.measure.metrics import hand_hand_penetration, keypoint_acceleration  # noqa: E402
-from cgen_tool.synth.interhand import HAND_OFFSET, INTERHAND_TO_MANO  # noqa: E402
 
 TARGET_S = 120.0
 
@@ -58,21 +56,6 @@ def posed(clip: TwoHandSequence, hand_for) -> dict[str, tuple[np.ndarray, np.nda
             p = hand.skin(t(track.pose), t(track.shape), t(track.trans))
         out[side] = (p.vertices.double().numpy(), p.keypoints.double().numpy())
     return out
-
-
-def write_capture(clip: TwoHandSequence, hand_for, annotations: Path) -> None:
-    """The clip's joints as ``val/InterHand2.6M_val_joint_3d.json`` (capture 0, millimetres)."""
-    keypoints = {side: kp for side, (_, kp) in posed(clip, hand_for).items()}
-    order = np.array(INTERHAND_TO_MANO)
-    frames = {}
-    for f in range(clip.frames):
-        world = np.zeros((42, 3))
-        for side, offset in HAND_OFFSET.items():
-            world[offset + order] = keypoints[side][f] * 1000.0
-        frames[str(f)] = {"world_coord": world.round(3).tolist(), "joint_valid": [[1]] * 42,
-                          "hand_type": "interacting", "hand_type_valid": 1}
-    (annotations / "val").mkdir(parents=True, exist_ok=True)
-    (annotations / "val" / "InterHand2.6M_val_joint_3d.json").write_text(json.dumps({"0": frames}))
 
 
 def timed(*args: str) -> float:
@@ -105,7 +88,7 @@ def main() -> None:
     clip = joined([pressed_hands(third, 10.0, facing="backs", seed=1),
                    pressed_hands(third, 12.0, curl=0.4, seed=2),
                    pressed_hands(args.frames - 2 * third, 20.0, curl=0.2, twist_deg=-8.0, seed=3)])
-    write_capture(clip, hand_for, args.work / "annotations")
+    write_interhand_joints(clip, hand_for, args.work / "annotations")
 
     w = args.work
     t_import = timed("interhand-import", str(w / "annotations"), "--split", "val", "--capture", "0",

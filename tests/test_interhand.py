@@ -104,3 +104,31 @@ def test_bad_annotations_are_one_line_errors(monkeypatch, capsys, tmp_path, capt
                            str(tmp_path / "x.json"))
     assert_one_line_error(code, err, "look like metres")
     assert not (tmp_path / "x.json").exists()
+
+
+def test_touching_frames_become_a_grasp_dataset_that_maps_reads(monkeypatch, capsys, tmp_path):
+    """--as-dataset: each touching frame gives two objects (each hand the other's), and `maps`
+    turns them into contact maps that are in contact where the holding hand touches."""
+    from two_hand_clips import pressed_hands, write_interhand_joints
+
+    from cgen_tool.hand.model import hands_by_side
+    from cgen_tool.learn.maps_build import read_object_grasps
+
+    write_interhand_joints(pressed_hands(9, 6.0, facing="backs"), hands_by_side(HandModel.builtin("right")),
+                           tmp_path / "annotations")
+    code, out, err = run_cli(monkeypatch, capsys, "interhand-import", str(tmp_path / "annotations"), "--capture", "0",
+                             "--out", str(tmp_path / "clip.npz"), "--as-dataset", str(tmp_path / "data"),
+                             "--dataset-every", "2")
+    assert code == 0, err
+    objects = list(read_object_grasps(tmp_path / "data"))
+    touching = int(out.split(" of ")[-1].split(" frames where")[0])
+    assert touching >= 3 and len(objects) == 2 * len(range(0, touching, 2)), out
+    assert {name.rsplit("_", 2)[-2] for name, *_ in objects} == {"left", "right"}
+    for name, points, normals, params in objects:
+        assert points.shape == (2048, 3) and params.shape == (1, 48 + 6 + 3)
+        assert np.abs(0.5 * (points.min(0) + points.max(0))).max() < 0.01      # centred on the object hand
+    code, _, err = run_cli(monkeypatch, capsys, "maps", str(tmp_path / "data"), "--out", str(tmp_path / "maps.npz"))
+    assert code == 0, err
+    with np.load(tmp_path / "maps.npz") as cache:
+        contact = cache["contact"]
+        assert len(contact) == len(objects) and (contact.max(1) > 0.5).all()

@@ -60,3 +60,30 @@ def pressed_hands(frames: int = 30, press_mm: float = 6.0, twist_deg: float = 12
     wrist = right.mirrored().rest_joints[0].double().numpy()
     return TwoHandSequence(fps, {"right": one.tracks["right"], "left": _rotated(left, twist, centre, wrist)},
                            "test: pressed hands")
+
+
+def write_interhand_joints(clip: TwoHandSequence, hand_for, annotations, capture: str = "0") -> None:
+    """The clip's 42 joints a frame as ``val/InterHand2.6M_val_joint_3d.json`` (millimetres,
+    InterHand's joint order), as capture ``capture``."""
+    import json
+    from pathlib import Path
+
+    from cgen_tool.synth.interhand import HAND_OFFSET, INTERHAND_TO_MANO
+
+    keypoints = {}
+    for side, track in clip.tracks.items():
+        hand = hand_for(side)
+        t = lambda a: torch.as_tensor(a, dtype=hand.dtype)  # noqa: E731
+        with torch.no_grad():
+            keypoints[side] = hand.skin(t(track.pose), t(track.shape), t(track.trans)).keypoints.double().numpy()
+    order = np.array(INTERHAND_TO_MANO)
+    frames = {}
+    for f in range(clip.frames):
+        world = np.zeros((42, 3))
+        for side, offset in HAND_OFFSET.items():
+            world[offset + order] = keypoints[side][f] * 1000.0
+        frames[str(f)] = {"world_coord": world.round(3).tolist(), "joint_valid": [[1]] * 42,
+                          "hand_type": "interacting", "hand_type_valid": 1}
+    folder = Path(annotations) / "val"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "InterHand2.6M_val_joint_3d.json").write_text(json.dumps({capture: frames}))

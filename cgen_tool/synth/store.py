@@ -123,9 +123,10 @@ def object_seed(seed: int, name: str) -> int:
 
 
 def write_object(out_dir: Path, spec: dict[str, Any], mesh: ObjectMesh, own_seed: int, params: np.ndarray,
-                 templates: list[str], scores: np.ndarray) -> Path:
+                 templates: list[str], scores: np.ndarray, hand: str = "builtin") -> Path:
     """One object file, atomically; its surface points are sampled here with the object's own
-    seed, so a file rebuilt from a checkpoint has the points the synthesis run wrote."""
+    seed, so a file rebuilt from a checkpoint has the points the synthesis run wrote. ``hand``
+    names the model the grasps are parameters of (a file of MANO grasps says so)."""
     from cgen_tool.objects.loading import sample_surface
     from cgen_tool.synth.synthesiser import SCORE_NAMES
 
@@ -137,6 +138,7 @@ def write_object(out_dir: Path, spec: dict[str, Any], mesh: ObjectMesh, own_seed
             points=points.astype(np.float32), normals=normals.astype(np.float32),
             params=np.asarray(params, np.float32), templates=np.array(templates, dtype=str),
             scores=np.asarray(scores, np.float32), score_names=np.array(SCORE_NAMES), seed=np.array(own_seed),
+            **({} if hand == "builtin" else {"hand": np.array(hand)}),
         )
     return target
 
