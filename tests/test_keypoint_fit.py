@@ -37,3 +37,29 @@ def test_keypoints_of_another_subject_are_fitted_within_5_mm_inside_the_limits()
     assert step < 3 * np.abs(np.diff(pose[:, 3:].numpy(), axis=0)).max() + 0.02, step
     lengths = bone_lengths(torch.as_tensor(fitted))
     assert torch.allclose(lengths, bone_lengths(torch.as_tensor(truth)), atol=0.004)    # the subject's proportions
+
+
+def test_keypoints_of_the_synthetic_mano_hand_are_fitted_within_5_mm(mano_dir):
+    """Joints made by another hand model (the tests' synthetic MANO, its own shape space, random
+    in-limit poses moving smoothly) are fitted by the built-in hand within 5 mm, in its limits."""
+    from cgen_tool.hand.mano import load_mano_asset
+
+    mano = HandModel(load_mano_asset(mano_dir, "right"))
+    hand = HandModel.builtin("right")
+    generator = torch.Generator().manual_seed(5)
+    ends = mano.project_to_limits(torch.randn(2, 48, generator=generator) * 0.35)
+    t = torch.linspace(0, 1, FRAMES)[:, None]
+    pose = mano.project_to_limits((1 - t) * ends[0] + t * ends[1])
+    betas = torch.randn(1, 10, generator=generator) * 1.5
+    with torch.no_grad():
+        truth = mano.skin(pose, betas, torch.tensor([[0.0, 0.1, 0.3]])).keypoints.double().numpy()
+    fit = fit_keypoints(hand, truth)
+    assert fit.error_m.mean() < 0.005
+    with torch.no_grad():
+        fitted = hand.skin(torch.as_tensor(fit.pose, dtype=hand.dtype), torch.as_tensor(fit.shape, dtype=hand.dtype)[None],
+                           torch.as_tensor(fit.trans, dtype=hand.dtype)).keypoints.double().numpy()
+    error_mm = np.linalg.norm(fitted - truth, axis=-1).mean() * 1e3
+    assert error_mm < 5.0, error_mm
+    assert hand.limits.contains(hand.angles(torch.as_tensor(fit.pose, dtype=hand.dtype)), tol=1e-4).all()
+    step = np.abs(np.diff(fit.pose[:, 3:], axis=0)).max()
+    assert step < 3 * np.abs(np.diff(pose[:, 3:].numpy(), axis=0)).max() + 0.02, step
