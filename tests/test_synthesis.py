@@ -347,3 +347,23 @@ def test_grasp_arrays_read_back_what_was_written_and_nothing_when_absent(tmp_pat
         np.testing.assert_array_equal(a.trans, b.trans)
     assert float(extra["seconds"]) == 2.5
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mug.npz"]   # no temporary file left behind
+
+
+def test_posed_hands_are_objects_the_engine_can_grasp():
+    """``--objects hands:N``: posed left hands, rebuilt the same from their spec, closed and
+    hand-sized, different from one another, and the two splits never share a hand."""
+    from cgen_tool.synth.store import build_mesh, resolve_objects
+
+    specs = resolve_objects(["hands:3", "hands_val:2"])
+    assert [s["name"] for s in specs] == ["hands/0", "hands/1", "hands/2", "hands_val/0", "hands_val/1"]
+    assert len({s["seed"] for s in specs}) == 5
+    meshes = [build_mesh(s) for s in specs]
+    again = build_mesh(specs[1])
+    np.testing.assert_array_equal(again.vertices, meshes[1].vertices)
+    for mesh in meshes:
+        extent = mesh.vertices.max(0) - mesh.vertices.min(0)
+        assert 0.08 < extent.max() < 0.25 and np.abs(mesh.vertices.max(0) + mesh.vertices.min(0)).max() < 1e-9
+        assert trimesh.Trimesh(mesh.vertices, mesh.faces).is_watertight
+    assert np.abs(meshes[0].vertices - meshes[2].vertices).max() > 0.005
+    with pytest.raises(CgenError, match="say how many posed hands"):
+        resolve_objects(["hands"])

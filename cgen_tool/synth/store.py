@@ -57,8 +57,9 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
 
     Each item is a library split (``train``, ``val``), a split with a count spread over
     its families (``train:200``), a library entry (``bottle/7``, ``pybullet/mug``), a
-    mesh file, or a folder of mesh files. A spec is a small JSON-able dict:
-    ``{"name", "kind": "library" | "file", ...}``.
+    mesh file, a folder of mesh files, or posed hands (``hands:300``, ``hands_val:50``:
+    :mod:`cgen_tool.synth.hand_objects`). A spec is a small JSON-able dict:
+    ``{"name", "kind": "library" | "file" | "hand", ...}``.
     """
     from cgen_tool.objects import library as library_module
     from cgen_tool.objects.loading import SUPPORTED_SUFFIXES
@@ -66,6 +67,13 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
     specs: list[dict[str, Any]] = []
     for item in items:
         split, _, count = item.partition(":")
+        if split in ("hands", "hands_val"):
+            from cgen_tool.synth.hand_objects import hand_specs
+
+            if not count.isdigit():
+                raise CgenError(f"--objects {item}: say how many posed hands, e.g. {split}:300")
+            specs += hand_specs(split, int(count))
+            continue
         if split in ("train", "val"):
             chosen = library_module.library(split)
             if count:
@@ -87,7 +95,8 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
         elif library_module.library_entry(item) is not None:
             specs.append({"name": item, "kind": "library"})
         else:
-            raise CgenError(f"--objects {item}: not a split (train, val), a library entry or a mesh file")
+            raise CgenError(f"--objects {item}: not a split (train, val), posed hands (hands:N), a library entry "
+                            "or a mesh file")
     seen: set[str] = set()
     unique = []
     for spec in specs:
@@ -114,6 +123,10 @@ def build_mesh(spec: dict[str, Any]) -> ObjectMesh:
 
         loaded = load_object(spec["path"], units=spec.get("units"))
         return loaded.mesh
+    if spec["kind"] == "hand":
+        from cgen_tool.synth.hand_objects import posed_hand_object
+
+        return posed_hand_object(spec)
     raise CgenError(f"{spec.get('name')}: unknown object kind {spec.get('kind')!r}")
 
 
