@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -35,6 +34,7 @@ from two_hand_clips import pressed_hands, write_interhand_joints  # noqa: E402
 from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence  # noqa: E402
 from cgen_tool.hand.model import HandModel, hands_by_side  # noqa: E402
 from cgen_tool.measure.metrics import hand_hand_penetration, keypoint_acceleration  # noqa: E402
+from cgen_tool.measure.touch import skinned_tracks  # noqa: E402
 
 TARGET_S = 120.0
 
@@ -48,14 +48,8 @@ def joined(clips: list[TwoHandSequence]) -> TwoHandSequence:
 
 
 def posed(clip: TwoHandSequence, hand_for) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    out = {}
-    for side, track in clip.tracks.items():
-        hand = hand_for(side)
-        t = lambda a: torch.as_tensor(a, dtype=hand.dtype)  # noqa: E731
-        with torch.no_grad():
-            p = hand.skin(t(track.pose), t(track.shape), t(track.trans))
-        out[side] = (p.vertices.double().numpy(), p.keypoints.double().numpy())
-    return out
+    return {side: (p.vertices.double().numpy(), p.keypoints.double().numpy())
+            for side, p in skinned_tracks(clip, hand_for).items()}
 
 
 def timed(*args: str) -> float:

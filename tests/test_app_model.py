@@ -283,3 +283,26 @@ def test_clean_up_of_a_sequence_takes_the_hands_apart_and_undo_brings_them_back(
         assert volume(model.sequence) < 0.1 * volume(original)
     finally:
         model.close()
+
+
+def test_the_other_hand_is_generated_on_the_sequences_hand_at_the_current_frame(tmp_path):
+    from two_hand_clips import pressed_hands
+
+    from cgen_tool.core.sequence import write_sequence
+
+    write_sequence(tmp_path / "pressed.npz", pressed_hands(5, 0.0))
+    model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    try:
+        assert model.open_sequence(tmp_path / "pressed.npz")
+        model.set_frame(2)
+        model.settings.samples, model.settings.preset, model.settings.candidates = 2, "fast", 1.0
+        model.settings.side = "left"
+        assert model.generate_other_hand()
+        assert model.wait(300), model.message
+        folder = tmp_path / "work" / "hand_on_hand" / "pressed_frame0002_right_hand"
+        assert model.object_path == folder / "object.obj", model.object_path
+        assert len(model.samples) == 2 and {s.grasp.side for s in model.samples} == {"left"}, model.message
+        assert model.message == "2 left hands on pressed_frame0002_right_hand", model.message
+        assert not model.view.sequence and model.selected == 0
+    finally:
+        model.close()

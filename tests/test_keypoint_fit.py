@@ -13,6 +13,13 @@ from cgen_tool.hand.model import HandModel
 FRAMES = 20
 
 
+def fitted_keypoints(hand: HandModel, fit) -> np.ndarray:
+    """``[F, 21, 3]`` the keypoints of the fitted hand."""
+    t = lambda a: torch.as_tensor(a, dtype=hand.dtype)  # noqa: E731
+    with torch.no_grad():
+        return hand.skin(t(fit.pose), t(fit.shape)[None], t(fit.trans)).keypoints.double().numpy()
+
+
 def test_keypoints_of_another_subject_are_fitted_within_5_mm_inside_the_limits():
     hand = HandModel.builtin("right")
     generator = torch.Generator().manual_seed(1)
@@ -27,9 +34,7 @@ def test_keypoints_of_another_subject_are_fitted_within_5_mm_inside_the_limits()
     valid = np.ones(truth.shape[:2], bool)
     valid[3, 5] = valid[7, 0] = False                                   # a missing knuckle, a missing wrist
     fit = fit_keypoints(hand, noisy, valid)
-    with torch.no_grad():
-        fitted = hand.skin(torch.as_tensor(fit.pose, dtype=hand.dtype), torch.as_tensor(fit.shape, dtype=hand.dtype)[None],
-                           torch.as_tensor(fit.trans, dtype=hand.dtype)).keypoints.double().numpy()
+    fitted = fitted_keypoints(hand, fit)
     error_mm = np.linalg.norm(fitted - truth, axis=-1).mean() * 1e3
     assert error_mm < 5.0, error_mm
     assert hand.limits.contains(hand.angles(torch.as_tensor(fit.pose, dtype=hand.dtype)), tol=1e-4).all()
@@ -55,9 +60,7 @@ def test_keypoints_of_the_synthetic_mano_hand_are_fitted_within_5_mm(mano_dir):
         truth = mano.skin(pose, betas, torch.tensor([[0.0, 0.1, 0.3]])).keypoints.double().numpy()
     fit = fit_keypoints(hand, truth)
     assert fit.error_m.mean() < 0.005
-    with torch.no_grad():
-        fitted = hand.skin(torch.as_tensor(fit.pose, dtype=hand.dtype), torch.as_tensor(fit.shape, dtype=hand.dtype)[None],
-                           torch.as_tensor(fit.trans, dtype=hand.dtype)).keypoints.double().numpy()
+    fitted = fitted_keypoints(hand, fit)
     error_mm = np.linalg.norm(fitted - truth, axis=-1).mean() * 1e3
     assert error_mm < 5.0, error_mm
     assert hand.limits.contains(hand.angles(torch.as_tensor(fit.pose, dtype=hand.dtype)), tol=1e-4).all()

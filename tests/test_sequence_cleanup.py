@@ -19,7 +19,7 @@ from cgen_tool.core.sequence import HandTrack, TwoHandSequence, read_sequence, t
 from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.measure.metrics import hand_hand_penetration, keypoint_acceleration
-from cgen_tool.measure.touch import posed_tracks
+from cgen_tool.measure.touch import posed_tracks, skinned_tracks
 from cgen_tool.render.sequence_preview import CONTACT_COLORS, frame_meshes
 
 
@@ -29,14 +29,8 @@ def hand_for():
 
 
 def skinned(clip: TwoHandSequence, hand_for) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    out = {}
-    for side, track in clip.tracks.items():
-        hand = hand_for(side)
-        t = lambda a: torch.as_tensor(a, dtype=hand.dtype)  # noqa: E731
-        with torch.no_grad():
-            posed = hand.skin(t(track.pose), t(track.shape), t(track.trans))
-        out[side] = (posed.vertices.double().numpy(), posed.keypoints.double().numpy())
-    return out
+    return {side: (p.vertices.double().numpy(), p.keypoints.double().numpy())
+            for side, p in skinned_tracks(clip, hand_for).items()}
 
 
 def measured(clip: TwoHandSequence, hand_for) -> dict:

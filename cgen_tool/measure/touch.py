@@ -13,22 +13,27 @@ import numpy as np
 import torch
 
 from cgen_tool.core.sequence import TwoHandSequence
-from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.model import HandModel, HandPose
 from cgen_tool.measure.metrics import CONTACT_TOLERANCE_M, signed_distances
 
 TOUCH_M = CONTACT_TOLERANCE_M
 
 
-def posed_tracks(sequence: TwoHandSequence, hand_for: Callable[[str], HandModel]) -> dict[str, np.ndarray]:
-    """``{side: [F, V, 3]}`` each hand's skinned vertices over the frames (metres; rows of
-    frames where the hand is absent hold whatever its zero parameters pose)."""
+def skinned_tracks(sequence: TwoHandSequence, hand_for: Callable[[str], HandModel]) -> dict[str, HandPose]:
+    """``{side: HandPose}`` each hand skinned in every frame (a batch of F; frames where the
+    hand is absent hold whatever its zero parameters pose)."""
     out = {}
     for side, track in sequence.tracks.items():
         hand = hand_for(side)
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=hand.dtype)  # noqa: E731
         with torch.no_grad():
-            out[side] = hand.skin(t(track.pose), t(track.shape), t(track.trans)).vertices.double().numpy()
+            out[side] = hand.skin(t(track.pose), t(track.shape), t(track.trans))
     return out
+
+
+def posed_tracks(sequence: TwoHandSequence, hand_for: Callable[[str], HandModel]) -> dict[str, np.ndarray]:
+    """``{side: [F, V, 3]}`` each hand's skinned vertices over the frames (metres)."""
+    return {side: posed.vertices.double().numpy() for side, posed in skinned_tracks(sequence, hand_for).items()}
 
 
 def touch_weights(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, reach_m: float = TOUCH_M) -> np.ndarray:

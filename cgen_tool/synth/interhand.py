@@ -61,19 +61,25 @@ def _capture(path: Path, capture: str) -> object:
     raise CgenError(f"{path}: no capture {capture}")
 
 
-def read_joints(annot_dir: Path, split: str, capture: str, frames: tuple[int | None, int | None] = (None, None)
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(frame indices [F], world coordinates [F, 42, 3] metres, valid [F, 42])`` of one
-    capture, for frame indices ``start <= index < stop``."""
-    path = _file(annot_dir, split, "joint_3d")
+def _frames(path: Path, capture: str, frames: tuple[int | None, int | None], what: str) -> tuple[dict, list[int]]:
+    """One capture's records of a split's file and its frame indices ``start <= index < stop``, sorted."""
     records = _capture(path, str(capture))
     if not isinstance(records, dict):
-        raise CgenError(f"{path}: capture {capture} must map frame indices to joints")
+        raise CgenError(f"{path}: capture {capture} must map frame indices to {what}")
     start, stop = frames
     chosen = sorted(int(k) for k in records if str(k).lstrip("-").isdigit()
                     and (start is None or int(k) >= start) and (stop is None or int(k) < stop))
     if not chosen:
         raise CgenError(f"{path}: capture {capture} has no frame in {start}:{stop}")
+    return records, chosen
+
+
+def read_joints(annot_dir: Path, split: str, capture: str, frames: tuple[int | None, int | None] = (None, None)
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(frame indices [F], world coordinates [F, 42, 3] metres, valid [F, 42])`` of one
+    capture, for frame indices ``start <= index < stop``."""
+    path = _file(annot_dir, split, "joint_3d")
+    records, chosen = _frames(path, capture, frames, "joints")
     coordinates = np.zeros((len(chosen), 42, 3))
     valid = np.zeros((len(chosen), 42), bool)
     for row, index in enumerate(chosen):
@@ -149,14 +155,7 @@ def read_mano_fits(annot_dir: Path, split: str, capture: str, frames: tuple[int 
     """``(frame indices [F], {side: (pose [F, 48], shape [F, 10], trans [F, 3], present [F])})``
     of one capture's ``MANO_NeuralAnnot.json``: MANO's own layer values, a ``null`` hand absent."""
     path = _file(annot_dir, split, "MANO_NeuralAnnot")
-    records = _capture(path, str(capture))
-    if not isinstance(records, dict):
-        raise CgenError(f"{path}: capture {capture} must map frame indices to MANO fits")
-    start, stop = frames
-    chosen = sorted(int(k) for k in records if str(k).lstrip("-").isdigit()
-                    and (start is None or int(k) >= start) and (stop is None or int(k) < stop))
-    if not chosen:
-        raise CgenError(f"{path}: capture {capture} has no frame in {start}:{stop}")
+    records, chosen = _frames(path, capture, frames, "MANO fits")
     out = {}
     for side in HAND_OFFSET:
         pose, shape, trans = np.zeros((len(chosen), 48)), np.zeros((len(chosen), 10)), np.zeros((len(chosen), 3))

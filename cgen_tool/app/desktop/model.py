@@ -573,6 +573,33 @@ class AppModel:
                 self._say(summary)
         return self._run("sequence", SequenceParams(sequence=self.sequence_path, clean_up=True, out=out), done)
 
+    def generate_other_hand(self) -> bool:
+        """Generate the Generate panel's side of hand on the other hand of the sequence's current
+        frame (the ``hand-on-hand`` operator): that posed hand becomes the object, and the
+        samples the list, as after Generate."""
+        if self.sequence_path is None:
+            self._say("error: open a sequence first (Sequence panel)")
+            return False
+        from cgen_tool.app.operators.hand_on_hand import HandOnHandParams
+
+        s = self.settings
+        side = s.side if s.side in ("right", "left") else "left"
+        params = HandOnHandParams(sequence=self.sequence_path, frame=self.frame, side=side,
+                                  out=self.work_dir / "hand_on_hand", samples=s.samples, seed=s.seed, preset=s.preset,
+                                  candidates=s.candidates, model=Path(s.model) if s.model else None, previews=False)
+
+        def done(result: Any) -> None:
+            from exporters.params import read_extra
+
+            if not self.open_object(result.folder / "object.obj", units="m", up="y"):
+                return
+            self.provenance = read_extra(result.folder / "grasps.json").get("provenance", {})
+            self.samples = [Sample(g) for g in result.grasps]
+            self.selected = 0 if self.samples else None
+            self.view.sequence = False
+            self._say(f"{len(self.samples)} {side} hands on {result.folder.name}")
+        return self._run("hand-on-hand", params, done)
+
     def export_sequence(self, stage: Path) -> bool:
         """The loaded sequence as a USD stage (the ``sequence`` operator)."""
         if self.sequence_path is None:

@@ -241,6 +241,7 @@ class AppWindow:
         section.add_child(self._row(self._button("Open sequence...", self._open_sequence_dialog),
                                     self._button("Clean up", self.model.clean_up_sequence),
                                     self._button("Export stage", self._export_sequence)))
+        section.add_child(self._row(self._button("Generate the other hand", self.model.generate_other_hand)))
         section.add_child(self.sequence_label)
         section.add_child(self._row(gui.Label("frame"), self.frame_slider))
         return section
