@@ -3,7 +3,8 @@
 Opens the bundled mug, generates 8 samples (right and left hands alternating), and saves the
 window after generating (Generate panel and Samples list), with the contact heat map, with a
 left-hand sample in its part colours behind the half-transparent object, and with a two-hand
-sequence (the best right and left samples closing on the mug together) in the Sequence panel. The 3D view is ray cast, so these pictures
+sequence (the best right and left samples closing on the mug together) in the Sequence panel,
+and left hands generated on that sequence's right hand (Generate the other hand). The 3D view is ray cast, so these pictures
 are the same on every machine. Usage: python scripts/app_screenshots.py [OUT_DIR]
 (default docs/images); needs Xvfb.
 """
@@ -94,6 +95,15 @@ def main(out: Path) -> None:
         window.frame_object()
         window.camera.distance *= 1.6
         shot("app_two_hands.png")
+        model.settings.samples, model.settings.side = 4, "left"
+        model.generate_other_hand()             # left hands on the sequence's right hand, at that frame
+        while model.busy:
+            app.run_one_tick()
+            time.sleep(0.01)
+        model.select(model.order("hold")[0])
+        window.camera = type(window.camera)()
+        window.frame_object()
+        shot("app_hand_on_hand.png")
         window.window.close()
         app.run_one_tick()
         model.close()
