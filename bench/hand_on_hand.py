@@ -1,6 +1,7 @@
 """Benchmark: hand-on-hand generation, the other hand generated on a posed one.
 
     python bench/hand_on_hand.py [--samples 20] [--poses relaxed,flat,fist] [--sheet docs/images/hand_on_hand.png]
+                                 [--model model/contactgen_cpu.pt]
 
 For each given right hand (a pose preset), runs ``cgen-tool hand-on-hand --side left`` and
 measures every generated pair on the full meshes: the shared volume (cm³) and deepest vertex
@@ -71,6 +72,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=20)
     parser.add_argument("--poses", default="relaxed,flat,fist")
     parser.add_argument("--sheet", type=Path, default=None)
+    parser.add_argument("--model", type=Path, default=None, help="a model file [default: hand-on-hand's own]")
     args = parser.parse_args()
     hand_for = hands_by_side(HandModel.builtin("right"))
     work = Path(tempfile.mkdtemp(prefix="hand_on_hand_"))
@@ -84,8 +86,9 @@ def main() -> None:
     print(f"reference: generate on the bundled mug, {args.samples} samples: {reference:.1f} s")
     volumes, depths, touching, images, labels = [], [], [], [], []
     for pose in args.poses.split(","):
+        model = ["--model", str(args.model)] if args.model else []
         seconds = cli("hand-on-hand", "--side", "left", "--pose", pose, "-n", str(args.samples), "--out",
-                      str(work / "hoh"), "--no-previews")
+                      str(work / "hoh"), "--no-previews", *model)
         measured = [(hand_hand_penetration(*p), p) for p in pairs(work / "hoh" / f"right_hand_{pose}", hand_for)]
         v = np.array([m.volume_cm3 for m, _ in measured])
         d = np.array([m.depth_mm for m, _ in measured])

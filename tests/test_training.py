@@ -244,3 +244,16 @@ def test_train_command(tmp_path, cache_file):
     assert load_model(tmp_path / "model.pt").metadata["epoch"] >= 1
     missing = runner.invoke(cli, ["train", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x")])
     assert isinstance(missing.exception, CgenError) and "not found" in str(missing.exception)
+
+
+def test_a_fine_tuning_run_starts_from_the_models_weights(tmp_path, trained_dir, cache):
+    """``init``: the first epoch of a fresh run starts where the model file left off (its
+    validation loss, not a fresh network's), and a config that differs is refused."""
+    path = export_model(trained_dir / "best.pt", tmp_path / "model.pt")
+    scratch = run(cache, tmp_path / "scratch", 1, lr=1e-9, config=None, init=None)
+    tuned = run(cache, tmp_path / "tuned", 1, lr=1e-9, config=None, init=path)
+    best = load_checkpoint(trained_dir / "best.pt")["best_val"]
+    assert tuned["history"][0]["val"]["total"] == pytest.approx(best, rel=0.05)   # batch norm statistics move
+    assert scratch["history"][0]["val"]["total"] > 1.2 * best
+    with pytest.raises(CgenError, match="config differs"):
+        run(cache, tmp_path / "other", 1, config=CVAEConfig(), init=path)

@@ -422,7 +422,8 @@ def evaluate(model: ContactGenCVAE, dataset: MapsDataset, batch_size: int, seed:
 def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, config: CVAEConfig | None = None,
           epochs: int = 50, batch_size: int = 32, lr: float = 1e-3, seed: int = 0, resume: bool = True, *,
           kl_warmup_epochs: float = 10.0, n_points: int | None = None, progress: bool = True,
-          threads: int | None = None, log: Callable[[str], None] | None = None, wait: bool = False) -> dict:
+          threads: int | None = None, log: Callable[[str], None] | None = None, wait: bool = False,
+          init: str | os.PathLike | None = None) -> dict:
     """Train (or continue training) a CVAE on a maps cache; checkpoints go to ``out_dir``.
 
     ``config``: the model; ``None`` means the default CPU config for a fresh run and the
@@ -431,7 +432,9 @@ def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, conf
     ``kl_warmup_epochs``: length of the linear KL warm-up. ``n_points``: train on random
     subsets of this many points per example. ``threads``: torch CPU threads for the run
     (restored afterwards; 1 is steadier on a machine shared with other jobs). ``log``: a
-    callable for one-line messages (default: tqdm.write). ``out_dir`` is locked for the run
+    callable for one-line messages (default: tqdm.write). ``init``: a fresh run starts from this
+    model file's weights and config (fine-tuning, e.g. the shipped model on hand-on-hand data);
+    a resumed run ignores it. ``out_dir`` is locked for the run
     (:mod:`cgen_tool.core.lock`; ``wait``: wait for another run on it rather than fail). Returns
     ``{"epoch", "best_val", "last", "best", "history"}``.
     """
@@ -442,13 +445,13 @@ def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, conf
         torch.set_num_threads(threads or before)
         try:
             return _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume,
-                          kl_warmup_epochs, n_points, progress, log)
+                          kl_warmup_epochs, n_points, progress, log, init)
         finally:
             torch.set_num_threads(before)
 
 
 def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warmup_epochs, n_points,
-           progress, log) -> dict:
+           progress, log, init=None) -> dict:
     from tqdm import tqdm
 
     say = log or tqdm.write
@@ -469,6 +472,13 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
             raise CgenError(f"{last_path}: was trained with a different model config; "
                             "resume with the same one, or use --no-resume or another --out")
         config = saved
+    start = None
+    if ckpt is None and init is not None:
+        start = load_model(init)
+        if config is not None and config != start.config:
+            raise CgenError(f"{init}: its model config differs from the one asked for; leave --model out to "
+                            "fine-tune it as it is")
+        config = start.config
     config = config or CVAEConfig()
 
     train_set = MapsDataset(cache, "train", augment=True, n_points=n_points, seed=seed)
@@ -478,6 +488,9 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
 
     torch.manual_seed(seed)
     model = ContactGenCVAE(config)
+    if start is not None:
+        model.load_state_dict(start.state_dict())
+        say(f"starting from the weights of {init}")
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     start_epoch, step, best_val, history = 0, 0, math.inf, []
     if ckpt is not None:

@@ -25,6 +25,8 @@ class TrainParams:
     model: str | None = param(None, "Model size for a fresh run [default: cpu; a resumed run keeps its own].",
                               choices=MODEL_SIZES)
     resume: bool = param(True, "Continue from OUT/last.pt when it exists.")
+    init: Path | None = param(None, "Start a fresh run from this model file's weights (fine-tuning), e.g. "
+                                    "model/contactgen_cpu.pt on hand-on-hand data.")
     export: Path | None = param(None, "At the end, also write an inference model file from best.pt.")
     threads: int | None = param(None, "CPU threads for torch [default: all cores; 1 is steadier on a busy "
                                       "machine].", minimum=1)
@@ -42,7 +44,7 @@ def train(params: TrainParams, ctx: Context) -> dict[str, Any]:
     result = train_model(params.data, params.out, config, params.epochs, params.batch_size, params.lr, params.seed,
                          params.resume, kl_warmup_epochs=params.kl_warmup, n_points=params.points,
                          progress=params.progress, threads=params.threads, log=ctx.log,
-                         wait=params.wait)
+                         wait=params.wait, init=params.init)
     ctx.log(f"trained {result['epoch']} epochs; checkpoints in {params.out} "
             f"(best validation loss {result['best_val']:.4g})")
     if params.export is not None:
