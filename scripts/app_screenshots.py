@@ -63,7 +63,7 @@ def main(out: Path) -> None:
             print(f"wrote {out / name}")
 
         window._open_demo()
-        model.settings.samples, model.settings.side = 8, "both"
+        model.settings.samples, model.settings.side = 8, "either"
         window.samples_edit.int_value, window.side.selected_index = 8, 2
         model.generate()
         while model.busy:

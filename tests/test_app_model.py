@@ -196,16 +196,18 @@ def test_failures_become_the_clis_one_line_and_never_an_exception(tmp_path):
 
 def test_settings_are_remembered_and_a_broken_settings_file_is_ignored(tmp_path):
     model = AppModel(config=tmp_path, work_dir=tmp_path / "work")
-    model.settings.samples, model.settings.side = 12, "both"
+    model.settings.samples, model.settings.side = 12, "either"
     assert model.open_demo("pybullet/duck")
     model.close()
     again = AppModel(config=tmp_path, work_dir=tmp_path / "work2")
-    assert again.settings.samples == 12 and again.settings.side == "both"
+    assert again.settings.samples == 12 and again.settings.side == "either"
     assert again.settings.recent[0].endswith("duck.obj")
     (tmp_path / "app.json").write_text(json.dumps({"samples": "many", "side": 3, "seed": 7}))
     assert Settings.load(tmp_path / "app.json") == Settings(seed=7)
     (tmp_path / "app.json").write_text("{not json")
     assert Settings.load(tmp_path / "app.json") == Settings()
+    (tmp_path / "app.json").write_text(json.dumps({"side": "both"}))       # saved under the old name of either
+    assert Settings.load(tmp_path / "app.json").side == "either"
 
 
 def test_sample_lists_of_the_export_command():

@@ -50,11 +50,11 @@ def test_generate_writes_a_stage_of_in_limit_hands(monkeypatch, capsys, tmp_path
     obj = tmp_path / "can.ply"
     trimesh.creation.cylinder(radius=0.035, height=0.12, sections=48).export(obj)
     code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "3",
-                           "--side", "both", "--preset", "fast", "--out", str(tmp_path / "out"))
+                           "--side", "either", "--preset", "fast", "--out", str(tmp_path / "out"))
     assert code == 0, err
     folder = tmp_path / "out" / "can"
     grasps = read_params(folder / "grasps.json")
-    assert [g.side for g in grasps] == ["right", "left", "right"]   # 'both' alternates the hands
+    assert [g.side for g in grasps] == ["right", "left", "right"]   # either: the hands alternate
     for g in grasps:
         hand = HandModel.builtin("right")
         pose = torch.as_tensor(g.pose if g.side == "right" else mirror_pose(g.pose),
@@ -245,6 +245,7 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
                            "--sample-stages", "--gltf", "--out", str(out))
     assert code == 0, err
     assert "import it into Blender with Scale 0.01" in err
+    assert "--side both is now called --side either" in err      # the old name still works, and says so
     folder = out / "can"
     names = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
     assert {"stage.usda", "can.usda", "shot.usda", "samples/sample_000.usda", "samples/sample_001.usda",
@@ -257,7 +258,7 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
         assert scores["open_palm"] in (0.0, 1.0) and 0 <= scores["fingers_in_contact"] <= 4
     provenance = extra["provenance"]
     assert provenance["model"]["file"] == tiny_model.name and len(provenance["model"]["sha256"]) == 64
-    assert provenance["seed"] == 5 and provenance["settings"]["side"] == "both" and extra["source"] == "can.ply"
+    assert provenance["seed"] == 5 and provenance["settings"]["side"] == "either" and extra["source"] == "can.ply"
     stage = Usd.Stage.Open(str(folder / "stage.usda"))
     recorded = stage.GetRootLayer().customLayerData["cgen"]
     assert recorded["model"]["sha256"] == provenance["model"]["sha256"] and recorded["export"]["jointNames"] == "mixamo"

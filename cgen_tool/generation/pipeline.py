@@ -35,7 +35,7 @@ from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_pr
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
 POINTS = 2048
-SIDES = ("right", "left", "both")
+SIDES = ("right", "left", "either")   # either: independent one-hand samples, sides alternating
 # Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
 # the solver's fixed cost (starts, per-step overhead) again, 3-4 s on one thread.
 MAPS_A_WORKER = 8
@@ -124,7 +124,7 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
 def generation_steps(request: GenerateRequest) -> int:
     """How many times :func:`generate_grasps` calls its ``on_step`` without a region: sampling,
     then solving and choosing for each side (a region may add rounds of sampling and solving)."""
-    return 1 + 2 * (2 if request.side == "both" else 1)
+    return 1 + 2 * (2 if request.side == "either" else 1)
 
 
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
@@ -145,8 +145,8 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     n = max(request.samples, round(request.samples * request.candidates))
     region = None if request.region is None else region_in_scene(request.region, obj)
     alternate = ["right" if k % 2 == 0 else "left" for k in range(n)]
-    sides = [request.side] * n if request.side != "both" else alternate[:n]
-    wanted = [request.side] * request.samples if request.side != "both" else alternate[:request.samples]
+    sides = [request.side] * n if request.side != "either" else alternate[:n]
+    wanted = [request.side] * request.samples if request.side != "either" else alternate[:request.samples]
     object_sdf = ObjectSDF(obj.vertices - centre, obj.faces)
     solver_preset = load_solver_preset(request.preset)
     if request.object_depth_m is not None:
@@ -182,7 +182,7 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
                             f"raise --candidates")
         on_step(f"choosing the {side} grasps that hold best")
         kept[side] = iter(keep_holding(obj, candidates, wanted.count(side), hand_for))
-    in_order = (next(kept[side], None) for side in wanted)   # 'both': right and left alternate again
+    in_order = (next(kept[side], None) for side in wanted)   # 'either': right and left alternate again
     return [g for g in in_order if g is not None]
 
 

@@ -85,6 +85,8 @@ class Settings:
             if value is not None and (default is None or isinstance(value, type(default))
                                       or (isinstance(default, float) and isinstance(value, int))):
                 values[spec.name] = value
+        if values.get("side") == "both":   # the old name of either
+            values["side"] = "either"
         return cls(**values)
 
     def save(self, path: Path) -> None:

@@ -23,7 +23,7 @@ from cgen_tool.core.presets import preset_names
 
 PANEL_EM = 22              # width of the side panel, in font heights
 DRAG_SCALE = 0.5           # the view renders at this scale while the mouse drags it
-SIDES = ("right", "left", "both")
+SIDES = ("right", "left", "either")
 SORT_KEYS = ("", "hold", "penetration", "fingers")
 SHORTCUTS = (
     ("N / P", "next / previous sample"), ("K / D", "keep / discard the sample"),

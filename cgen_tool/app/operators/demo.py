@@ -29,7 +29,7 @@ def demo_generate(out_dir: Path, hands: dict[str, HandModel], samples: int = 8) 
 
     spec = next(s for s in library("val") if s.name == DEMO_OBJECT)
     obj = build_object(spec)
-    request = GenerateRequest(samples=samples, side="both", seed=0, preset="balanced")
+    request = GenerateRequest(samples=samples, side="either", seed=0, preset="balanced")
     generate = Generator.load(hand_for=hands.__getitem__)
     return write_object_results(out_dir, "mug", obj, generate(obj, request), generate.hand_for)
 

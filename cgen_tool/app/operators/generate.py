@@ -85,8 +85,8 @@ class RequestParams:
     """What to generate: the request of ``generate``, ``batch`` and the desktop app."""
 
     samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
-    side: str = param("right", "Which hand; 'both' alternates right and left samples.",
-                      choices=("right", "left", "both"))
+    side: str = param("right", "Which hand: right, left, or either (one-hand samples, right and left alternating; "
+                               "'both' is its old name).", choices=("right", "left", "either", "both"))
     seed: int = seed_param("Seed of the samples.")
     lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
                              choices=("contact", "contact+part"))
@@ -103,6 +103,16 @@ class RequestParams:
     up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
                                  "object's own down [default: a USD stage's upAxis, else y].",
                            choices=UP_AXES)
+
+    def validate(self) -> None:
+        if self.side == "both":
+            import warnings
+
+            from cgen_tool.core.errors import CgenWarning
+
+            warnings.warn(CgenWarning("--side both is now called --side either (one-hand samples, right and left "
+                                      "alternating); 'both' will go"), stacklevel=2)
+            self.side = "either"
 
     def request(self) -> GenerateRequest:
         from cgen_tool.generation.pipeline import GenerateRequest

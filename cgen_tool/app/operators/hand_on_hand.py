@@ -46,6 +46,7 @@ class HandOnHandParams(GenerationParams):
 
         if self.side not in OTHER:
             raise CgenError("--side names the hand to generate, right or left (the given hand is the other one)")
+        super().validate()
 
 
 def given_hand(params: HandOnHandParams) -> ObjectMesh:
