@@ -30,7 +30,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cgen_tool import render  # noqa: E402
+from cgen_tool.render import scene as render  # noqa: E402
 from cgen_tool.synth import store as dataset
 from cgen_tool.evaluation import report as evaluation
 from cgen_tool.core.hand_layout import POSE_DIM
