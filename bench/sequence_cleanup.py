@@ -75,6 +75,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--work", type=Path, default=ROOT / "data" / "cleanup_bench")
+    parser.add_argument("--sheet", type=Path, default=None, help="also draw frames before and after (.png)")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     hand_for = hands_by_side(HandModel.builtin("right"))
@@ -106,6 +107,16 @@ def main() -> None:
     print(f"touching: {int(before['touching'].sum())} frames before, {kept} of them still after "
           f"({kept / max(1, before['touching'].sum()):.0%})")
     print(f"mean keypoint acceleration: {before['acceleration']:.2f} -> {after['acceleration']:.2f} m/s2")
+    if args.sheet is not None:
+        from cgen_tool.render.scene import contact_sheet, write_png
+        from cgen_tool.render.sequence_preview import sequence_images
+
+        deepest = [int(third * k + np.argmax(before["depth"][third * k:third * (k + 1)])) for k in range(3)]
+        clips = [read_sequence(w / name) for name in ("imported.npz", "cleaned.npz")]
+        images = [image for clip in clips for image in sequence_images(clip, hand_for, deepest)]
+        labels = [f"{kind} frame {f}" for kind in ("imported", "cleaned") for f in deepest]
+        write_png(args.sheet, contact_sheet(images, columns=3, labels=labels))
+        print(f"wrote {args.sheet}")
 
 
 if __name__ == "__main__":
