@@ -111,8 +111,8 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
     if params.stage is not None:
         written.append(write_sequence_stage(params.stage, clip, hand_for, params.export_preset, params.joint_names,
                                             {"sequence": Path(params.sequence).name}))
-    if params.meshes is not None:
-        written += write_frame_meshes(params.meshes, Path(params.sequence).stem, clip, hand_for, params.mesh_format)
+    meshes = [] if params.meshes is None else write_frame_meshes(params.meshes, Path(params.sequence).stem, clip,
+                                                                  hand_for, params.mesh_format)
     if params.sheet is not None or params.gif is not None:
         from cgen_tool.render.scene import contact_sheet, write_gif, write_png
         from cgen_tool.render.sequence_preview import sequence_images, spread_frames
@@ -127,12 +127,11 @@ def sequence(params: SequenceParams, ctx: Context) -> list[Path]:
             write_gif(params.gif, sequence_images(clip, hand_for, shown),
                       fps=min(MAX_GIF_FPS, clip.fps * len(shown) / clip.frames))
             written.append(params.gif)
-    shown = [p for p in written if params.meshes is None or p.parent != params.meshes]
-    for path in shown:
+    for path in written:
         ctx.log(f"wrote {path} ({clip.frames} frames at {clip.fps:g} fps; hands: {', '.join(clip.tracks)})")
-    if len(shown) < len(written):
-        ctx.log(f"wrote {len(written) - len(shown)} hand meshes to {params.meshes}")
-    return written
+    if meshes:
+        ctx.log(f"wrote {len(meshes)} hand meshes to {params.meshes}")
+    return written + meshes
 
 
 def write_sequence_stage(path: Path, clip: TwoHandSequence, hand_for: Callable[[str], HandModel], preset: str,
