@@ -36,8 +36,7 @@ class HandHandDistances:
 
     def depth(self) -> torch.Tensor:
         """``[B]`` metres of the deepest watched vertex inside the other hand (0 when none is)."""
-        deepest = torch.minimum(self.a_in_b.amin(1), self.b_in_a.amin(1))
-        return torch.clamp(-deepest, min=0.0)
+        return torch.clamp(-self.gap(), min=0.0)
 
     def gap(self) -> torch.Tensor:
         """``[B]`` metres between the hands: the nearest watched vertex's distance, negative
