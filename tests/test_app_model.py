@@ -308,3 +308,28 @@ def test_the_other_hand_is_generated_on_the_sequences_hand_at_the_current_frame(
         assert not model.view.sequence and model.selected == 0
     finally:
         model.close()
+
+
+def test_the_sequence_view_shows_where_the_hands_touch_with_the_heat_map_on(tmp_path):
+    from two_hand_clips import pressed_hands
+
+    from cgen_tool.app.desktop.viewport import sequence_meshes
+    from cgen_tool.core.sequence import write_sequence
+    from cgen_tool.render.sequence_preview import CONTACT_COLORS
+
+    clip = pressed_hands(5, 6.0, facing="backs")
+    clip.tracks["right"].present[0] = clip.tracks["left"].present[0] = False
+    write_sequence(tmp_path / "pressed.npz", clip)
+    model = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    try:
+        assert model.open_sequence(tmp_path / "pressed.npz")
+        assert sequence_meshes(model) == []                      # frame 0: no hand there
+        model.set_frame(2)
+        plain = sequence_meshes(model)
+        assert len(plain) == 2 and all(m.colors is None for m in plain)
+        model.view.heat_map = True
+        coloured = sequence_meshes(model)
+        for mesh, side in zip(coloured, ("right", "left")):
+            assert np.all(np.isclose(mesh.colors, CONTACT_COLORS[side]), axis=1).sum() > 10
+    finally:
+        model.close()

@@ -107,20 +107,20 @@ def hand_meshes(model: AppModel, frame_vertices: np.ndarray | None) -> list[rend
 
 
 def sequence_meshes(model: AppModel) -> list[render.RenderMesh]:
-    """Both hands of the loaded two-hand sequence at the current frame."""
-    import torch
+    """The hands of the loaded two-hand sequence at the current frame; with the contact heat
+    map on, where each touches the other in its contact colour (as ``sequence --sheet`` draws)."""
+    from cgen_tool.core.sequence import trimmed
+    from cgen_tool.measure.touch import posed_tracks
+    from cgen_tool.render.sequence_preview import frame_meshes
 
-    meshes = []
-    for side, track in model.sequence.tracks.items():
-        if not track.present[model.frame]:
-            continue
-        hand = model.hand(side)
-        t = lambda a: torch.as_tensor(np.asarray(a), dtype=hand.dtype)[None]  # noqa: E731
-        with torch.no_grad():
-            posed = hand.skin(t(track.pose[model.frame]), t(track.shape[model.frame]), t(track.trans[model.frame]))
-        meshes.append(render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(),
-                                        base_color=render.HAND_COLORS[side]))
-    return meshes
+    if not any(track.present[model.frame] for track in model.sequence.tracks.values()):
+        return []
+    here = trimmed(model.sequence, model.frame, model.frame + 1)
+    posed = posed_tracks(here, model.hand)
+    if model.view.heat_map:
+        return frame_meshes(here, model.hand, posed, 0)
+    return [render.RenderMesh(posed[side][0], model.hand(side).faces.numpy(), base_color=render.HAND_COLORS[side])
+            for side in here.tracks]
 
 
 def approach_frames(model: AppModel) -> np.ndarray | None:
