@@ -326,7 +326,7 @@ def test_objects_resolve_from_splits_counts_entries_and_files(tmp_path):
     assert len(train) == 2199 and len({s["name"] for s in train}) == 2199
     assert not {s["name"] for s in train} & {s["name"] for s in dataset.resolve_objects(["val"])}
     for item, needle in (("train:x", "the count after ':' must be a whole number"),
-                         ("nonsense", "not a split (train, val), a library entry or a mesh file")):
+                         ("nonsense", "not a split (train, val), posed hands (hands:N), a library entry or a mesh file")):
         with pytest.raises(CgenError, match=re.escape(f"--objects {item}: {needle}")):
             dataset.resolve_objects([item])
 
