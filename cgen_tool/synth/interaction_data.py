@@ -26,6 +26,7 @@ from cgen_tool.measure.touch import posed_tracks
 from cgen_tool.synth.store import file_name, write_object
 
 MESHES = "meshes"
+REFLECT_Z = np.array([1.0, 1.0, -1.0])   # core.sequence.mirrored's reflection
 
 
 @dataclass
@@ -54,9 +55,10 @@ def write_interaction_dataset(clip: TwoHandSequence, hand_for: Callable[[str], H
     for frame in touching[::max(1, every)]:
         scene = trimmed(clip, int(frame), int(frame) + 1)
         for object_side, view in (("left", scene), ("right", mirrored(scene))):
-            grasp, holder = view.tracks["right"], view.tracks["left"]
+            grasp = view.tracks["right"]
             hand = hand_for("left")
-            vertices = posed_tracks(TwoHandSequence(view.fps, {"left": holder}), hand_for)["left"][0]
+            # the object is the left hand, or the right one reflected (mirrored: z -> -z), as posed already
+            vertices = posed["left"][frame] if object_side == "left" else posed["right"][frame] * REFLECT_Z
             centre = 0.5 * (vertices.min(0) + vertices.max(0))
             object_name = f"{name}_f{int(frame):04d}_{object_side}_hand"
             mesh_path = out.folder / MESHES / f"{Path(file_name(object_name)).stem}.obj"
