@@ -45,6 +45,9 @@ def test_a_left_hand_on_a_posed_right_hand(monkeypatch, capsys, tmp_path):
     for pair in pairs:
         assert pair.touching(), pair
         assert pair.volume_cm3 < 1.5, pair
+    # made by the shipped hand-on-hand model, not the object one
+    provenance = json.loads((folder / "grasps.json").read_text())["extra"]["provenance"]
+    assert provenance["model"]["file"] == "contactgen_hoh.pt"
 
 
 def test_the_given_hand_is_the_sequences_hand_at_that_frame(monkeypatch, capsys, tmp_path):

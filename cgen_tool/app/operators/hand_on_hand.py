@@ -27,6 +27,8 @@ OTHER = {"right": "left", "left": "right"}
 # one as into an object (3 mm). On the relaxed hand, 10 samples: 3 mm gave a shared volume of
 # 0.59 cm3 on average, 1 mm 0.25 cm3, 0 mm 0.15 cm3 (bench/hand_on_hand.py measures the same).
 SKIN_DEPTH_M = 0.001
+# The shipped model fine-tuned on hand-hand interactions (model/MODEL.md).
+HAND_ON_HAND_MODEL = "contactgen_hoh.pt"
 
 
 @dataclass(kw_only=True)
@@ -37,6 +39,8 @@ class HandOnHandParams(GenerationParams):
     pose: str = param("relaxed", lambda: "Without --sequence, pose the given hand with this pose preset "
                                          f"({', '.join(preset_names('poses'))}) or pose file.")
     out: Path = param(Path("out/hand_on_hand"), "Output folder; results go to OUT/<given hand>/.")
+    model: Path | None = param(None, f"A trained model file [default: the shipped hand-on-hand model, "
+                                     f"model/{HAND_ON_HAND_MODEL}].")
 
     def request(self) -> GenerateRequest:
         return dataclasses.replace(super().request(), object_depth_m=SKIN_DEPTH_M)
@@ -90,7 +94,10 @@ def hand_on_hand(params: HandOnHandParams, ctx: Context) -> GenerateResult:
     two-hand sequence, or a pose preset or file): a USD stage, meshes, parameters and previews
     under OUT/<given hand>/, the given hand as the object."""
     from cgen_tool.app.operators.generate import check_generation, generate_into
+    from cgen_tool.core.paths import model_dir
 
+    if params.model is None:
+        params = dataclasses.replace(params, model=model_dir() / HAND_ON_HAND_MODEL)
     check_generation(params, params.out, ctx)
     mesh = given_hand(params)
     return generate_into(params.out, mesh.name, mesh, "", params, ctx, what=mesh.source)
