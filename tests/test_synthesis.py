@@ -325,8 +325,11 @@ def test_objects_resolve_from_splits_counts_entries_and_files(tmp_path):
     train = dataset.resolve_objects(["train:2199"])
     assert len(train) == 2199 and len({s["name"] for s in train}) == 2199
     assert not {s["name"] for s in train} & {s["name"] for s in dataset.resolve_objects(["val"])}
+    two = dataset.resolve_objects(["two:28"])                     # two-hand objects, two of each family
+    assert len(two) == 28 and all(s["name"].startswith("two/") for s in two)
     for item, needle in (("train:x", "the count after ':' must be a whole number"),
-                         ("nonsense", "not a split (train, val), posed hands (hands:N), a library entry or a mesh file")):
+                         ("nonsense", "not a split (train, val, two, two_val), posed hands (hands:N), a library "
+                                      "entry or a mesh file")):
         with pytest.raises(CgenError, match=re.escape(f"--objects {item}: {needle}")):
             dataset.resolve_objects([item])
 

@@ -10,6 +10,11 @@ kinds, at sizes a hand holds:
   all NaN), each scaled so its largest side is between 4 and 25 cm (drawn from its
   index).
 
+Two-hand objects (splits ``two`` and ``two_val``) are the families scaled up to things two
+hands carry, 20-60 cm (:data:`TWO_HAND_EXTENT_M`): crates, drums, balls, jugs, pots, sledge
+hammers, boards, wheels; plus the long and wide shapes that call for two hands (bars, trays,
+basins, :data:`TWO_HAND_FAMILIES`). Their names start with the split: ``two/box/3``.
+
 Validation holds objects the model never trains on: pybullet_data's mug, duck, bunny,
 teddy, spheres, torus and toys, plus a procedural set drawn from seeds at and above
 :data:`VAL_SEED_START`. :func:`library` enforces the split, so no training list can
@@ -53,6 +58,13 @@ VAL_SEEDS_PER_FAMILY = 8
 RANDOM_URDF_EXTENT_M = (0.04, 0.25)
 # random_urdfs whose file cannot be used: 168.obj has only NaN vertices (pybullet_data 3.2).
 BROKEN_RANDOM_URDFS = frozenset({168})
+TWO_HAND_SEEDS_PER_FAMILY = 40           # train split: 14 families x 40 objects
+TWO_HAND_VAL_SEEDS_PER_FAMILY = 3
+TWO_HAND_EXTENT_M = (0.20, 0.60)         # largest side of a two-hand object
+TWO_HAND_EXTENT_OF = {"bar": (0.30, 0.60), "sphere": (0.20, 0.45), "torus": (0.25, 0.45)}
+# One-hand families that, scaled up, are still things people carry with both hands.
+TWO_HAND_SCALED = ("box", "cylinder", "sphere", "bottle", "revolved", "mug", "tool", "plate", "torus",
+                   "capsule", "superquadric")
 SECTIONS = 48            # segments around revolved shapes
 ISO_STEP = 0.0015         # grid spacing (m) for union-built shapes: a third of the thinnest wall
 ISO_FACES = 16_000       # faces those shapes are decimated to
@@ -95,6 +107,9 @@ class ObjectSpec:
     path: str | None = None
     extent: float | None = None
     up: str = "z"
+
+
+SPLITS = ("train", "val", "two", "two_val")
 
 
 # -- shape helpers (z-up, metres) ---------------------------------------------------
@@ -310,6 +325,48 @@ def _plate(rng: np.random.Generator) -> trimesh.Trimesh:
     return trimesh.creation.cylinder(radius=rng.uniform(0.03, 0.12), height=thickness, sections=64)
 
 
+def _bar(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A long round or square rod (a pole, a bar, a beam), modelled 1 m long: 30-60 cm long
+    (:data:`TWO_HAND_EXTENT_OF`), it is 1.5-6 cm thick."""
+    radius = rng.uniform(0.05, 0.1) / 2
+    if rng.random() < 0.6:
+        return trimesh.creation.cylinder(radius=radius, height=1.0, sections=SECTIONS)
+    return trimesh.creation.box(extents=[2 * radius, 2 * radius * rng.uniform(0.7, 1.0), 1.0])
+
+
+def _tray(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A flat tray with a raised rim all round, modelled 12 cm long (scaled up later)."""
+    length, width = 0.12, 0.12 * rng.uniform(0.5, 0.9)
+    base, wall, rim = rng.uniform(0.003, 0.005), rng.uniform(0.003, 0.005), rng.uniform(0.008, 0.02)
+    outer = np.array([length / 2, width / 2, (base + rim) / 2])
+    inner = outer - np.array([wall, wall, 0.0])
+
+    def sdf(p: np.ndarray) -> np.ndarray:
+        solid = _sdf_box(p, (0.0, 0.0, 0.0), outer)
+        cavity = _sdf_box(p, (0.0, 0.0, base + outer[2]), inner + np.array([0.0, 0.0, outer[2]]))
+        return np.maximum(solid, -cavity)
+
+    return _isosurface(sdf, -outer, outer)
+
+
+def _basin(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A bowl or basin: a spherical shell cut off above, with a flat foot, modelled 12 cm wide."""
+    radius = 0.06
+    wall = rng.uniform(0.003, 0.005)
+    cut = radius * rng.uniform(0.0, 0.5)                 # rim height above the sphere's centre
+    foot = -radius * rng.uniform(0.6, 0.85)              # flat bottom
+
+    foot_radius = float(np.sqrt(radius**2 - foot**2))
+
+    def sdf(p: np.ndarray) -> np.ndarray:
+        r = np.linalg.norm(p, axis=-1)
+        shell = np.maximum(np.maximum(r - radius, radius - wall - r), p[..., 2] - cut)
+        bottom = np.maximum(_sdf_cylinder(p, (0.0, 0.0, foot + wall / 2), foot_radius, wall / 2), r - radius)
+        return np.maximum(np.minimum(shell, bottom), foot - p[..., 2])
+
+    return _isosurface(sdf, np.array([-radius, -radius, foot]), np.array([radius, radius, cut]))
+
+
 FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "box": _box,
     "cylinder": _cylinder,
@@ -324,18 +381,24 @@ FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "superquadric": _superquadric,
     "plate": _plate,
 }
+# Shapes only two-hand objects have (kept apart, so that the one-hand splits never change).
+TWO_HAND_FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
+    "bar": _bar,
+    "tray": _tray,
+    "basin": _basin,
+}
 # Every procedural family is closed by construction; file assets are only as closed as
 # their authors made them (build_object still closes what it cheaply can).
-WATERTIGHT_FAMILIES = frozenset(FAMILIES)
+WATERTIGHT_FAMILIES = frozenset(FAMILIES) | frozenset(TWO_HAND_FAMILIES)
 
 
 # -- building --------------------------------------------------------------------------
 
 def make_object(family: str, seed: int) -> ObjectMesh:
     """A procedural object of ``family``; the same ``(family, seed)`` always gives the same mesh."""
-    build = FAMILIES.get(family)
+    build = FAMILIES.get(family) or TWO_HAND_FAMILIES.get(family)
     if build is None:
-        raise CgenError(f"unknown object family {family!r}; use one of {', '.join(FAMILIES)}")
+        raise CgenError(f"unknown object family {family!r}; use one of {', '.join([*FAMILIES, *TWO_HAND_FAMILIES])}")
     # Mixing the family into the seed keeps families with the same seed independent.
     rng = np.random.default_rng([seed, zlib.crc32(family.encode())])
     mesh = _finished(build(rng))
@@ -347,7 +410,11 @@ def build_object(spec: ObjectSpec) -> ObjectMesh:
     if spec.path is None:
         if spec.seed is None:
             raise CgenError(f"{spec.name}: a library entry needs a seed or a path")
-        return make_object(spec.family, spec.seed)
+        made = make_object(spec.family, spec.seed)
+        if spec.extent is None:
+            return made
+        factor = spec.extent / float(np.ptp(made.vertices, axis=0).max())
+        return ObjectMesh(spec.name.replace("/", "_"), made.vertices * factor, made.faces, source=made.source)
     loaded = load_object(spec.path, units="m", check_size=spec.extent is None)
     mesh = trimesh.Trimesh(loaded.mesh.vertices, loaded.mesh.faces, process=False)
     factor = 1.0
@@ -385,7 +452,10 @@ def _finished(mesh: trimesh.Trimesh, z_up: bool = True) -> trimesh.Trimesh:
 # -- the library -------------------------------------------------------------------------
 
 def library(split: str) -> list[ObjectSpec]:
-    """The object list of ``split``: ``"train"`` or ``"val"``. The two never share an object."""
+    """The object list of ``split``: ``"train"`` or ``"val"`` (one hand), ``"two"`` or
+    ``"two_val"`` (two hands). A split's training and validation lists never share an object."""
+    if split in ("two", "two_val"):
+        return _two_hand_specs(split)
     if split == "val":
         return _val_specs()
     if split == "train":
@@ -393,7 +463,7 @@ def library(split: str) -> list[ObjectSpec]:
         train = [ObjectSpec(f"{f}/{seed}", f, seed=seed) for f in FAMILIES for seed in range(TRAIN_SEEDS_PER_FAMILY)]
         train += [s for s in _random_urdf_specs() if s.path not in held_out]
         return train
-    raise CgenError(f"unknown split {split!r}; use train or val")
+    raise CgenError(f"unknown split {split!r}; use {', '.join(SPLITS)}")
 
 
 def library_entry(name: str) -> ObjectSpec | None:
@@ -404,7 +474,7 @@ def library_entry(name: str) -> ObjectSpec | None:
 @functools.lru_cache(maxsize=1)
 def _entries() -> dict[str, ObjectSpec]:
     # Listing the library reads the random_urdfs folder: once per process, not per object.
-    return {s.name: s for split in ("train", "val") for s in library(split)}
+    return {s.name: s for split in SPLITS for s in library(split)}
 
 
 def _val_specs() -> list[ObjectSpec]:
@@ -415,6 +485,22 @@ def _val_specs() -> list[ObjectSpec]:
     ]
     seeds = range(VAL_SEED_START, VAL_SEED_START + VAL_SEEDS_PER_FAMILY)
     return specs + [ObjectSpec(f"{f}/{seed}", f, seed=seed) for f in FAMILIES for seed in seeds]
+
+
+def _two_hand_specs(split: str) -> list[ObjectSpec]:
+    """Two-hand objects: the scaled families and the two-hand shapes, each with a largest side
+    drawn from its seed; validation seeds start at :data:`VAL_SEED_START`."""
+    if split == "two":
+        seeds = range(TWO_HAND_SEEDS_PER_FAMILY)
+    else:
+        seeds = range(VAL_SEED_START, VAL_SEED_START + TWO_HAND_VAL_SEEDS_PER_FAMILY)
+    specs = []
+    for family in (*TWO_HAND_SCALED, *TWO_HAND_FAMILIES):
+        lo, hi = TWO_HAND_EXTENT_OF.get(family, TWO_HAND_EXTENT_M)
+        for seed in seeds:
+            extent = float(np.random.default_rng([seed, zlib.crc32(f"two/{family}".encode())]).uniform(lo, hi))
+            specs.append(ObjectSpec(f"{split}/{family}/{seed}", family, seed=seed, extent=round(extent, 4)))
+    return specs
 
 
 def _random_urdf_specs() -> list[ObjectSpec]:

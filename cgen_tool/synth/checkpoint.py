@@ -38,8 +38,8 @@ import numpy as np
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.executor import Failure, local_executor
-from cgen_tool.synth.store import (FORMAT, build_mesh, differing_settings, read_manifest, read_object, write_manifest,
-                                   write_object)
+from cgen_tool.synth.store import (FORMAT, build_mesh, differing_settings, params_width, read_manifest, read_object,
+                                   write_manifest, write_object)
 
 CHECKPOINT_FORMAT = "cgen-synth-checkpoint/1"
 
@@ -94,7 +94,7 @@ def save_checkpoint(out_dir: Path, checkpoint_dir: Path) -> Path | None:
         raise CgenError(f"{checkpoint_dir}: holds a checkpoint of a run with other settings than {out_dir}")
     from cgen_tool.synth.synthesiser import SCORE_NAMES
 
-    width = manifest["settings"]["shape_dim"] + 48 + 3
+    width = params_width(manifest["settings"])
     known = {o["name"]: o["record"]["status"] for o in saved}
     new = []
     for name, record in manifest["objects"].items():

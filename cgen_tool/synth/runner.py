@@ -38,9 +38,9 @@ OBJECTS_PER_WORKER = 40
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(config: dict[str, Any], templates: list[str]) -> None:
-    """Per process: one synthesiser, kept while the settings stay the same."""
-    key = json.dumps([config, templates], sort_keys=True)
+def _worker_init(config: dict[str, Any], templates: list[str], hands: str = "one") -> None:
+    """Per process: one synthesiser (of pairs, for ``hands == "two"``), kept while the settings stay the same."""
+    key = json.dumps([config, templates, hands], sort_keys=True)
     if _WORKER.get("key") == key:
         return                      # same settings in this process: keep the synthesiser
     from cgen_tool.hand.model import HandModel
@@ -51,7 +51,14 @@ def _worker_init(config: dict[str, Any], templates: list[str]) -> None:
     for key in ("wrap_diagonal_deg", "hook_diagonal_deg"):
         config[key] = tuple(config[key])
     config["gravity"] = tuple(config["gravity"])
-    _WORKER["synth"] = Synthesiser(hand, load_templates(templates, hand), SynthesisConfig(**config))
+    if hands == "two":
+        from cgen_tool.synth.bimanual import PairSynthesiser, hand_templates, load_pair_templates
+
+        pairs = load_pair_templates(templates)
+        synth = Synthesiser(hand, hand_templates(pairs, hand), SynthesisConfig(**config))
+        _WORKER["synth"] = PairSynthesiser(pairs, synth=synth)
+    else:
+        _WORKER["synth"] = Synthesiser(hand, load_templates(templates, hand), SynthesisConfig(**config))
     _WORKER["key"] = key
 
 
@@ -59,6 +66,7 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int,
                 mesh_file: Path | None = None) -> dict[str, Any]:
     """Synthesise one object and write its file; never raises (errors come back as a record).
     ``mesh_file``: a local copy of the spec's file, where the spec's path is another machine's."""
+    from cgen_tool.synth.bimanual import PairSynthesiser
     from cgen_tool.synth.synthesiser import SCORE_NAMES, SynthesisStats
 
     started = time.perf_counter()
@@ -69,13 +77,14 @@ def _run_object(out_dir: str, spec: dict[str, Any], per_object: int, seed: int,
         own_seed = object_seed(seed, spec["name"])
         stats = SynthesisStats()
         results = synth.synthesise(mesh, per_object, seed=own_seed, stats=stats)
-        s = synth.hand.shape_dim
-        params = np.zeros((len(results), 48 + s + 3), dtype=np.float32)
+        # one row per result: a grasp's pose | shape | trans, or a pair's right hand's then its left's
+        width = (48 + synth.hand.shape_dim + 3) * (2 if isinstance(synth, PairSynthesiser) else 1)
+        params = np.zeros((len(results), width), dtype=np.float32)
         scores = np.full((len(results), len(SCORE_NAMES)), np.nan, dtype=np.float32)
-        for k, (grasp, _, sc) in enumerate(results):
-            params[k] = np.concatenate([grasp.pose, grasp.shape, grasp.trans])
+        for k, (*hands, _, sc) in enumerate(results):
+            params[k] = np.concatenate([np.concatenate([g.pose, g.shape, g.trans]) for g in hands])
             scores[k] = [sc.get(name, np.nan) for name in SCORE_NAMES]
-        target = write_object(Path(out_dir), spec, mesh, own_seed, params, [t for _, t, _ in results], scores)
+        target = write_object(Path(out_dir), spec, mesh, own_seed, params, [t for *_, t, _ in results], scores)
         record.update(status="done", file=target.name, grasps=len(results), stats=stats.as_dict())
     except CgenError as exc:
         record.update(status="failed", error=str(exc))
@@ -113,16 +122,18 @@ def _shipped_task(spec: dict[str, Any]) -> tuple[dict[str, Any], bytes | None]:
         return spec, None          # the worker reports the file as unreadable, as a local run would
 
 
-def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
+def _settings(per_object: int, seed: int, templates: list[str], overrides: dict[str, Any],
+              hands: str = "one") -> dict[str, Any]:
     """What a resumed run must agree on: the request, not the synthesiser's defaults (those are
     recorded per run, so a run resumed with a newer version of the code is still accepted)."""
     from cgen_tool.hand.model import HandModel
 
     hand = HandModel.builtin("right")
+    one = f"pose[48] (MANO axis-angle) | shape[{hand.shape_dim}] | trans[3] (metres)"
     return {
         "per_object": per_object, "seed": seed, "templates": templates, "points": N_POINTS,
-        "hand": "builtin", "side": "right", "shape_dim": hand.shape_dim,
-        "params_layout": f"pose[48] (MANO axis-angle) | shape[{hand.shape_dim}] | trans[3] (metres)",
+        "hand": "builtin", "side": "two" if hands == "two" else "right", "shape_dim": hand.shape_dim,
+        "params_layout": one if hands != "two" else f"right hand: {one}, then left hand: the same",
         "overrides": json.loads(json.dumps(overrides, sort_keys=True)),
     }
 
@@ -147,7 +158,7 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
                        log: Callable[[str], None] | None = None, command: str | None = None,
                        checkpoint: Path | None = None, checkpoint_every: int = 50,
                        cancel: CancelToken | None = None, executor: Executor | ExecutorChoice | None = None,
-                       wait: bool = False) -> dict[str, Any]:
+                       wait: bool = False, hands: str = "one") -> dict[str, Any]:
     """Synthesise ``per_object`` grasps on each object into ``out_dir``; resumes a previous run.
 
     Returns the manifest. ``config`` overrides :class:`~cgen_tool.synth.synthesiser.SynthesisConfig`
@@ -161,19 +172,22 @@ def synthesise_dataset(out_dir: Path, objects: list[dict[str, Any]], per_object:
     :class:`~cgen_tool.core.executor.ExecutorChoice` of Ray: mesh files go with the tasks and
     the objects' files come back to be written here). The folder is
     locked for the run (:mod:`cgen_tool.core.lock`): another run on it makes this one fail
-    at once, or, with ``wait``, wait for it and then resume.
+    at once, or, with ``wait``, wait for it and then resume. ``hands="two"``: pairs of a right
+    and a left hand holding each object together (:mod:`cgen_tool.synth.bimanual`; ``templates``
+    are then pair templates and ``per_object`` counts pairs).
     """
     out_dir = ensure_writable_dir(out_dir)
     with output_lock(out_dir, inside=True, wait=wait, command=command, on_wait=log):
         return _synthesise(out_dir, objects, per_object, seed, workers, templates, config, retry_failed, progress,
-                           log, command, checkpoint, checkpoint_every, cancel, executor)
+                           log, command, checkpoint, checkpoint_every, cancel, executor, hands)
 
 
 def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, seed: int, workers: int,
                 templates: list[str] | None, config: dict[str, Any] | None, retry_failed: bool,
                 progress: bool | Callable[..., Any], log: Callable[[str], None] | None, command: str | None,
                 checkpoint: Path | None, checkpoint_every: int, cancel: CancelToken | None,
-                executor: Executor | ExecutorChoice | None) -> dict[str, Any]:
+                executor: Executor | ExecutorChoice | None, hands: str = "one") -> dict[str, Any]:
+    from cgen_tool.synth.bimanual import pair_template_names
     from cgen_tool.synth.synthesiser import SynthesisConfig, template_names
 
     known = {f.name for f in fields(SynthesisConfig)}
@@ -182,8 +196,8 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
         raise CgenError(f"unknown synthesis settings {sorted(unknown)}")
     full_config = asdict(SynthesisConfig(**(config or {})))
     full_config = json.loads(json.dumps(full_config))     # tuples -> lists, as they read back
-    names = sorted(templates) if templates else template_names()
-    settings = _settings(per_object, seed, names, config or {})
+    names = sorted(templates) if templates else (pair_template_names() if hands == "two" else template_names())
+    settings = _settings(per_object, seed, names, config or {}, hands)
     say = log or (lambda message: None)  # noqa: E731
     if checkpoint is not None:
         from cgen_tool.synth.checkpoint import restore_checkpoint, save_checkpoint
@@ -261,7 +275,7 @@ def _synthesise(out_dir: Path, objects: list[dict[str, Any]], per_object: int, s
         if checkpoint is not None and unsaved >= checkpoint_every:
             save()
 
-    with running_on(executor, workers, _worker_init, (full_config, names), threads=1,
+    with running_on(executor, workers, _worker_init, (full_config, names, hands), threads=1,
                     tasks_per_worker=OBJECTS_PER_WORKER) as pool:
         if pool.shares_files:
             run_object = functools.partial(_run_object, str(out_dir), per_object=per_object, seed=seed)

@@ -12,6 +12,8 @@ Each object file holds
     points        [2048, 3] float32  surface samples, metres, the object's own frame
     normals       [2048, 3] float32  their outward unit normals
     params        [K, 48 + S + 3] float32  per grasp: pose (MANO layout axis-angle), shape, translation
+                  (a two-hand dataset, ``settings.side == "two"``: [K, 2 (48 + S + 3)], the right
+                  hand's then the left hand's)
     templates     [K] str  the taxonomy template each grasp was closed from
     scores        [K, M] float32  quality scores, named by
     score_names   [M] str  (see :data:`cgen_tool.synth.synthesiser.SCORE_NAMES`)
@@ -55,8 +57,8 @@ def file_name(name: str) -> str:
 def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
     """Object specs from command-line items, in order, without duplicates.
 
-    Each item is a library split (``train``, ``val``), a split with a count spread over
-    its families (``train:200``), a library entry (``bottle/7``, ``pybullet/mug``), a
+    Each item is a library split (``train``, ``val``; ``two``, ``two_val`` for two hands), a
+    split with a count spread over its families (``train:200``), a library entry (``bottle/7``, ``pybullet/mug``), a
     mesh file, a folder of mesh files, or posed hands (``hands:300``, ``hands_val:50``:
     :mod:`cgen_tool.synth.hand_objects`). A spec is a small JSON-able dict:
     ``{"name", "kind": "library" | "file" | "hand", ...}``.
@@ -74,7 +76,7 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
                 raise CgenError(f"--objects {item}: say how many posed hands, e.g. {split}:300")
             specs += hand_specs(split, int(count))
             continue
-        if split in ("train", "val"):
+        if split in library_module.SPLITS:
             chosen = library_module.library(split)
             if count:
                 try:
@@ -95,8 +97,8 @@ def resolve_objects(items: list[str]) -> list[dict[str, Any]]:
         elif library_module.library_entry(item) is not None:
             specs.append({"name": item, "kind": "library"})
         else:
-            raise CgenError(f"--objects {item}: not a split (train, val), posed hands (hands:N), a library entry "
-                            "or a mesh file")
+            raise CgenError(f"--objects {item}: not a split ({', '.join(library_module.SPLITS)}), posed hands "
+                            "(hands:N), a library entry or a mesh file")
     seen: set[str] = set()
     unique = []
     for spec in specs:
@@ -157,6 +159,12 @@ def write_object(out_dir: Path, spec: dict[str, Any], mesh: ObjectMesh, own_seed
 
 
 # ------------------------------------------------------------------------------ manifest
+
+def params_width(settings: dict[str, Any]) -> int:
+    """Values per stored row: a grasp's pose | shape | trans, or a pair's right hand's then its left's."""
+    one = 48 + int(settings["shape_dim"]) + 3
+    return 2 * one if settings.get("side") == "two" else one
+
 
 def read_manifest(out_dir: Path) -> dict[str, Any] | None:
     """A dataset folder's manifest, or None for a folder that has none yet."""
@@ -233,6 +241,8 @@ def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tupl
     manifest = read_manifest(out_dir)
     if manifest is None:
         raise CgenError(f"{out_dir}: no {MANIFEST}; not a synthesis folder")
+    if manifest["settings"].get("side") == "two":
+        raise CgenError(f"{out_dir}: a two-hand dataset; this reads one-hand grasps")
     s = POSE_DIM + manifest["settings"]["shape_dim"]
     for obj in iter_objects(out_dir):
         params = obj["params"][:per_object].astype(np.float64)

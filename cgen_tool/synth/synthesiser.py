@@ -233,6 +233,30 @@ def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
 
 
+def _pointing(angle: float, n: np.ndarray, align: np.ndarray, fingers: np.ndarray) -> float:
+    """How well the fingers point along ``fingers`` after the hand is turned by ``angle`` about ``n``."""
+    return float((_rotation_about(n, angle) @ align @ np.array([1.0, 0.0, 0.0])) @ fingers)
+
+
+@dataclass
+class Surface:
+    """An object as the synthesiser places hands on it (metres, the object's frame)."""
+
+    sdf: ObjectSDF
+    points: np.ndarray          # [N, 3] surface samples
+    normals: np.ndarray         # [N, 3] outward
+    thickness: np.ndarray       # [N] through the object along -normal to an opposite face (inf: none)
+    axes: np.ndarray            # [N, 3] least-curved surface direction
+    clarity: np.ndarray         # [N] how clearly that direction stands out, 0..1
+    object_points: torch.Tensor  # [<=2048, 3] for the filters
+    refine_points: torch.Tensor  # [<=1024, 3] for the refinement
+
+    def fits(self, t: GraspTemplate) -> np.ndarray:
+        """``[N]`` bool: samples thick enough for ``t`` (and thin enough, for power grasps)."""
+        lo, hi = t.size_range
+        return (self.thickness >= 0.9 * lo) & ((self.thickness <= 1.05 * hi) | (t.approach != "palm"))
+
+
 def surface_frames(points: np.ndarray, normals: np.ndarray, k: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Per surface point, the tangent direction in which the surface curves least and how
     clearly it does: ``([N, 3] unit, [N] in 0..1)``. From the spread of the normals of its
@@ -329,23 +353,10 @@ class Synthesiser:
         cfg = self.config
         started, cpu_started = time.perf_counter(), time.process_time()
         stats = stats if stats is not None else SynthesisStats()
-        span = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) + 2 * DEFAULT_MARGIN
-        resolution = int(min(cfg.sdf_max_resolution, max(cfg.sdf_resolution, math.ceil(span / cfg.sdf_spacing) + 1)))
-        sdf = ObjectSDF(obj.vertices, obj.faces, resolution=resolution)
         rng = np.random.default_rng(seed)
-        points, normals = sample_surface(ObjectMesh(obj.name, sdf.vertices, sdf.faces), cfg.surface_samples,
-                                         seed=int(rng.integers(2**31)))
-        thickness, exit_normals = sdf.cast(points - 1e-4 * normals, -normals)
-        # Power grasps squeeze between opposite faces: where the ray through the object leaves
-        # through a face turned well away from the entry (not a rim, edge or corner).
-        opposite = np.einsum("nc,nc->n", exit_normals, normals) < -cfg.antipodal_cos
-        thickness = np.where(np.isfinite(thickness) & opposite, thickness, np.inf)
-        axes, clarity = surface_frames(points, normals)
-        object_points = torch.as_tensor(points[:: max(1, len(points) // 2048)], dtype=self.hand.dtype)
-        refine_points = object_points[:: max(1, len(object_points) // 1024)]
-        eligible = [i for i, t in enumerate(self.templates)
-                    if np.any((thickness >= 0.9 * t.size_range[0])
-                              & ((thickness <= 1.05 * t.size_range[1]) | (t.approach != "palm")))]
+        surface = self.surface(obj, rng)
+        sdf, object_points, refine_points = surface.sdf, surface.object_points, surface.refine_points
+        eligible = [i for i, t in enumerate(self.templates) if surface.fits(t).any()]
         kept: list[SynthResult] = []
         kept_keypoints: list[np.ndarray] = []
         per_template = {t.name: 0 for t in self.templates}
@@ -362,15 +373,14 @@ class Synthesiser:
                     break   # an object the templates do not suit: move on
                 if time.process_time() - cpu_started > cfg.time_limit:
                     break
-                hyp = self._hypotheses(eligible, per_template, points, normals, thickness, axes, clarity, rng,
-                                       sdf, misfits)
+                hyp = self._hypotheses(eligible, per_template, surface, rng, misfits)
                 if hyp is None:
                     break
                 for ti, tname in zip(hyp["template_index"], hyp["template_names"]):
                     stats.count("tried", tname)
                     tried_here[ti] = tried_here.get(ti, 0) + 1
-                angles, rot, trans = self._close(hyp, sdf, refine_points)
-                candidates = self._filter(hyp, angles, rot, trans, sdf, object_points, stats)
+                angles, rot, trans = self.close(hyp, sdf, refine_points)
+                candidates = self.screen(hyp, angles, rot, trans, sdf, object_points, stats)
                 self._accept(candidates, n_grasps, kept, kept_keypoints, per_template, sdf, stability, stats)
                 # A template that keeps failing on this object stops taking slots from the others.
                 for ti in list(eligible):
@@ -436,88 +446,121 @@ class Synthesiser:
             stats.count("accepted", name)
 
     # -- 1. hypotheses -------------------------------------------------------------------
-    def _hypotheses(self, eligible: list[int], per_template: dict, points, normals, thickness, axes, clarity, rng,
-                    sdf: ObjectSDF, misfits: dict) -> dict | None:
+    def surface(self, obj: ObjectMesh, rng: np.random.Generator) -> "Surface":
+        """The object as the synthesiser sees it: its SDF and seeded surface samples."""
+        cfg = self.config
+        span = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) + 2 * DEFAULT_MARGIN
+        resolution = int(min(cfg.sdf_max_resolution, max(cfg.sdf_resolution, math.ceil(span / cfg.sdf_spacing) + 1)))
+        sdf = ObjectSDF(obj.vertices, obj.faces, resolution=resolution)
+        points, normals = sample_surface(ObjectMesh(obj.name, sdf.vertices, sdf.faces), cfg.surface_samples,
+                                         seed=int(rng.integers(2**31)))
+        thickness, exit_normals = sdf.cast(points - 1e-4 * normals, -normals)
+        # Power grasps squeeze between opposite faces: where the ray through the object leaves
+        # through a face turned well away from the entry (not a rim, edge or corner).
+        opposite = np.einsum("nc,nc->n", exit_normals, normals) < -cfg.antipodal_cos
+        thickness = np.where(np.isfinite(thickness) & opposite, thickness, np.inf)
+        axes, clarity = surface_frames(points, normals)
+        object_points = torch.as_tensor(points[:: max(1, len(points) // 2048)], dtype=self.hand.dtype)
+        return Surface(sdf, points, normals, thickness, axes, clarity, object_points,
+                       object_points[:: max(1, len(object_points) // 1024)])
+
+    def _hypotheses(self, eligible: list[int], per_template: dict, surface: "Surface", rng,
+                    misfits: dict) -> dict | None:
         """A batch of placed hypotheses; templates that keep failing to fit leave ``eligible``."""
         cfg = self.config
-        rots, centres, opens, closeds, touch, names, palm, thumb = [], [], [], [], [], [], [], []
-        approach_dirs, extra, chosen = [], [], []
-        while len(rots) < cfg.batch and eligible:
+        placed = []
+        while len(placed) < cfg.batch and eligible:
             # Templates with the fewest grasps so far come first; ties broken at random.
             counts = np.array([per_template[self.templates[i].name] for i in eligible], dtype=np.float64)
             weights = np.exp(-(counts - counts.min()) / 2.0)
             ti = int(rng.choice(eligible, p=weights / weights.sum()))
-            placed = self._place(ti, points, normals, thickness, axes, clarity, rng, sdf)
-            if placed is None:
+            where = self.place(ti, surface, rng)
+            if where is None:
                 misfits[ti] = misfits.get(ti, 0) + 1
                 if misfits[ti] >= 3:
                     eligible.remove(ti)
                 continue
-            r0, q = placed
-            t = self.templates[ti]
-            geo = self._template_geometry[ti]
-            chosen.append(ti)
+            placed.append((ti, *where))
+        return self.batch(placed) if placed else None
+
+    def batch(self, placed: list[tuple[int, np.ndarray, np.ndarray]]) -> dict:
+        """The hypotheses ``(template index, orientation [3, 3], grasp centre [3])`` as one batch."""
+        cfg = self.config
+        rots, centres, touch, approach, extra = [], [], [], [], []
+        for ti, r0, q in placed:
+            t, geo = self.templates[ti], self._template_geometry[ti]
             rots.append(r0)
             centres.append(q - r0 @ geo["centre"])       # wrist translation putting the centre at q
-            opens.append(t.open_angles)
-            closeds.append(t.closed_angles)
             mask = torch.zeros(NUM_JOINTS)
             mask[list(t.touch)] = 1.0
             touch.append(mask)
-            names.append(t.name)
-            palm.append(t.palm_contact)
-            thumb.append(t.uses_thumb)
-            approach_dirs.append(r0 @ geo["approach"])   # = -n, into the object
+            approach.append(r0 @ geo["approach"])        # = -n, into the object
             extra.append(cfg.approach_extra_palm if t.palm_contact else cfg.approach_extra)
-        if not rots:
-            return None
+        chosen = [ti for ti, _, _ in placed]
+        templates = [self.templates[ti] for ti in chosen]
         dt = self.hand.dtype
         return {
             "rot": torch.as_tensor(np.stack(rots), dtype=dt),
             "trans": torch.as_tensor(np.stack(centres), dtype=dt),
-            "open": torch.stack(opens), "closed": torch.stack(closeds), "touch": torch.stack(touch),
-            "template_names": names, "template_index": chosen,
-            "palm": torch.as_tensor(palm), "thumb": torch.as_tensor(thumb),
-            "approach": torch.as_tensor(np.stack(approach_dirs), dtype=dt),
+            "open": torch.stack([t.open_angles for t in templates]),
+            "closed": torch.stack([t.closed_angles for t in templates]), "touch": torch.stack(touch),
+            "template_names": [t.name for t in templates], "template_index": chosen,
+            "palm": torch.as_tensor([t.palm_contact for t in templates]),
+            "thumb": torch.as_tensor([t.uses_thumb for t in templates]),
+            "approach": torch.as_tensor(np.stack(approach), dtype=dt),
             "extra": torch.as_tensor(extra, dtype=dt),
         }
 
-    def _place(self, ti: int, points, normals, thickness, axes, clarity, rng, sdf: ObjectSDF):
+    def place(self, ti: int, surface: "Surface", rng, allowed: np.ndarray | None = None,
+              fingers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """Orientation ``[3, 3]`` and object centre ``[3]`` for template ``ti``, or None if it does not fit.
 
         Power grasps suit the object's thickness along the approach; precision grasps its
-        width between thumb and fingers, checked once the hand is oriented.
+        width between thumb and fingers, checked once the hand is oriented. ``allowed``
+        (``[N]`` bool over the surface samples) keeps the hand to a region; ``fingers``
+        (a unit direction) turns it about the normal so that its fingers point that way
+        as nearly as the grasp allows (two hands that come from one body).
         """
         cfg = self.config
         t = self.templates[ti]
         geo = self._template_geometry[ti]
         lo, hi = t.size_range
         power = t.approach == "palm"
-        fits = np.where((thickness >= 0.9 * lo) & ((thickness <= 1.05 * hi) | (not power)))[0]
+        fits = surface.fits(t) if allowed is None else surface.fits(t) & allowed
+        fits = np.where(fits)[0]
         if len(fits) == 0:
             return None
+        points, normals, thickness = surface.points, surface.normals, surface.thickness
         for _attempt in range(8):
             i = int(rng.choice(fits))
             p, n = points[i], normals[i]
             align = _align(geo["approach"], -n)
-            if power and clarity[i] > 0.5 and rng.random() < 0.85:
+            if power and surface.clarity[i] > 0.5 and rng.random() < 0.85:
                 # A handle lies diagonally across the palm, from the index knuckle to the heel
                 # of the hand: put that hand direction along the least-curved surface direction.
                 # (a hook takes the handle square across the fingers)
                 phi = rng.uniform(*(cfg.wrap_diagonal_deg if t.palm_contact else cfg.hook_diagonal_deg)) * math.pi / 180.0
                 along = align @ np.array([-math.sin(phi), 0.0, math.cos(phi)])
                 cur = unit(along - np.dot(along, n) * n)
-                target = axes[i] * (1 if rng.random() < 0.5 else -1)
-                angle = math.atan2(np.dot(np.cross(cur, target), n), np.dot(cur, target)) + rng.normal(0, 0.1)
-            else:
+                sign = 1 if rng.random() < 0.5 else -1
+                noise = rng.normal(0, 0.1)
+                turns = [math.atan2(np.dot(np.cross(cur, s * surface.axes[i]), n), np.dot(cur, s * surface.axes[i]))
+                         + noise for s in (sign, -sign)]
+                angle = turns[0] if fingers is None else max(turns, key=lambda a: _pointing(a, n, align, fingers))
+            elif fingers is None:
                 angle = rng.uniform(-math.pi, math.pi)
+            else:
+                finger = align @ np.array([1.0, 0.0, 0.0])
+                angle = (math.atan2(np.dot(np.cross(finger, fingers), n), np.dot(finger, fingers) - np.dot(finger, n)
+                                    * np.dot(fingers, n)) + rng.normal(0, 0.3))
             r0 = _rotation_about(n, angle) @ align
-            q = p - n * min(0.5 * thickness[i], 0.5 * hi)
+            # (a large object: the grasp centre sits where the template's centre is, not mid-object)
+            q = p - n * min(0.5 * thickness[i], 0.5 * hi, 0.06)
             if power:
                 return r0, q
             # Precision grasps: the width between thumb and fingers, on faces that oppose.
             o = r0 @ geo["opposition"]
-            t_hit, n_hit = sdf.cast(np.stack([q, q]), np.stack([o, -o]))
+            t_hit, n_hit = surface.sdf.cast(np.stack([q, q]), np.stack([o, -o]))
             width = float(t_hit.sum())
             facing = float(n_hit[0] @ o) > cfg.antipodal_cos and float(-n_hit[1] @ o) > cfg.antipodal_cos
             if 0.8 * lo <= width <= 1.2 * hi and facing:
@@ -529,7 +572,8 @@ class Synthesiser:
         """``[B, P, 3]`` canonical points -> world, ``x -> R x + t``."""
         return local @ rot.transpose(1, 2) + trans[:, None]
 
-    def _close(self, hyp: dict, sdf: ObjectSDF, object_points: torch.Tensor):
+    def close(self, hyp: dict, sdf: ObjectSDF, object_points: torch.Tensor):
+        """Approach, close and refine a batch of hypotheses: finger angles ``[B, 15, 3]``, rotations, translations."""
         cfg = self.config
         rot, trans = hyp["rot"], hyp["trans"].clone()
         approach = hyp["approach"]                           # [B, 3] into the object
@@ -666,8 +710,9 @@ class Synthesiser:
         return angles.detach(), r.detach(), t.detach()
 
     # -- 4. filters ------------------------------------------------------------------------
-    def _filter(self, hyp, angles, rot, trans, sdf: ObjectSDF, object_points, stats: SynthesisStats) -> list[dict]:
-        """The geometric filters (exact distances): candidates that pass, with their scores."""
+    def screen(self, hyp, angles, rot, trans, sdf: ObjectSDF, object_points, stats: SynthesisStats) -> list[dict]:
+        """The geometric filters (exact distances): candidates that pass, with their scores and
+        their hypothesis' ``index`` in the batch."""
         cfg = self.config
         b = angles.shape[0]
         dt = self.hand.dtype
@@ -731,7 +776,8 @@ class Synthesiser:
                 continue
             pull = rot[i].numpy().astype(np.float64) @ self._template_geometry[hyp["template_index"][i]]["approach"]
             candidates.append({
-                "template": name, "scores": scores, "vertices": world[i], "keypoints": keypoints[i], "pull": pull,
+                "index": i, "template": name, "scores": scores, "vertices": world[i], "keypoints": keypoints[i],
+                "pull": pull,
                 "pose": pose[i].numpy().astype(np.float64), "trans": mano_trans[i].numpy().astype(np.float64),
             })
         return candidates

@@ -15,13 +15,17 @@ from cgen_tool.core.errors import CgenError
 @dataclass(kw_only=True)
 class SynthParams(ExecutorParams):
     out: Path = param(help="Dataset folder; an existing one is resumed.", dir_only=True)
-    objects: tuple[str, ...] = param(help="train | val | train:N (N spread over the families) | a library entry "
+    objects: tuple[str, ...] = param(help="train | val | train:N (N spread over the families) | two | two_val "
+                                          "(objects for two hands) | hands:N (posed hands) | a library entry "
                                           "(bottle/7) | a mesh file | a folder of mesh files. Repeat for more.",
                                      multiple=True)
-    per_object: int = param(20, "Grasps to synthesise on each object.", minimum=1)
+    hands: str = param("one", "one: one-hand grasps (presets/grasps/); two: pairs, a right and a left hand "
+                              "holding the object together (presets/grasps_two/).", choices=("one", "two"))
+    per_object: int = param(20, "Grasps (or pairs) to synthesise on each object.", minimum=1)
     workers: int = param(2, "Worker processes (one torch thread each).", minimum=1)
     seed: int = seed_param("Seed of the run (each object's own seed derives from it and its name).")
-    templates: str | None = param(None, "Comma-separated grasp templates (default: all in presets/grasps/).")
+    templates: str | None = param(None, "Comma-separated grasp templates, or pair templates with --hands two "
+                                        "(default: all of them).")
     batch: int | None = param(None, "Hypotheses optimised together per object.", minimum=1)
     long_sim: bool = param(False, "Also simulate 1 s and store that displacement (about 0.5 s more per grasp).")
     retry_failed: bool = param(False, "Run objects that failed before again.", is_flag=True)
@@ -53,11 +57,14 @@ def synth(params: SynthParams, ctx: Context) -> SynthResult:
     penetration, contact and stability; resumable, one object's failure never stops the rest."""
     from cgen_tool.synth.runner import synthesise_dataset
     from cgen_tool.synth.store import resolve_objects
+    from cgen_tool.synth.bimanual import load_pair_templates
     from cgen_tool.synth.synthesiser import load_templates
 
     names = [t.strip() for t in params.templates.split(",") if t.strip()] if params.templates else None
-    if names:
-        load_templates(names)   # unknown names fail here, with the list of known ones
+    if names and params.hands == "two":   # unknown names fail here, with the list of known ones
+        load_pair_templates(names)
+    elif names:
+        load_templates(names)
     config: dict[str, Any] = {}
     if params.batch:
         config["batch"] = params.batch
@@ -73,9 +80,10 @@ def synth(params: SynthParams, ctx: Context) -> SynthResult:
                                   retry_failed=params.retry_failed, log=ctx.warn, checkpoint=params.checkpoint,
                                   checkpoint_every=params.checkpoint_every, command=command,
                                   progress=ctx.progress, cancel=ctx.cancel,
-                                  executor=params.executor_choice(), wait=params.wait)
+                                  executor=params.executor_choice(), wait=params.wait, hands=params.hands)
     totals = manifest["totals"]
     minutes = (time.perf_counter() - started) / 60.0
-    ctx.log(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} grasps "
+    what = "pairs" if params.hands == "two" else "grasps"
+    ctx.log(f"{totals['done']} objects done, {totals['failed']} failed, {totals['grasps']} {what} "
             f"in {params.out} ({minutes:.1f} min this run)")
     return SynthResult(manifest)
