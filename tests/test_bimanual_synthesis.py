@@ -85,6 +85,8 @@ def test_layouts_put_the_right_hand_on_the_right_and_the_left_on_the_left():
             assert (points[right] @ layout.right).min() > 0 > (points[left] @ layout.right).max()
         if kind == "under":
             assert (normals[right | left] @ UP).max() < -0.6                   # both from below
+    bottle = lib.make_object("bottle", 0)
+    assert PairLayout.suits("cap", bottle.vertices) and not PairLayout.suits("cap", points)   # a box has no cap
     bar = trimesh.creation.box((0.5, 0.03, 0.03))                              # lying along x
     points, faces = trimesh.sample.sample_surface_even(bar, 4000, seed=0)
     layout = PairLayout.draw("ends", points, rng)

@@ -74,6 +74,7 @@ class PairConfig:
     dedup_cm: float = 1.0             # mean keypoint distance over both hands
     finger_tilt_deg: float = 50.0     # fingers point forward, tilted up by up to this
     misfit_limit: int = 8             # placements a pair template may miss on an object before it is dropped
+    min_region_share: float = 0.02    # of the surface samples, in each hand's region
 
 
 PairResult = tuple[Grasp, Grasp, str, dict[str, float]]
@@ -178,6 +179,17 @@ class PairLayout:
         return cls(kind, facing, right, fingers[0], fingers[1], centre, half_up,
                    max(float(np.abs(rel @ right).max()), 1e-9), axis, half_axis, vertical)
 
+    @staticmethod
+    def suits(kind: str, points: np.ndarray) -> bool:
+        """Whether the object sampled by ``points`` has what a layout of ``kind`` needs: a cap
+        layout a top (above three quarters of the height) at most 60 % as wide as the object."""
+        if kind != "cap":
+            return True
+        rel = points - 0.5 * (points.min(0) + points.max(0))
+        h = rel @ UP / max(float(np.abs(rel @ UP).max()), 1e-9)
+        width = np.linalg.norm(rel - np.outer(rel @ UP, UP), axis=1)
+        return bool((h > 0.75).any() and width[h > 0.75].max() <= 0.6 * width.max())
+
     def masks(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(right [N], left [N])``: the samples (object frame) each hand may be placed on."""
         rel = points - self.centre
@@ -253,7 +265,8 @@ class PairSynthesiser:
         right_surface = self.synth.surface(obj, rng)
         left_surface = self.synth.surface(mirrored_object(obj), rng)
         size = float(np.ptp(right_surface.points, axis=0).max())
-        eligible = [t for t in self.templates if t.size_range[0] <= size <= t.size_range[1]]
+        eligible = [t for t in self.templates if t.size_range[0] <= size <= t.size_range[1]
+                    and PairLayout.suits(t.layout, right_surface.points)]
         kept: list[PairResult] = []
         kept_keypoints: list[np.ndarray] = []
         per_template = {t.name: 0 for t in self.templates}
@@ -305,9 +318,11 @@ class PairSynthesiser:
             right_mask, _ = layout.masks(right_surface.points, right_surface.normals)
             _, left_mask = layout.masks(left_points, left_normals)
             ri, li = self._index[t.right], self._index[t.left]
-            right = self.synth.place(ri, right_surface, rng, allowed=right_mask, fingers=layout.right_fingers)
-            left = None if right is None else self.synth.place(li, left_surface, rng, allowed=left_mask,
-                                                               fingers=layout.left_fingers @ MIRROR)
+            right = left = None
+            if min(right_mask.mean(), left_mask.mean()) >= cfg.min_region_share:   # room for a hand on each
+                right = self.synth.place(ri, right_surface, rng, allowed=right_mask, fingers=layout.right_fingers)
+            if right is not None:
+                left = self.synth.place(li, left_surface, rng, allowed=left_mask, fingers=layout.left_fingers @ MIRROR)
             if right is None or left is None:
                 misses += 1
                 misfits[t.name] = misfits.get(t.name, 0) + 1
