@@ -172,3 +172,37 @@ def test_a_two_hand_dataset_stores_pairs_and_comes_back_from_its_checkpoint(tmp_
     np.testing.assert_array_equal(dataset.read_object(fresh / "crate.npz")["params"], stored["params"])
     with pytest.raises(CgenError, match="other settings"):
         runner.synthesise_dataset(out, specs, **{**kwargs, "hands": "one", "templates": ["medium_wrap"]})
+
+    # the pair's maps: 32 part labels, each point labelled with the nearer hand's part
+    from cgen_tool.learn.maps_build import build_maps_cache
+    from cgen_tool.learn.training import CVAEConfig, MapsCache, export_model, load_model, train
+
+    cache = build_maps_cache(out, tmp_path / "maps.npz", val_fraction=0.0)
+    assert cache.n_parts == 32 and MapsCache.load(tmp_path / "maps.npz").n_parts == 32
+    part, contact = cache.part[0], cache.contact[0]
+    touching = contact > 0.5
+    assert (part[touching] < 16).any() and (part[touching] >= 16).any()      # both hands touch
+    points = stored["points"]                                                # the object's own frame
+    hands = {"right": HandModel.builtin("right"), "left": HandModel.builtin("left")}
+    row = stored["params"][0].astype(np.float64)
+    near = {}
+    for side, values in (("right", row[:width]), ("left", row[width:])):
+        g = dataset_grasp(side, values)
+        with torch.no_grad():
+            v = hands[side].skin_grasp(g).vertices[0].double().numpy()
+        near[side] = np.linalg.norm(points[:, None] - v[None], axis=-1).min(1)
+    on_right = touching & (part < 16)
+    assert (near["right"][on_right] < near["left"][on_right]).all()
+    assert (near["left"][touching & (part >= 16)] < near["right"][touching & (part >= 16)]).all()
+    np.testing.assert_allclose(np.linalg.norm(cache.direction[0].astype(np.float64), axis=-1), 1.0, atol=2e-3)
+    # a two-hand model trains on it (tiny, one epoch) and keeps its 32 labels
+    train(cache, tmp_path / "train", CVAEConfig.tiny(), epochs=1, batch_size=1, kl_warmup_epochs=0,
+          n_points=256, progress=False, log=lambda line: None)
+    model = load_model(export_model(tmp_path / "train" / "last.pt", tmp_path / "two.pt"))
+    assert model.config.n_parts == 32
+
+
+def dataset_grasp(side: str, values: np.ndarray):
+    from cgen_tool.core.types import Grasp
+
+    return Grasp(side, values[:48], values[48:-3], values[-3:])

@@ -19,10 +19,10 @@ import zipfile
 import numpy as np
 import torch
 
-from cgen_tool.contact.maps import compute_maps
+from cgen_tool.contact.maps import compute_maps, compute_pair_maps
 from cgen_tool.core.errors import CgenError, one_line
 from cgen_tool.core.geometry import bounding_box_centre
-from cgen_tool.core.hand_layout import POSE_DIM
+from cgen_tool.core.hand_layout import MIRROR, POSE_DIM, mirror_pose
 from cgen_tool.hand.model import HandModel
 from cgen_tool.hand.sdf import PiecewiseHandSDF
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
@@ -106,10 +106,17 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
         from tqdm import tqdm
 
         objects = tqdm(objects, total=total, desc="maps", unit="object", dynamic_ncols=True)
+    width = POSE_DIM + s + 3
+    pairs = None        # a two-hand dataset: each row the right hand's values, then the left's
     for obj_id, (name, points, normals, params) in enumerate(objects):
         names.append(name)
-        if params.shape[1] != POSE_DIM + s + 3:
-            raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {POSE_DIM + s + 3}")
+        if pairs is None:
+            pairs = params.shape[1] == 2 * width
+        if params.shape[1] != (2 if pairs else 1) * width:
+            raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {width}"
+                            + (f" (a pair {2 * width})" if pairs else ""))
+        if pairs and not np.array_equal(params[:, POSE_DIM:POSE_DIM + s], params[:, width + POSE_DIM:width + POSE_DIM + s]):
+            raise CgenError(f"{folder}: {name}: the two hands of a pair have different shapes; pairs need one")
         pts = torch.as_tensor(points, dtype=hand.dtype)
         centre = bounding_box_centre(points)
         shapes = params[:, POSE_DIM:POSE_DIM + s]
@@ -119,8 +126,16 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
             stop = start + (len(same) if same.all() else int(same.argmin()))
             p = torch.as_tensor(params[start:stop], dtype=hand.dtype)
             with torch.no_grad():
-                posed = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:])
-                contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf_for(shapes[start]))
+                posed = hand.skin(p[:, :POSE_DIM], p[:, POSE_DIM:POSE_DIM + s], p[:, POSE_DIM + s:width])
+                if pairs:
+                    left = p[:, width:]
+                    mirrored = hand.skin(torch.as_tensor(mirror_pose(left[:, :POSE_DIM].numpy()), dtype=hand.dtype),
+                                         left[:, POSE_DIM:POSE_DIM + s],
+                                         left[:, POSE_DIM + s:] @ torch.as_tensor(MIRROR, dtype=hand.dtype))
+                    contact, part, direction = compute_pair_maps(pts.expand(len(p), -1, -1), posed, mirrored,
+                                                                 sdf_for(shapes[start]))
+                else:
+                    contact, part, direction = compute_maps(pts.expand(len(p), -1, -1), posed, sdf_for(shapes[start]))
             start = stop
             k = len(p)
             arrays["points"].append(np.broadcast_to(points - centre, (k, *points.shape)))
@@ -133,7 +148,7 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
     rng = np.random.default_rng(seed)
     val_objects = set(rng.permutation(len(names))[:validation_count(len(names), val_fraction)].tolist())
     split = np.array(["val" if o in val_objects else "train" for o in data["object_id"]])
-    cache = MapsCache(**data, split=split, source=str(out_path))
+    cache = MapsCache(**data, split=split, source=str(out_path), n_parts=32 if pairs else 16)
     cache.save(out_path)
     return cache
 

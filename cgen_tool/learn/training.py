@@ -8,10 +8,11 @@ Maps cache
     points        [M, N, 3]    float32, object points in metres (object centred)
     normals       [M, N, 3]    float32, unit outward normals
     contact       [M, N]       float16/float32 in [0, 1]
-    part          [M, N]       int8, 0..15
+    part          [M, N]       int8, 0..15 (0..31 for two hands: the right hand's parts, then the left's)
     direction     [M, N, 3]    float16, unit vectors in the part frames
     object_id     [M]          str or int, which object the example is on
     split         [M]          str, "train" or "val"
+    n_parts       []           int, optional: 16 (one hand, the default) or 32 (two hands)
     ============  ===========  ===========================================================
 
 Augmentation
@@ -51,7 +52,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -87,6 +88,7 @@ class MapsCache:
     object_id: np.ndarray
     split: np.ndarray
     source: str = ""
+    n_parts: int = N_PARTS      # part labels: 16 for one hand, 32 for a pair
 
     def __post_init__(self) -> None:
         where = self.source or "maps cache"
@@ -103,8 +105,9 @@ class MapsCache:
         bad_split = set(np.unique(self.split).tolist()) - set(SPLITS)
         if bad_split:
             raise CgenError(f"{where}: split values must be 'train' or 'val', found {sorted(bad_split)}")
-        if self.part.min() < 0 or self.part.max() >= N_PARTS:
-            raise CgenError(f"{where}: part labels must be 0..{N_PARTS - 1}, found {self.part.min()}..{self.part.max()}")
+        if self.part.min() < 0 or self.part.max() >= self.n_parts:
+            raise CgenError(f"{where}: part labels must be 0..{self.n_parts - 1}, found "
+                            f"{self.part.min()}..{self.part.max()}")
         for key in ("points", "normals", "contact", "direction"):
             if not np.isfinite(getattr(self, key)).all():
                 raise CgenError(f"{where}: {key} holds NaN or infinite values")
@@ -133,6 +136,7 @@ class MapsCache:
         else:
             raise CgenError(f"{path}: maps cache not found")
         parts: dict[str, list[np.ndarray]] = {k: [] for k in KEYS}
+        labels = set()
         for shard in shards:
             try:
                 with np.load(shard, allow_pickle=False) as data:
@@ -141,6 +145,7 @@ class MapsCache:
                         raise CgenError(f"{shard}: not a maps cache, missing {', '.join(missing)}")
                     for k in KEYS:
                         parts[k].append(data[k])
+                    labels.add(int(data["n_parts"]) if "n_parts" in data.files else N_PARTS)
             except CgenError:
                 raise
             except Exception as exc:  # zip/pickle/format errors: all mean "not readable"
@@ -150,7 +155,9 @@ class MapsCache:
         except ValueError as exc:
             raise CgenError(f"{path}: shards do not fit together ({one_line(exc)})") from exc
         arrays["split"] = arrays["split"].astype(str)
-        return cls(**arrays, source=str(path))
+        if len(labels) > 1:
+            raise CgenError(f"{path}: shards of one-hand and two-hand maps do not mix (part labels {sorted(labels)})")
+        return cls(**arrays, source=str(path), n_parts=labels.pop())
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write as one compressed ``.npz`` (atomically), with the standard dtypes."""
@@ -159,6 +166,8 @@ class MapsCache:
                   "contact": self.contact.astype(np.float16), "part": self.part.astype(np.int8),
                   "direction": self.direction.astype(np.float16), "object_id": np.asarray(self.object_id),
                   "split": self.split.astype(str)}
+        if self.n_parts != N_PARTS:
+            arrays["n_parts"] = np.array(self.n_parts)
         with atomic_write(path) as handle:
             np.savez_compressed(handle, **arrays)
         return path
@@ -479,7 +488,11 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
             raise CgenError(f"{init}: its model config differs from the one asked for; leave --model out to "
                             "fine-tune it as it is")
         config = start.config
-    config = config or CVAEConfig()
+    if ckpt is None and start is None:     # a fresh model: its size from ``config``, its labels from the data
+        config = replace(config or CVAEConfig(), n_parts=cache.n_parts)
+    if config.n_parts != cache.n_parts:
+        raise CgenError(f"{cache.source or 'maps cache'}: has {cache.n_parts} part labels, the model "
+                        f"{config.n_parts}; a two-hand cache trains a two-hand model")
 
     train_set = MapsDataset(cache, "train", augment=True, n_points=n_points, seed=seed)
     val_set = MapsDataset(cache, "val", augment=False, n_points=n_points, seed=seed)
