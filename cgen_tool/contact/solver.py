@@ -205,10 +205,16 @@ class ContactSolver:
             mirror = torch.as_tensor(MIRROR, dtype=self.hand.dtype)
             inside = lambda v: object_sdf(v @ mirror)  # noqa: E731
         rot, trans, angles, terms = self._optimise(data, preset, generator, inside, starts)
+        return self.grasps(maps, side, rot, trans, angles, terms)
+
+    def grasps(self, maps: list[ContactMaps], side: str, rot: torch.Tensor, trans: torch.Tensor,
+               angles: torch.Tensor, terms: dict[str, torch.Tensor]) -> list[Grasp]:
+        """Solved hands as grasps of ``side`` (the values in this right hand's frame: a left
+        hand's are mirrored back), each with its maps (``maps`` as solved) and scores."""
         with torch.no_grad():
             pose_t = self.hand.pose_from_angles(rot, angles)
             posed = self.hand.skin(pose_t, self.shape, trans)
-            terms["self_depth_mm"] = self.self_penetration_depth(posed) * 1000.0
+            terms = {**terms, "self_depth_mm": self.self_penetration_depth(posed) * 1000.0}
         pose = pose_t.numpy().astype(np.float64)
         trans_np = trans.detach().numpy().astype(np.float64)
         grasps = []
@@ -302,18 +308,35 @@ class ContactSolver:
                   starts: tuple[torch.Tensor, ...] | None = None):
         """Both stages from the maps' global starts; with ``starts`` (rotation [B, 3],
         translation [B, 3], angles [B, 15, 3]) only the second, from there."""
+        return self.fit(*self.prepare(data, preset, generator, starts), preset, object_sdf,
+                        global_stage=starts is None)
+
+    def prepare(self, data: SolverInput, preset: SolverPreset, generator: torch.Generator,
+                starts: tuple[torch.Tensor, ...] | None = None):
+        """``(targets, rotations [B k, 3], translations [B k, 3], angles [B k, 15, 3], k)``: what
+        :meth:`fit` starts from, ``k`` starts per sample (1 with given ``starts``), sample-major."""
         b, n = data.contact.shape
         k = 1 if starts is not None else preset.starts
         targets = _Targets.pick(data, preset, generator).repeat(k)
-        self_idx, self_cut = self._self_sample(preset.self_points_per_part)
-
         if starts is None:
             rot0, trans0 = self.global_starts(data, k)
             angles = self.initial_angles.expand(b * k, -1, -1).clone()
         else:
             rot0, trans0, angles = (t.detach().clone() for t in starts)
-        rot = rot0.reshape(b * k, 3).clone().requires_grad_(True)
-        trans = trans0.reshape(b * k, 3).clone().requires_grad_(True)
+        return targets, rot0.reshape(b * k, 3), trans0.reshape(b * k, 3), angles, k
+
+    def fit(self, targets: "_Targets", rot0: torch.Tensor, trans0: torch.Tensor, angles: torch.Tensor, k: int,
+            preset: SolverPreset, object_sdf: Callable[[torch.Tensor], torch.Tensor] | None = None,
+            global_stage: bool = True, coupling: Callable[[HandPose], torch.Tensor] | None = None):
+        """The descent: with ``global_stage``, rotation and translation from each of the ``k``
+        starts of every sample, then its best start alone; then the finger pose too. ``coupling``
+        (posed hands -> ``[B]`` metres, weighed as penetration) ties samples together once each
+        has one start left: the two hands of a pair kept out of each other."""
+        b = len(rot0) // k
+        self_idx, self_cut = self._self_sample(preset.self_points_per_part)
+        rot = rot0.clone().requires_grad_(True)
+        trans = trans0.clone().requires_grad_(True)
+        coupled = not global_stage or k == 1
 
         def loss_terms(use_self: bool) -> dict[str, torch.Tensor]:
             pose = self.hand.pose_from_angles(rot, angles)
@@ -340,11 +363,14 @@ class ContactSolver:
                 terms["self"] = (torch.relu(-sdf[:, m + p:]) * (self_cut == 0)).sum((1, 2))
             if object_sdf is not None:
                 terms["object"] = torch.relu(-object_sdf(posed.vertices[:, self_idx]) - preset.object_depth_m).sum(1)
+            if coupling is not None and coupled:
+                terms["hand_hand"] = coupling(posed)
             return terms
 
         def total(terms: dict[str, torch.Tensor]) -> torch.Tensor:
             w = {"contact": preset.w_contact, "direction": preset.w_direction, "penetration": preset.w_penetration,
-                 "regular": preset.w_regular, "self": preset.w_self, "object": preset.w_object}
+                 "regular": preset.w_regular, "self": preset.w_self, "object": preset.w_object,
+                 "hand_hand": preset.w_penetration}
             return sum(w[name] * value for name, value in terms.items())
 
         def descend(rotations: list[torch.Tensor], steps: int, lr: float, fingers: bool) -> None:
@@ -358,7 +384,7 @@ class ContactSolver:
                     with torch.no_grad():
                         angles.copy_(self.hand.limits.clamp(angles))
 
-        if starts is None:
+        if global_stage:
             # Stage 1: global rotation and translation from every start; each sample keeps its
             # best start once they have settled, and only that one runs to the end.
             descend([rot], preset.start_steps, preset.global_lr, fingers=False)
@@ -367,6 +393,7 @@ class ContactSolver:
             rot, trans = (t.detach()[best].clone().requires_grad_(True) for t in (rot, trans))
             angles = angles[best].clone()
             targets = targets.take(best)
+            coupled = True
             descend([rot], preset.global_steps - preset.start_steps, preset.global_lr, fingers=False)
 
         # Stage 2: everything, with the finger angles projected into the limits.
@@ -420,6 +447,11 @@ class _Targets:
 
     def take(self, index: torch.Tensor) -> "_Targets":
         return _Targets(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @classmethod
+    def cat(cls, first: "_Targets", second: "_Targets") -> "_Targets":
+        """Both batches' targets, ``first``'s hands then ``second``'s (same M and P)."""
+        return cls(**{f.name: torch.cat([getattr(first, f.name), getattr(second, f.name)]) for f in fields(cls)})
 
     def repeat(self, k: int) -> "_Targets":
         """Each hand's targets ``k`` times in a row, for ``k`` starts per sample."""

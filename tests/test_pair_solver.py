@@ -1,0 +1,149 @@
+"""The joint two-hand solver: two-hand maps split per hand, both hands fitted at once, and
+the hand-hand term keeping them apart where their maps ask for the same place."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from cgen_tool.contact.maps import compute_pair_maps
+from cgen_tool.contact.pair_solver import PairSolver, mirrored_pose, split_pair_maps
+from cgen_tool.contact.solver import ContactSolver
+from cgen_tool.core.errors import CgenError
+from cgen_tool.core.hand_layout import MIRROR, mirror_pose
+from cgen_tool.core.types import ContactMaps, Grasp, ObjectMesh
+from cgen_tool.hand.model import HandModel, HandPose
+from cgen_tool.measure import metrics
+from cgen_tool.objects.loading import sample_surface
+from cgen_tool.objects.sdf import ObjectSDF
+from cgen_tool.synth.bimanual import PairSynthesiser, hand_templates, load_pair_templates
+from cgen_tool.synth.synthesiser import SynthesisConfig, Synthesiser
+
+FAST = {"batch": 16, "max_rounds": 1, "refine_steps": 50, "push_steps": 12, "sweep_steps": 14,
+        "penetration_volume": False}
+
+
+def crate() -> ObjectMesh:
+    """26 x 24 x 26 cm: square across, so a quarter turn about y maps a side face onto another."""
+    mesh = trimesh.creation.box((0.26, 0.24, 0.26))
+    return ObjectMesh("crate", mesh.vertices, mesh.faces.copy())
+
+
+def posed(hand: HandModel, grasp: Grasp, mirrored: bool = False):
+    """The grasp's hand posed with the right hand: a left grasp as its mirror (the solver's frame)."""
+    pose, trans = (mirror_pose(grasp.pose), grasp.trans @ MIRROR) if mirrored else (grasp.pose, grasp.trans)
+    t = lambda a: torch.as_tensor(np.asarray(a)[None], dtype=hand.dtype)  # noqa: E731
+    with torch.no_grad():
+        return hand.skin(t(pose), t(grasp.shape), t(trans))
+
+
+@pytest.fixture(scope="module")
+def setting(one_thread):
+    hand = HandModel.builtin("right")
+    templates = load_pair_templates(["palms_sides"])
+    maker = PairSynthesiser(templates, synth=Synthesiser(hand, hand_templates(templates, hand), SynthesisConfig(**FAST)))
+    obj = crate()
+    pairs = maker.synthesise(obj, 2, seed=0)
+    assert pairs
+    points, normals = sample_surface(obj, 2048, seed=0)
+    solver = ContactSolver(hand)
+    return hand, obj, pairs, points, normals, PairSolver(solver)
+
+
+def pair_maps(hand, sdf, points, normals, right_posed, left_mirrored) -> ContactMaps:
+    with torch.no_grad():
+        c, p, d = compute_pair_maps(torch.as_tensor(points, dtype=hand.dtype)[None], right_posed, left_mirrored, sdf)
+    return ContactMaps(points, normals, c[0].numpy(), p[0].numpy(), d[0].numpy())
+
+
+def test_split_maps_give_each_hand_its_own_parts_and_the_left_its_own_frames():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(50, 3))
+    direction = rng.normal(size=(50, 3))
+    part = np.arange(50) % 32
+    maps = ContactMaps(points, points, np.full(50, 0.8), part, direction)
+    right, left = split_pair_maps(maps)
+    assert (right.contact[part >= 16] == 0).all() and (left.contact[part < 16] == 0).all()
+    np.testing.assert_array_equal(right.part[part < 16], part[part < 16])
+    np.testing.assert_array_equal(left.part[part >= 16], part[part >= 16] - 16)
+    np.testing.assert_allclose(left.direction, direction * [1, 1, -1])
+    with pytest.raises(CgenError, match="0..31"):
+        split_pair_maps(ContactMaps(points, points, np.ones(50), np.full(50, 32), direction))
+
+
+def test_a_mirrored_right_hand_is_the_left_hand():
+    right, left = HandModel.builtin("right"), HandModel.builtin("left")
+    rng = np.random.default_rng(1)
+    grasp = Grasp("left", rng.normal(0, 0.3, 48), right.default_shape()[0].numpy(), rng.normal(0, 0.05, 3))
+    with torch.no_grad():
+        direct = left.skin_grasp(grasp)
+    via = mirrored_pose(posed(right, grasp, mirrored=True))
+    for name in ("vertices", "joint_positions", "joint_rotations", "keypoints"):
+        np.testing.assert_allclose(getattr(via, name).numpy(), getattr(direct, name).numpy(), atol=1e-5)
+
+
+def test_both_hands_come_back_from_their_maps(setting):
+    hand, obj, pairs, points, normals, pair_solver = setting
+    sdf = pair_solver.solver.sdf
+    maps = [pair_maps(hand, sdf, points, normals, posed(hand, r), posed(hand, left, mirrored=True))
+            for r, left, *_ in pairs]
+    solved = pair_solver.solve(maps, preset="fast", seed=0, object_sdf=ObjectSDF(obj.vertices, obj.faces))
+    hands = {"right": hand, "left": hand.mirrored()}
+    for (r, left), (r0, l0, *_) in zip(solved, pairs):
+        assert (r.side, left.side) == ("right", "left")
+        vertices = {}
+        for g, truth in ((r, r0), (left, l0)):
+            with torch.no_grad():
+                v = hands[g.side].skin_grasp(g).vertices[0].double().numpy()
+                v0 = hands[g.side].skin_grasp(truth).vertices[0].double().numpy()
+            vertices[g.side] = v
+            assert np.linalg.norm(v - v0, axis=1).mean() < 0.025               # the hand it was made from
+            d = metrics.signed_distances(v, obj.vertices, obj.faces)
+            assert -0.008 < d.min() < 0.002                                     # on the crate, not through it
+        between = metrics.hand_hand_penetration(vertices["right"], hand.faces.numpy(), vertices["left"],
+                                                hands["left"].faces.numpy())
+        assert between.depth_mm == 0.0 and r.scores["hand_hand_depth_mm"] == left.scores["hand_hand_depth_mm"] == 0.0
+
+
+def moved(pose: HandPose, rotation: np.ndarray, shift: np.ndarray) -> HandPose:
+    """Posed hands turned by ``rotation`` about the origin, then shifted."""
+    r = torch.as_tensor(rotation, dtype=pose.vertices.dtype)
+    t = torch.as_tensor(shift, dtype=pose.vertices.dtype)
+    return HandPose(vertices=pose.vertices @ r.T + t, joint_rotations=r @ pose.joint_rotations,
+                    joint_positions=pose.joint_positions @ r.T + t, keypoints=pose.keypoints @ r.T + t)
+
+
+def test_hands_asked_for_the_same_place_are_kept_out_of_each_other(setting):
+    hand, obj, pairs, points, normals, pair_solver = setting
+    # One hand on the crate's +x face, and as the left hand its mirror image about the plane
+    # z = c through its middle: the two hands' maps ask for overlapping places on that face.
+    right = posed(hand, pairs[0][0])
+    centre = right.vertices[0].mean(0).numpy()
+    turn = np.arctan2(centre[2], centre[0])                        # the face it is on, turned to +x
+    quarter = np.round(turn / (np.pi / 2)) * np.pi / 2
+    c, s_ = np.cos(quarter), np.sin(quarter)
+    right = moved(right, np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]), np.zeros(3))
+    z = float(right.vertices[0, :, 2].mean())
+    left_mirrored = moved(right, np.eye(3), np.array([0.0, 0.0, -2 * z]))   # mirrored back: the same hand, shifted
+    v_right = right.vertices[0].double().numpy()
+    asked = metrics.hand_hand_penetration(v_right, hand.faces.numpy(), mirrored_pose(left_mirrored).vertices[0]
+                                          .double().numpy(), hand.mirrored().faces.numpy())
+    assert asked.depth_mm > 10.0 and v_right[:, 0].mean() > 0.13               # deep, and on the +x face
+    maps = pair_maps(hand, pair_solver.solver.sdf, points, normals, right, left_mirrored)
+    (r, left), = pair_solver.solve([maps], preset="fast", seed=0, object_sdf=ObjectSDF(obj.vertices, obj.faces))
+    with torch.no_grad():
+        v_r = hand.skin_grasp(r).vertices[0].double().numpy()
+        v_l = hand.mirrored().skin_grasp(left).vertices[0].double().numpy()
+    between = metrics.hand_hand_penetration(v_r, hand.faces.numpy(), v_l, hand.mirrored().faces.numpy())
+    assert between.depth_mm < 0.25 * asked.depth_mm and between.volume_cm3 < 1.0, (asked, between)
+    np.testing.assert_allclose(r.scores["hand_hand_depth_mm"], between.depth_mm, atol=2.0)
+
+
+def test_maps_with_no_contact_for_one_hand_are_refused(setting):
+    _, _, _, points, normals, pair_solver = setting
+    only_right = ContactMaps(points, normals, np.full(len(points), 0.9), np.zeros(len(points), int),
+                             np.tile([1.0, 0.0, 0.0], (len(points), 1)))
+    with pytest.raises(CgenError, match="the left hand's: .*contact map is empty"):
+        pair_solver.solve([only_right], preset="fast")
