@@ -167,6 +167,19 @@ def test_a_two_hand_dataset_stores_pairs_and_comes_back_from_its_checkpoint(tmp_
     assert np.linalg.norm(stored["params"][0, width - 3:width] - stored["params"][0, -3:]) > 0.1
     with pytest.raises(CgenError, match="two-hand dataset"):
         next(dataset.object_grasps(out))
+    # read back as pairs and measured as pairs
+    from cgen_tool.evaluation.report import evaluate_pairs
+    from cgen_tool.hand.model import hands_by_side
+
+    (name, mesh, pairs), = dataset.object_pairs(out)
+    assert name == "crate" and [(r.side, left.side) for r, left in pairs] == [("right", "left")]
+    np.testing.assert_allclose(np.concatenate([pairs[0][0].pose, pairs[0][1].trans]),
+                               np.concatenate([stored["params"][0, :48], stored["params"][0, -3:]]), rtol=1e-6)
+    figures = evaluate_pairs(mesh, pairs, hands_by_side(HandModel.builtin("right")))
+    assert figures["hand_hand_volume"] == [0.0] and figures["hand_hand_depth_2mm"] == [1.0]
+    assert figures["contact_right"] == figures["contact_left"] == [1.0]
+    assert max(figures["penetration_volume_right"] + figures["penetration_volume_left"]) < 3.0
+    assert figures["simulation_displacement"][0] <= 2.0 and figures["keypoints_left"].shape == (1, 21, 3)
     fresh = tmp_path / "fresh"
     assert restore_checkpoint(shards, fresh, progress=False) == 1
     np.testing.assert_array_equal(dataset.read_object(fresh / "crate.npz")["params"], stored["params"])
@@ -200,6 +213,20 @@ def test_a_two_hand_dataset_stores_pairs_and_comes_back_from_its_checkpoint(tmp_
           n_points=256, progress=False, log=lambda line: None)
     model = load_model(export_model(tmp_path / "train" / "last.pt", tmp_path / "two.pt"))
     assert model.config.n_parts == 32
+
+
+def test_pair_diversity_sees_where_the_left_hand_is_not_where_the_pair_is():
+    rng = np.random.default_rng(0)
+    right = rng.normal(0, 0.03, (30, 21, 3))
+    left = right + np.array([0.3, 0.0, 0.0]) + rng.normal(0, 0.01, (30, 21, 3))
+    base = metrics.pair_diversity(right, left)
+    turn = trimesh.transformations.rotation_matrix(0.7, [0, 1, 0])[:3, :3]
+    moved = [k @ turn.T + np.array([1.0, 2.0, 3.0]) for k in (right, left)]   # the whole pair moved
+    np.testing.assert_allclose(metrics.pair_diversity(*moved), base, atol=1e-9)
+    spread = left + rng.normal(0, 0.1, (30, 1, 3))                            # the left hand placed anywhere
+    assert metrics.pair_diversity(right, spread)[1] > base[1] + 2.0
+    with pytest.raises(ValueError, match="two keypoint sets"):
+        metrics.pair_diversity(right, left[:, :20])
 
 
 def dataset_grasp(side: str, values: np.ndarray):

@@ -89,6 +89,55 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     return result
 
 
+PAIR_FIGURES = ("hand_hand_volume", "hand_hand_depth", "hand_hand_depth_2mm", "penetration_volume_right",
+                "penetration_volume_left", "contact_right", "contact_left")
+
+
+def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: Callable[[str], HandModel],
+                   simulate: bool = True) -> dict[str, object]:
+    """Per two-hand pair (right, left): the hands' shared volume (cm³) and deepest vertex in each
+    other (mm, and whether within 2 mm), each hand's penetration volume into the object (cm³)
+    and contact (within 2 mm), the drop test with both hands static (cm, 0.15 s), and the
+    pairs' diversity (:func:`metrics.pair_diversity`) where there are enough of them."""
+    out: dict[str, list[float]] = {k: [] for k in PAIR_FIGURES}
+    if simulate:
+        out["simulation_displacement"] = []
+    keypoints: dict[str, list[np.ndarray]] = {"right": [], "left": []}
+    with physics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+        for index, pair in enumerate(pairs):
+            meshes = {}
+            for grasp, side in zip(pair, ("right", "left")):
+                if grasp.side != side:
+                    raise CgenError(f"{obj.source or obj.name}: pair {index}: its {side} hand is a {grasp.side} one")
+                hand = hand_for(side)
+                hand.check_fits(grasp, f"{obj.source or obj.name}: pair {index}")
+                posed = hand.skin_grasp(grasp)
+                meshes[side] = (posed.vertices[0].numpy().astype(np.float64), hand.faces.numpy())
+                keypoints[side].append(posed.keypoints[0].numpy().astype(np.float64))
+                try:
+                    out[f"penetration_volume_{side}"].append(metrics.penetration_volume(*meshes[side], obj.vertices,
+                                                                                        obj.faces))
+                except ValueError as exc:
+                    raise CgenError(f"{obj.source or obj.name}: {exc}")
+                gap = metrics.contact_distance(meshes[side][0], obj.vertices, obj.faces)
+                out[f"contact_{side}"].append(float(gap <= metrics.CONTACT_TOLERANCE_M))
+            between = metrics.hand_hand_penetration(*meshes["right"], *meshes["left"])
+            out["hand_hand_volume"].append(between.volume_cm3)
+            out["hand_hand_depth"].append(between.depth_mm)
+            out["hand_hand_depth_2mm"].append(float(between.depth_mm <= 2.0))
+            if simulate:
+                (right_v, right_f), (left_v, left_f) = meshes["right"], meshes["left"]
+                both = np.concatenate([right_v, left_v])
+                faces = np.concatenate([right_f, left_f + len(right_v)])
+                out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
+    result: dict[str, object] = dict(out)
+    result["keypoints_right"], result["keypoints_left"] = (np.stack(keypoints[s]) for s in ("right", "left"))
+    if len(pairs) > metrics.DIVERSITY_CLUSTERS:
+        result["entropy"], result["cluster_size"] = metrics.pair_diversity(result["keypoints_right"],
+                                                                           result["keypoints_left"])
+    return result
+
+
 # What the figures are computed by, besides each object's own mesh and grasps: a cached
 # result is reused only while all of these are unchanged.
 MEASURING_MODULES = (metrics, physics, hand_model, hand_asset, hand_layout, rotations)

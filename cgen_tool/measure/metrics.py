@@ -394,6 +394,13 @@ def canonical_keypoints(keypoints: np.ndarray) -> np.ndarray:
     -y, so that a right hand's palm faces -y as in the hand asset; z completes a
     right-handed frame. A left hand's normal flips, so mirror left hands first.
     """
+    origin, rotation = _canonical_frame(keypoints)
+    return np.einsum("nij,nkj->nki", rotation, np.asarray(keypoints, dtype=np.float64) - origin[:, None])
+
+
+def _canonical_frame(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(origin [N, 3], rotation [N, 3, 3])`` of :func:`canonical_keypoints`: the wrist, and
+    the canonical axes as rows in world coordinates."""
     keypoints = np.asarray(keypoints, dtype=np.float64)
     centred = keypoints - keypoints[:, _WRIST:_WRIST + 1]
     x = centred[:, _MIDDLE1]
@@ -405,7 +412,7 @@ def canonical_keypoints(keypoints: np.ndarray) -> np.ndarray:
     x = x / x_len[:, None]
     y = -normal / n_len[:, None]
     rotation = np.stack([x, y, np.cross(x, y)], axis=1)  # rows: canonical axes in world coordinates
-    return np.einsum("nij,nkj->nki", rotation, centred)
+    return keypoints[:, _WRIST], rotation
 
 
 def _kmeans_plus_plus(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -467,7 +474,26 @@ def diversity(keypoints: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS, seed:
     keypoints = np.asarray(keypoints, dtype=np.float64)
     if keypoints.ndim != 3 or keypoints.shape[1:] != (21, 3) or len(keypoints) == 0:
         raise ValueError(f"diversity expects keypoints [N, 21, 3], got {keypoints.shape}")
-    features = (canonical_keypoints(keypoints) * M_TO_CM).reshape(len(keypoints), -1)
+    return _cluster_diversity((canonical_keypoints(keypoints) * M_TO_CM).reshape(len(keypoints), -1), n_clusters, seed)
+
+
+def pair_diversity(right: np.ndarray, left: np.ndarray, n_clusters: int = DIVERSITY_CLUSTERS,
+                   seed: int = 0) -> tuple[float, float]:
+    """:func:`diversity` over two-hand pairs: each pair's right and left keypoints
+    ``[N, 21, 3]`` (metres, the left hand's as they are) put in the right hand's canonical
+    frame, so that the left hand's pose and where it is from the right one both count; 126
+    values a pair, in cm."""
+    right, left = np.asarray(right, dtype=np.float64), np.asarray(left, dtype=np.float64)
+    if right.shape != left.shape or right.ndim != 3 or right.shape[1:] != (21, 3) or len(right) == 0:
+        raise ValueError(f"pair diversity expects two keypoint sets [N, 21, 3], got {right.shape} and {left.shape}")
+    origin, rotation = _canonical_frame(right)
+    both = np.concatenate([right, left], axis=1) - origin[:, None]
+    return _cluster_diversity((np.einsum("nij,nkj->nki", rotation, both) * M_TO_CM).reshape(len(right), -1),
+                              n_clusters, seed)
+
+
+def _cluster_diversity(features: np.ndarray, n_clusters: int, seed: int) -> tuple[float, float]:
+    """(entropy, mean distance to the centroid) of K-means clusters of ``features [N, D]``."""
     k = min(n_clusters, len(features))
     labels, centroids = kmeans(features, k, seed=seed)
     shares = np.bincount(labels, minlength=k) / len(features)

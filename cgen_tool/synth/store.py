@@ -232,6 +232,28 @@ def read_grasp_arrays(path: Path) -> tuple[list["Grasp"], dict[str, np.ndarray]]
         return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans")}
 
 
+def object_pairs(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[tuple[Grasp, Grasp]]]]:
+    """``(name, ObjectMesh, [(right Grasp, left Grasp)])`` per finished object of a two-hand
+    dataset (``synth --hands two``): the object rebuilt from its spec and its first ``per_object`` pairs."""
+    from cgen_tool.core.types import Grasp
+    from cgen_tool.core.hand_layout import POSE_DIM
+
+    manifest = read_manifest(out_dir)
+    if manifest is None:
+        raise CgenError(f"{out_dir}: no {MANIFEST}; not a synthesis folder")
+    if manifest["settings"].get("side") != "two":
+        raise CgenError(f"{out_dir}: a one-hand dataset; this reads two-hand pairs")
+    width = params_width(manifest["settings"]) // 2
+    s = POSE_DIM + manifest["settings"]["shape_dim"]
+
+    def grasp(side: str, p: np.ndarray) -> Grasp:
+        return Grasp(side, p[:POSE_DIM], p[POSE_DIM:s], p[s:])
+
+    for obj in iter_objects(out_dir):
+        params = obj["params"][:per_object].astype(np.float64)
+        yield obj["name"], build_mesh(obj["spec"]), [(grasp("right", p[:width]), grasp("left", p[width:])) for p in params]
+
+
 def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[Grasp]]]:
     """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation.report`:
     the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""
