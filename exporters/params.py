@@ -12,6 +12,9 @@ that what is exported from it shows the same predicted contact. The file::
                  "trans": [x, y, z], "scores": {"name": value}}],
      "extra": {...}}                      # optional, the caller's own metadata
 
+``sample`` numbers the samples as the stage's variants and the files do: the two hands of a
+two-hand pair (a right record, then a left one) share it, and it is their pair id.
+
 Numbers are written with Python's shortest round-trip repr, so reading gives back the same
 floats. Strict JSON has no NaN: a score that is not finite is written as null and read
 back as NaN; a non-finite pose, shape or translation is refused either way.
@@ -34,7 +37,7 @@ import numpy as np
 
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.types import ContactMaps, Grasp
+from cgen_tool.core.types import ContactMaps, Grasp, sample_groups
 from cgen_tool.core.hand_layout import NUM_JOINTS, MAX_ANGLE_RAD, MAX_SHAPE, MAX_TRANSLATION_M, POSE_DIM
 from cgen_tool.core.presets import check_header, finite_numbers, read_json
 
@@ -45,12 +48,12 @@ SIDES = ("right", "left")
 MAP_ARRAYS = ("points", "normals", "contact", "part", "direction")
 
 
-def _grasp_record(index: int, grasp: Grasp) -> dict[str, Any]:
+def _grasp_record(index: int, sample: int, grasp: Grasp) -> dict[str, Any]:
     where = f"grasp {index}"
     if grasp.side not in SIDES:
         raise CgenError(f"{where}: side must be 'right' or 'left', got {grasp.side!r}")
     return {
-        "sample": index,
+        "sample": sample,
         "side": grasp.side,
         "hand": grasp.hand,
         "pose": finite_numbers(grasp.pose, f"{where}: pose", POSE_DIM, MAX_ANGLE_RAD).tolist(),
@@ -87,7 +90,8 @@ def write_params(path: str | os.PathLike, grasps: Sequence[Grasp], extra: dict[s
                  with_maps: bool = False) -> Path:
     """Write ``grasps`` (and the caller's ``extra`` metadata) to ``path`` atomically;
     ``with_maps``: each grasp's contact maps too, where it has them."""
-    records = [_grasp_record(i, g) for i, g in enumerate(grasps)]
+    sample_of = {i: k for k, group in enumerate(sample_groups(grasps)) for i in group}
+    records = [_grasp_record(i, sample_of[i], g) for i, g in enumerate(grasps)]
     if with_maps:
         for record, grasp in zip(records, grasps):
             if grasp.maps is not None:
@@ -159,7 +163,14 @@ def _read_document(path: str | os.PathLike) -> dict[str, Any]:
 def read_params(path: str | os.PathLike) -> list[Grasp]:
     """The grasps of a file written by :func:`write_params`; any problem is one CgenError line."""
     records = _check_header(_read_document(path), str(path))
-    return [_grasp_from_record(r, f"{path}: grasp {i}") for i, r in enumerate(records)]
+    grasps = [_grasp_from_record(r, f"{path}: grasp {i}") for i, r in enumerate(records)]
+    # a right and a left record of one sample number are a pair again
+    for i in range(1, len(grasps)):
+        a, b = records[i - 1], records[i]
+        if (isinstance(a, dict) and isinstance(b, dict) and isinstance(a.get("sample"), int)
+                and a.get("sample") == b.get("sample") and (a["side"], b["side"]) == ("right", "left")):
+            grasps[i - 1].sample = grasps[i].sample = a["sample"]
+    return grasps
 
 
 def read_extra(path: str | os.PathLike) -> dict[str, Any]:

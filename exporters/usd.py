@@ -33,10 +33,11 @@ own units. Left hands come from the mirrored hand model, whose joint frames are 
 rotations: no reflection is ever written as a joint transform (Blender drops such
 animations). Only keyed frames get a time sample; lengths are stored to 0.01 mm.
 
-Samples. ``/Root`` has one variant set ``sample`` with one variant per grasp in input order
+Samples. ``/Root`` has one variant set ``sample`` with one variant per sample in input order
 (``sample_003`` is the fourth grasp, whichever its side, the numbering of ``hand_003.obj``
-and grasps.json). A variant holds what its sample decides: its hand's animation and extent,
-the other hand's prim switched off, and, only when samples of a side differ in hand shape,
+and grasps.json; a two-hand pair, :func:`~cgen_tool.core.types.sample_groups`, is one sample
+with both hands). A variant holds what its sample decides: its hands' animation and extent,
+a hand it has not switched off, and, only when samples of a side differ in hand shape,
 that shape's rest points, normals and joints. What all samples share is authored once
 outside the variants; a property is authored in one of the two places, never both (an
 opinion outside would win over every variant).
@@ -63,7 +64,7 @@ from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import vertex_normals
 from cgen_tool.core.hand_layout import NUM_JOINTS
 from cgen_tool.core.sequence import TwoHandSequence
-from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from exporters.animation import (START_FRAME, ExportSettings, HandSample, check_open_pose, hand_sample, keyed_frames,
                                  lift_offsets, quaternions, resolve_settings, sample_vertices, track_sample)
 from exporters.looks import OBJECT_GREY, SKIN_TONE, object_colors, object_contact, skin_colors
@@ -372,7 +373,8 @@ def build_stage(obj: ObjectMesh, grasps: Sequence[Grasp], hand_for: HandSource, 
     layer = Sdf.Layer.CreateAnonymous(".usda")
     stage = _new_stage(settings, layer)
     _set_timeline(layer, settings)
-    stage.GetRootLayer().customLayerData = {"cgen": _layer_value(provenance_data(settings, provenance, len(grasps), obj.up_axis))}
+    stage.GetRootLayer().customLayerData = {"cgen": _layer_value(provenance_data(settings, provenance,
+                                                                                 len(sample_groups(grasps)), obj.up_axis))}
     root = UsdGeom.Xform.Define(stage, "/Root")
     Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
     stage.SetDefaultPrim(root.GetPrim())
@@ -395,18 +397,21 @@ def build_stage(obj: ObjectMesh, grasps: Sequence[Grasp], hand_for: HandSource, 
             if shared[side]:
                 _author_rest(prims, hand, own[0], settings)
     variants = root.GetPrim().GetVariantSets().AddVariantSet("sample")
-    for index, (grasp, sample) in enumerate(zip(grasps, samples)):
+    for index, group in enumerate(sample_groups(grasps)):
         name = variant_name(index)
         variants.AddVariant(name)
         variants.SetVariantSelection(name)
         with variants.GetVariantEditContext():
-            hand = lookup(grasp.side)
-            prims = _hand_prims(stage, grasp.side)
-            if not shared[grasp.side]:
-                _author_rest(prims, hand, sample, settings)
-            _author_motion(prims, hand, sample, settings)
+            for k in group:        # one hand, or the two hands of a pair
+                grasp, sample = grasps[k], samples[k]
+                hand = lookup(grasp.side)
+                prims = _hand_prims(stage, grasp.side)
+                if not shared[grasp.side]:
+                    _author_rest(prims, hand, sample, settings)
+                _author_motion(prims, hand, sample, settings)
+            own = {grasps[k].side for k in group}
             for other in sides:
-                if other != grasp.side:
+                if other not in own:
                     stage.GetPrimAtPath(hand_path(other)).SetActive(False)
     if grasps:
         variants.SetVariantSelection(variant_name(0))
@@ -476,9 +481,9 @@ def export_stage(path: str | os.PathLike, obj: ObjectMesh, grasps: Sequence[Gras
     files = {path: _layer_bytes(stage, fmt),
              path.with_name(object_file): _layer_bytes(build_object_layer(obj, grasps, settings), fmt)}
     if sample_stages:
-        record = provenance_data(settings, provenance, len(grasps), obj.up_axis)
+        record = provenance_data(settings, provenance, len(sample_groups(grasps)), obj.up_axis)
         files[path.with_name(SHOT_FILE)] = _layer_bytes(sample_layer(f"./{path.name}", 0, settings, record), "usda")
-        for index in range(len(grasps)):
+        for index in range(len(sample_groups(grasps))):
             layer = sample_layer(f"../{path.name}", index, settings, record)
             files[path.parent / SAMPLES_FOLDER / f"{variant_name(index)}.usda"] = _layer_bytes(layer, "usda")
     if sample_stages:

@@ -48,6 +48,22 @@ def test_round_trip_is_exact(tmp_path, grasps):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grasps.json"]
 
 
+def test_a_pair_shares_its_sample_number_and_comes_back_a_pair(tmp_path, grasps):
+    rng = np.random.default_rng(4)
+    right = Grasp("right", rng.normal(0, 0.4, 48), np.zeros(6), rng.normal(0, 0.1, 3), sample=5)
+    left = Grasp("left", rng.normal(0, 0.4, 48), np.zeros(6), rng.normal(0, 0.1, 3), sample=5)
+    path = write_params(tmp_path / "grasps.json", [grasps[0], right, left, grasps[1]])
+    assert [r["sample"] for r in json.loads(path.read_text())["grasps"]] == [0, 1, 1, 2]   # one numbering
+    back = read_params(path)
+    assert [g.sample for g in back] == [None, 1, 1, None]
+    from cgen_tool.core.types import sample_groups
+
+    assert sample_groups(back) == [[0], [1, 2], [3]]
+    # two hands of one side, or a left before its right, are not a pair
+    assert sample_groups([Grasp("right", right.pose, right.shape, right.trans, sample=0)] * 2) == [[0], [1]]
+    assert sample_groups([left, right]) == [[0], [1]]
+
+
 def test_write_refuses_nan_pose_and_leaves_no_file(tmp_path, grasps):
     grasps[0].pose[5] = np.nan
     with pytest.raises(CgenError, match="grasp 0: pose contains NaN"):

@@ -499,3 +499,34 @@ def test_missing_hand_model(tmp_path, scene, hands):
     with pytest.raises(CgenError, match="no hand model given for the left hand"):
         export_stage(tmp_path / "scene.usda", obj, grasps, {"right": hands["right"]})
     assert list(tmp_path.iterdir()) == []
+
+
+# -- two-hand pairs ---------------------------------------------------------------------------
+
+
+def test_a_pair_is_one_sample_with_both_hands_and_skins_back(tmp_path, scene, hands):
+    """A two-hand pair (a right and a left grasp sharing ``sample``) is one variant showing both
+    hands, beside one-hand samples; UsdSkel's skinning gives both hands back within 1 mm."""
+    obj, grasps = scene
+    generator = torch.Generator().manual_seed(5)
+    right, left = _random_grasps(hands["right"], 1, generator)[0], _random_grasps(hands["left"], 1, generator)[0]
+    left.trans = left.trans * [-1, 1, 1]                          # the other side of the sphere
+    right.sample = left.sample = 1
+    samples = [grasps[0], right, left, grasps[1]]                 # one hand, a pair, one hand
+    path = tmp_path / "stage.usda"
+    export_stage(path, obj, samples, hands, "blender", sample_stages=True)
+    stage = Usd.Stage.Open(str(path))
+    assert validation_errors(stage) == []
+    names = stage.GetPrimAtPath("/Root").GetVariantSet("sample").GetVariantNames()
+    assert names == ["sample_000", "sample_001", "sample_002"]
+    assert sorted(p.name for p in (tmp_path / "samples").iterdir()) == [f"{n}.usda" for n in names]
+    select_sample(stage, 1)
+    assert stage.GetPrimAtPath(SIDES["right"]).IsActive() and stage.GetPrimAtPath(SIDES["left"]).IsActive()
+    for grasp in (right, left):
+        got = to_internal(skinned_points(stage, grasp.side, END), "blender")
+        expected = posed_vertices(hands[grasp.side], grasp.pose, grasp.shape, grasp.trans)
+        assert np.abs(got - expected).max() < MM, grasp.side
+    select_sample(stage, 2)                                        # the sample after the pair: its own hand only
+    assert stage.GetPrimAtPath(SIDES["left"]).IsActive() and not stage.GetPrimAtPath(SIDES["right"]).IsActive()
+    got = to_internal(skinned_points(stage, "left", END), "blender")
+    assert np.abs(got - posed_vertices(hands["left"], grasps[1].pose, grasps[1].shape, grasps[1].trans)).max() < MM

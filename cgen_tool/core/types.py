@@ -7,6 +7,7 @@ Plain numpy at this level, so exporters and file formats never need torch.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,3 +51,19 @@ class Grasp:
     hand: str = "builtin"               # the hand model the values are for: "builtin" or "mano"
     maps: ContactMaps | None = None     # the maps it was solved from, if any
     scores: dict[str, float] = field(default_factory=dict)
+    sample: int | None = None           # two hands of one sample (a pair) share it; None: a sample alone
+
+
+def sample_groups(grasps: Sequence[Grasp]) -> list[list[int]]:
+    """The grasps' indices by sample, in order: a right and a left hand next to each other with
+    the same ``sample`` make one (a two-hand pair), every other grasp is a sample alone. What
+    one sample numbering (stage variants, files, grasps.json) counts."""
+    groups: list[list[int]] = []
+    for index, grasp in enumerate(grasps):
+        last = groups[-1] if groups else None
+        if (grasp.sample is not None and last is not None and len(last) == 1
+                and grasps[last[0]].sample == grasp.sample and grasps[last[0]].side == "right" and grasp.side == "left"):
+            last.append(index)
+        else:
+            groups.append([index])
+    return groups
