@@ -12,6 +12,10 @@ stored quality scores. With ``--validation``, a second dataset (synthesised on h
 objects) is measured with the literature's definitions (:mod:`cgen_tool.measure.metrics`:
 penetration volume, contact ratio, simulation displacement with gravity along -y,
 diversity), as docs/architecture.md (section 8) describes.
+
+A two-hand dataset (``cgen-tool synth --hands two``) gets a sheet of pairs, each from the
+body's side (where the wrists are), a little above and from below, the right hand in the lighter
+skin tone and the left in the darker, and a summary that counts pairs.
 """
 
 from __future__ import annotations
@@ -88,9 +92,39 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
     return [scene.render(c, *size) for c in render.clearest_views(scene, candidates, mesh=0)]
 
 
+def pair_views(hands: dict[str, HandModel], mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
+    """A two-hand pair (one params row: the right hand's values, then the left's) from the
+    body's side, a little above and from below (where hands carrying from beneath are seen)."""
+    half = len(params) // 2
+    meshes, wrists = [render.RenderMesh(mesh.vertices, mesh.faces, base_color=OBJECT)], []
+    for side, values in (("right", params[:half]), ("left", params[half:])):
+        hp = posed(hands[side], values)
+        meshes.append(render.RenderMesh(hp.vertices[0].numpy(), hands[side].faces.numpy(),
+                                        base_color=render.HAND_COLORS[side]))
+        wrists.append(hp.joint_positions[0, 0].numpy())
+    scene = render.Scene(meshes)
+    pts = np.concatenate([m.vertices for m in meshes])
+    centre = 0.5 * (pts.min(0) + pts.max(0))
+    body = np.mean(wrists, axis=0) - centre
+    body[1] = 0.0
+    body = body / max(np.linalg.norm(body), 1e-9)
+    radius = float(np.linalg.norm(pts - centre, axis=1).max())
+    fov = 35.0
+    distance = radius * 1.05 / math.sin(math.radians(fov) / 2)
+    up = np.array([0.0, 1.0, 0.0])
+    views = []
+    for direction in (body + 0.45 * up, body - 0.8 * up):
+        direction = direction / np.linalg.norm(direction)
+        views.append(scene.render(render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov),
+                                  *size))
+    return views
+
+
 def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[str]:
-    """Render ``n`` random accepted grasps of the dataset; returns their captions."""
+    """Render ``n`` random accepted grasps (or pairs) of the dataset; returns their captions."""
     hand = HandModel.builtin("right")
+    two = dataset.read_manifest(folder)["settings"].get("side") == "two"
+    hands = {"right": hand, "left": hand.mirrored()}
     pool = []
     for obj in dataset.iter_objects(folder):
         pool += [(obj["name"], obj["spec"], k, obj["templates"][k]) for k in range(len(obj["params"]))]
@@ -104,7 +138,8 @@ def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[s
         if name not in meshes:
             meshes[name] = dataset.build_mesh(spec)
         obj = dataset.read_object(folder / dataset.file_name(name))
-        views = grasp_views(hand, meshes[name], obj["params"][k])
+        views = pair_views(hands, meshes[name], obj["params"][k]) if two else grasp_views(hand, meshes[name],
+                                                                                            obj["params"][k])
         images += views
         labels += [f"{name} #{k}", template]
     render.write_png(out, render.contact_sheet(images, columns=8, labels=labels))
@@ -141,12 +176,13 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
         accepted.update(stats.get("accepted", {}))
         rejected.update(stats.get("rejected", {}))
         grasps_per_object.append(record.get("grasps", 0))
-        families[name.split("/")[0] if "/" in name else "file"] += record.get("grasps", 0)
+        families[name.split("/")[-2] if "/" in name else "file"] += record.get("grasps", 0)
     for obj in dataset.iter_objects(folder):
         for k, score_name in enumerate(obj["score_names"]):
             scores[score_name] += obj["scores"][:, k].tolist()
     totals = manifest["totals"]
     settings = manifest["settings"]
+    what = "pairs" if settings.get("side") == "two" else "grasps"
     runs = manifest.get("runs", [])
     timed = [r for r in runs if r.get("wall_seconds")]   # runs killed before this was recorded have no time
     wall = sum(r["wall_seconds"] for r in timed)
@@ -154,24 +190,24 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     pending = totals["objects"] - totals["done"] - totals["failed"]
     lines = [
         f"Dataset `{folder.name}`: {totals['done']} of {totals['objects']} objects done, {totals['failed']} failed, "
-        f"{totals['grasps']} grasps ({settings['per_object']} asked per object, seed {settings['seed']})"
+        f"{totals['grasps']} {what} ({settings['per_object']} asked per object, seed {settings['seed']})"
         + (f"; **in progress**, {pending} objects still to run." if pending > 0 else "."),
         "",
     ]
     if commands:
         lines += [f"Made with `{commands[0]}`" + (f" ({len(commands)} runs, resumed)" if len(commands) > 1 else "") + ".", ""]
     lines += [
-        f"Grasps per object: mean {np.mean(grasps_per_object or [0]):.1f}, "
+        f"{what.capitalize()} per object: mean {np.mean(grasps_per_object or [0]):.1f}, "
         f"objects with none: {sum(g == 0 for g in grasps_per_object)}.",
     ]
     if wall > 0:
         workers = max((r.get("workers", 1) for r in timed), default=1)
         grasps = sum(r.get("grasps", 0) for r in timed)
-        lines.append(f"Throughput: {grasps / wall * 60:.1f} accepted grasps per minute of wall time "
-                     f"({workers} workers; {grasps} grasps in {wall / 60:.1f} min over the {len(timed)} of "
+        lines.append(f"Throughput: {grasps / wall * 60:.1f} accepted {what} per minute of wall time "
+                     f"({workers} workers; {grasps} {what} in {wall / 60:.1f} min over the {len(timed)} of "
                      f"{len(runs)} runs with a recorded time). All objects: {worker_seconds / 60:.1f} worker-minutes.")
     lines += ["", "### Templates", "",
-              "| template | hypotheses | accepted | acceptance | share of grasps |", "|---|---:|---:|---:|---:|"]
+              f"| template | hypotheses | accepted | acceptance | share of {what} |", "|---|---:|---:|---:|---:|"]
     total_accepted = max(1, sum(accepted.values()))
     for t in sorted(set(tried) | set(accepted)):
         rate = accepted[t] / tried[t] if tried[t] else 0.0
@@ -182,9 +218,9 @@ def summarise(folder: Path) -> tuple[list[str], dict]:
     lines += ["", "### Rejections (hypotheses)", "", "| reason | count | share |", "|---|---:|---:|"]
     for reason, count in rejected.most_common():
         lines.append(f"| {reason} | {count} | {count / max(1, all_tried):.1%} |")
-    lines += ["", "### Grasps by object family", "", "| family | grasps |", "|---|---:|"]
+    lines += ["", f"### {what.capitalize()} by object family", "", f"| family | {what} |", "|---|---:|"]
     lines += [f"| {f} | {c} |" for f, c in sorted(families.items())]
-    lines += ["", "### Score distributions (accepted grasps)", "",
+    lines += ["", f"### Score distributions (accepted {what})", "",
               "| score | mean | median | p90 | max | n |", "|---|---:|---:|---:|---:|---:|"]
     for score_name in ("max_depth_mm", "penetration_volume_cm3", "contact_parts", "touch_coverage",
                        "palm_distance_mm", "self_depth_mm", "sim_displacement_cm", "sim_pull_cm",
@@ -249,12 +285,24 @@ def main() -> None:
     torch.set_num_threads(1)
     captions = contact_sheet(args.folder, args.sheet, seed=args.seed)
     lines, _ = summarise(args.folder)
-    doc = ["# Synthesised grasps: summary", "",
-           "Made by `scripts/dataset_report.py` from a `cgen-tool synth` dataset. Grasp-taxonomy templates",
-           "(`presets/grasps/`) are closed onto each object by optimisation against its SDF and kept only if",
-           "penetration ≤ 3 mm, ≥ 3 parts touch including the thumb, the object stays put in pybullet",
-           "under gravity and when pulled out of the hand (≤ 2 cm), and no near-duplicate was kept before.",
-           "", "## Training objects", ""] + lines
+    two = dataset.read_manifest(args.folder)["settings"].get("side") == "two"
+    if two:
+        doc = ["# Synthesised two-hand pairs: summary", "",
+               "Made by `scripts/dataset_report.py` from a `cgen-tool synth --hands two` dataset. Each pair template",
+               "(`presets/grasps_two/`) places a right and a left hand where one body would hold the object (its",
+               "layout: palms on the sides, wraps at the ends, body and cap, palms under), closes each hand as a",
+               "one-hand grasp and keeps it only if it passes the one-hand filters (penetration ≤ 3 mm, contact",
+               "on the template's parts, the palm where it should touch), and keeps the pair only if the hands",
+               "are within 2 mm of each other at most, the right hand is on the body's right, the object stays",
+               "put with both hands static (≤ 2 cm, simulated twice) and no near-duplicate pair was kept.",
+               "", "## Training objects", ""] + lines
+    else:
+        doc = ["# Synthesised grasps: summary", "",
+               "Made by `scripts/dataset_report.py` from a `cgen-tool synth` dataset. Grasp-taxonomy templates",
+               "(`presets/grasps/`) are closed onto each object by optimisation against its SDF and kept only if",
+               "penetration ≤ 3 mm, ≥ 3 parts touch including the thumb, the object stays put in pybullet",
+               "under gravity and when pulled out of the hand (≤ 2 cm), and no near-duplicate was kept before.",
+               "", "## Training objects", ""] + lines
     if args.validation:
         vlines, _ = evaluate(args.validation, workers=args.workers)
         doc += ["", "## Quality on validation objects", ""] + vlines + [
@@ -265,7 +313,25 @@ def main() -> None:
             "force, so over a second most objects slide out unless caged or resting on the hand. It is",
             "reported, not filtered on (`cgen-tool synth --long-sim` stores it per grasp).",
         ]
-    doc += ["", "## Running the full synthesis", "",
+    if not two:
+        doc += _running_notes()
+    sheet_note = ("16 random accepted pairs (seed {seed}), two views each from the body's side, where the wrists are: "
+                  "a little above and from below; the right hand in the lighter skin tone, the left in the darker." if two else
+                  "16 random accepted grasps (seed {seed}), two views each: thumb side from above the back of the hand, "
+                  "little-finger side from below the palm, each turned about the fingers where the object would hide "
+                  "the hand.").format(seed=args.seed)
+    doc += ["", "## Contact sheet", "",
+            f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: {sheet_note}", ""]
+    doc += [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+    from cgen_tool.core.atomic import atomic_write
+
+    with atomic_write(args.summary, "w") as handle:
+        handle.write("\n".join(doc) + "\n")
+    print(f"wrote {args.sheet} and {args.summary}")
+
+
+def _running_notes() -> list[str]:
+    return ["", "## Running the full synthesis", "",
             "`make dataset` runs both splits and this report. In the background, resumable: `nohup cgen-tool synth",
             "--out data/synth --objects train:2199 --per-object 12 --workers 2 --checkpoint checkpoints/synth-train",
             "> synth.log 2>&1 &` (`train:N` takes the objects round-robin over the families, so a partial run is",
@@ -273,15 +339,6 @@ def main() -> None:
             "`--retry-failed`); `kill PID` or Ctrl-C stops it cleanly. The checkpoint holds every finished object's",
             "grasps in committable shards, so a fresh clone restores them and goes on. Then",
             "`cgen-tool maps data/synth --out data/maps.npz` computes the training maps."]
-    doc += ["", "## Contact sheet", "",
-            f"`{args.sheet.relative_to(ROOT) if args.sheet.is_relative_to(ROOT) else args.sheet}`: 16 random accepted grasps "
-            f"(seed {args.seed}), two views each: thumb side from above the back of the hand, little-finger side from "
-            "below the palm, each turned about the fingers where the object would hide the hand.", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
-    from cgen_tool.core.atomic import atomic_write
-
-    with atomic_write(args.summary, "w") as handle:
-        handle.write("\n".join(doc) + "\n")
-    print(f"wrote {args.sheet} and {args.summary}")
 
 
 if __name__ == "__main__":

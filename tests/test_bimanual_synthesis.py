@@ -85,6 +85,11 @@ def test_layouts_put_the_right_hand_on_the_right_and_the_left_on_the_left():
             assert (points[right] @ layout.right).min() > 0 > (points[left] @ layout.right).max()
         if kind == "under":
             assert (normals[right | left] @ UP).max() < -0.6                   # both from below
+    pole = trimesh.creation.cylinder(radius=0.02, height=0.5)                 # upright: too narrow to carry
+    pole.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))   # between two palms
+    pole_points, pole_faces = trimesh.sample.sample_surface_even(pole, 2000, seed=0)
+    assert not any(m.any() for m in PairLayout.draw("sides", pole_points, rng).masks(pole_points,
+                                                                                      pole.face_normals[pole_faces]))
     bottle = lib.make_object("bottle", 0)
     assert PairLayout.suits("cap", bottle.vertices) and not PairLayout.suits("cap", points)   # a box has no cap
     bar = trimesh.creation.box((0.5, 0.03, 0.03))                              # lying along x

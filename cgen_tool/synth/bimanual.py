@@ -45,6 +45,7 @@ from cgen_tool.synth.synthesiser import Surface, SynthesisStats, Synthesiser, lo
 
 LAYOUTS = ("sides", "ends", "cap", "under")
 UP = np.array([0.0, 1.0, 0.0])
+SIDES_MIN_WIDTH_M = 0.12   # palms pressed on two sides of something narrower rub a stick, they do not carry it
 PAIR_SCORE_NAMES = ("hand_hand_depth_mm", "sim_displacement_cm", "right_depth_mm", "left_depth_mm")
 
 
@@ -203,7 +204,7 @@ class PairLayout:
                 side_r = side_l = n_up > 0.3                       # overhand, palms on top
             return side_r & (along > 0.3) & (along < 0.95), side_l & (along < -0.3) & (along > -0.95)
         if self.kind == "sides":
-            middle = np.abs(h) < 0.7
+            middle = (np.abs(h) < 0.7) & (2 * self.half_right >= SIDES_MIN_WIDTH_M)
             return (n_right > 0.7) & middle, (n_right < -0.7) & middle
         if self.kind == "cap":
             body = (np.abs(n_up) < 0.4) & (h > -0.7) & (h < 0.3) & (n_right > 0.3)
