@@ -34,8 +34,8 @@ fi
 WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 
-# A stage of three samples (right, left, right) with its per-sample stages, and the reference:
-# each sample's hand as hand.skin poses it at the grasp, and the object's contact.
+# A stage of four samples (right, left, right, and a two-hand pair) with its per-sample stages,
+# and the reference: each sample's hands as hand.skin poses them at the grasp, and the object's contact.
 "$PROJECT_PY" - "$WORK" "$PRESET" "$NAMING" <<'EOF'
 import sys
 from pathlib import Path
@@ -59,16 +59,24 @@ for side in ("right", "left", "right"):
     raw[0, :3] = torch.tensor([0.4, -1.1, 0.7]) + 0.3 * torch.randn(3, generator=generator)
     pose = hand.project_to_limits(raw)[0].detach().double().numpy()
     grasps.append(Grasp(side, pose, hand.asset.shape_space.default.copy(), np.array([0.09, 0.02, -0.01])))
+# a two-hand pair as the fourth sample: a right hand and a left one on the other side, one sample
+pair = []
+for side, x in (("right", 0.09), ("left", -0.09)):
+    raw = torch.randn(1, 48, generator=generator) * 0.4
+    raw[0, :3] = torch.tensor([0.4, -1.1, 0.7]) * (1 if side == "right" else -1)
+    pose = hands[side].project_to_limits(raw)[0].detach().double().numpy()
+    pair.append(Grasp(side, pose, hands[side].asset.shape_space.default.copy(), np.array([x, 0.02, -0.01]), sample=3))
 ball = trimesh.creation.icosphere(subdivisions=2, radius=0.04)
 points = np.asarray(ball.vertices)
 contact = np.clip((points[:, 0] / 0.04 - 0.2) / 0.6, 0.0, 1.0)
 grasps[0].maps = ContactMaps(points, points / 0.04, contact, np.zeros(len(points), int), points / 0.04)
-export_stage(folder / "stage.usda", ObjectMesh("ball", ball.vertices, ball.faces), grasps, hands, preset,
+export_stage(folder / "stage.usda", ObjectMesh("ball", ball.vertices, ball.faces), grasps + pair, hands, preset,
              naming=naming, sample_stages=True)
 for k, grasp in enumerate(grasps):   # and each sample as an animated GLB, for Blender's glTF importer
     export_animated_glb(folder / f"sample_{k:03d}.glb", ObjectMesh("ball", ball.vertices, ball.faces), grasp,
                         hands[grasp.side], preset, naming=naming, contact=grasps)
 reference = {f"vertices_{k:03d}": hands[g.side].skin_grasp(g).vertices[0].double().numpy() for k, g in enumerate(grasps)}
+reference.update({f"vertices_003_{g.side}": hands[g.side].skin_grasp(g).vertices[0].double().numpy() for g in pair})
 corners, _ = split_seams(hands["right"].asset.faces, hands["right"].asset.face_uv)
 np.savez(folder / "reference.npz", contact=contact, glb_source=corners[:, 0], **reference)
 EOF

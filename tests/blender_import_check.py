@@ -4,8 +4,9 @@
 
 ``FOLDER`` holds ``stage.usda``, its per-sample stages ``samples/sample_NNN.usda`` and
 ``reference.npz``: for each sample ``vertices_NNN`` ``[V, 3]``, the skinned hand at the
-stage's last frame in the tool's internal frame (metres, Y-up) as ``hand.skin`` computes it,
-and ``contact`` (the object's per-vertex contact). Each per-sample stage (and the main stage,
+stage's last frame in the tool's internal frame (metres, Y-up) as ``hand.skin`` computes it
+(for a two-hand sample ``vertices_NNN_right`` and ``vertices_NNN_left``, both hands), and
+``contact`` (the object's per-vertex contact). Each per-sample stage (and the main stage,
 which shows sample 0) is imported with ``bpy.ops.wm.usd_import`` into an empty scene and
 checked:
 
@@ -56,17 +57,26 @@ def import_stage(stage: Path) -> None:
         raise RuntimeError(f"usd_import returned {sorted(result)}")
 
 
+def skinned_meshes() -> dict[str, tuple[bpy.types.Object, bpy.types.Object]]:
+    """Each armature, by the side its name says ("right", "left"), with the one mesh its
+    Armature modifier deforms."""
+    out = {}
+    for armature in (o for o in bpy.data.objects if o.type == "ARMATURE"):
+        meshes = [o for o in bpy.data.objects if o.type == "MESH"
+                  and any(m.type == "ARMATURE" and m.object == armature for m in o.modifiers)]
+        if len(meshes) != 1:
+            raise RuntimeError(f"expected one mesh skinned to {armature.name}, found {len(meshes)}")
+        name = armature.name.lower()
+        out["right" if "right" in name else "left" if "left" in name else armature.name] = (armature, meshes[0])
+    return out
+
+
 def skinned_mesh() -> tuple[bpy.types.Object, bpy.types.Object]:
     """The single armature and the mesh object its Armature modifier deforms."""
-    armatures = [o for o in bpy.data.objects if o.type == "ARMATURE"]
-    if len(armatures) != 1:
-        raise RuntimeError(f"expected one armature (one sample's hand), found {len(armatures)}")
-    armature = armatures[0]
-    meshes = [o for o in bpy.data.objects if o.type == "MESH"
-              and any(m.type == "ARMATURE" and m.object == armature for m in o.modifiers)]
-    if len(meshes) != 1:
-        raise RuntimeError(f"expected one mesh skinned to {armature.name}, found {len(meshes)}")
-    return armature, meshes[0]
+    found = skinned_meshes()
+    if len(found) != 1:
+        raise RuntimeError(f"expected one armature (one sample's hand), found {len(found)}")
+    return next(iter(found.values()))
 
 
 def bone_problems(armature: bpy.types.Object, mesh: bpy.types.Object) -> list[str]:
@@ -155,30 +165,48 @@ def skin_problem(mesh: bpy.types.Object) -> str | None:
     return None
 
 
-def check(stage: Path, expected_internal: np.ndarray, contact: np.ndarray, tolerance_m: float) -> tuple[bool, str]:
+def check(stage: Path, expected_internal: dict[str, np.ndarray], contact: np.ndarray,
+          tolerance_m: float) -> tuple[bool, str]:
+    """``expected_internal``: the sample's hands by side (``{"hand": ...}`` for a one-hand
+    sample, whichever its side; ``{"right": ..., "left": ...}`` for a pair)."""
     meters_per_unit = stage_meters_per_unit(stage)
-    expected = expected_internal @ Y_TO_Z.T / meters_per_unit
     import_stage(stage)
-    armature, mesh = skinned_mesh()
-    bones = len(armature.data.bones)
-    if bones != BONES:
-        return False, f"armature {armature.name} has {bones} bones, expected {BONES}"
-    problems = bone_problems(armature, mesh)
-    if problems:
-        return False, "; ".join(problems[:3])
-    if armature.animation_data is None or armature.animation_data.action is None:
-        return False, f"armature {armature.name} has no animation (was a joint transform mirrored?)"
-    colour = contact_colour_problem(contact) or skin_problem(mesh)
+    found = skinned_meshes()
+    if set(expected_internal) == {"hand"}:
+        if len(found) != 1:
+            return False, f"expected one armature (one sample's hand), found {len(found)}"
+        hands = {"hand": next(iter(found.values()))}
+    elif set(found) != set(expected_internal):
+        return False, f"expected the armatures of {sorted(expected_internal)}, found {sorted(found)}"
+    else:
+        hands = found
+    colour = contact_colour_problem(contact)
     if colour:
         return False, colour
     frame = bpy.context.scene.frame_end
-    vertices = evaluated_vertices(mesh, frame)
-    if vertices.shape != expected.shape:
-        return False, f"mesh {mesh.name} has {len(vertices)} vertices, reference {len(expected)}"
-    error = np.abs(vertices - expected).max() * meters_per_unit
-    summary = (f"{bones} bones along the fingers ({armature.data.bones[1].name}, ...), contact colour shown, "
-               f"skin material, {len(vertices)} vertices, max error {error * 1e3:.3f} mm at frame {frame}")
-    return error <= tolerance_m, summary
+    worst, parts = 0.0, []
+    for key, (armature, mesh) in sorted(hands.items()):
+        bones = len(armature.data.bones)
+        if bones != BONES:
+            return False, f"armature {armature.name} has {bones} bones, expected {BONES}"
+        problems = bone_problems(armature, mesh)
+        if problems:
+            return False, "; ".join(problems[:3])
+        if armature.animation_data is None or armature.animation_data.action is None:
+            return False, f"armature {armature.name} has no animation (was a joint transform mirrored?)"
+        colour = skin_problem(mesh)
+        if colour:
+            return False, colour
+        expected = expected_internal[key] @ Y_TO_Z.T / meters_per_unit
+        vertices = evaluated_vertices(mesh, frame)
+        if vertices.shape != expected.shape:
+            return False, f"mesh {mesh.name} has {len(vertices)} vertices, reference {len(expected)}"
+        error = np.abs(vertices - expected).max() * meters_per_unit
+        worst = max(worst, error)
+        parts.append(f"{armature.name}: {bones} bones along the fingers ({armature.data.bones[1].name}, ...), "
+                     f"{len(vertices)} vertices, max error {error * 1e3:.3f} mm")
+    summary = f"{'; '.join(parts)} at frame {frame}; contact colour shown, skin material"
+    return worst <= tolerance_m, summary
 
 
 def check_glb(path: Path, expected_internal: np.ndarray, source: np.ndarray, tolerance_m: float) -> tuple[bool, str]:
@@ -213,9 +241,11 @@ def main(argv: list[str]) -> int:
         (path, int(path.stem.split("_")[-1])) for path in sorted((args.folder / "samples").glob("sample_*.usda"))]
     failures = 0
     for stage, index in stages:
+        key = f"vertices_{index:03d}"
+        expected = ({"hand": reference[key]} if key in reference.files else
+                    {side: reference[f"{key}_{side}"] for side in ("right", "left")})
         try:
-            ok, summary = check(stage, reference[f"vertices_{index:03d}"], reference["contact"],
-                                args.tolerance_mm * 1e-3)
+            ok, summary = check(stage, expected, reference["contact"], args.tolerance_mm * 1e-3)
         except Exception as exc:  # an importer failure is a result of this check, not a crash
             ok, summary = False, f"{exc.__class__.__name__}: {exc}"
         failures += not ok
