@@ -147,3 +147,22 @@ def test_maps_with_no_contact_for_one_hand_are_refused(setting):
                              np.tile([1.0, 0.0, 0.0], (len(points), 1)))
     with pytest.raises(CgenError, match="the left hand's: .*contact map is empty"):
         pair_solver.solve([only_right], preset="fast")
+
+
+def test_the_selection_keeps_pairs_that_hold_and_drops_one_whose_hand_let_go(setting):
+    from cgen_tool.generation.selection import keep_holding_pairs
+    from cgen_tool.hand.model import hands_by_side
+
+    hand, obj, pairs, *_ = setting
+    assert len(pairs) == 2
+    copy = lambda g: Grasp(g.side, g.pose.copy(), g.shape.copy(), g.trans.copy())  # noqa: E731
+    right, left = copy(pairs[0][0]), copy(pairs[0][1])
+    left.trans = left.trans - 0.1 * np.sign(left.trans - right.trans)               # let go: 10 cm off
+    candidates = [(copy(r), copy(lf)) for r, lf, *_ in pairs] + [(right, left)]
+    kept = keep_holding_pairs(obj, candidates, 2, hands_by_side(hand), processes=1)
+    assert [c for c in candidates if any(c is k for k in kept)] == candidates[:2]     # in order, the loose one out
+    for r, lf in kept:
+        for g in (r, lf):
+            assert g.scores["sim_displacement_cm"] <= 2.0 and g.scores["hand_hand_volume_cm3"] == 0.0
+            assert {"penetration_volume_cm3", "hand_hand_depth_mm", "thumb_opposition"} <= set(g.scores)
+    assert right.scores["sim_displacement_cm"] > 2.0                                   # measured, and it fell

@@ -42,6 +42,9 @@ RANKING_VOXEL_M = 0.003
 # (On the ten easiest, 20 of 40, 1.0 gave clusters of 4.39 cm against 4.37 at 0.5, and
 # entropy 2.80 against 2.85.)
 SPREAD_WEIGHT_PER_CM = 0.5
+# cm of hold score one cm³ of the two hands inside each other costs: a pair whose hands pass
+# through each other is worse than one that lets the object move a centimetre.
+HAND_HAND_WEIGHT_CM = 2.0
 
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
@@ -109,6 +112,53 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     chosen = np.sort(spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep,
                                    spread_weight))
     return score_grasp_types(obj, [grasps[i] for i in chosen], [posed[i] for i in chosen], hand_for)
+
+
+def _pair_measures(drop: physics.DropTest, pair: tuple[tuple[np.ndarray, np.ndarray], ...]) -> tuple[float, float, float]:
+    """(drop-test displacement in cm with both hands static, the hands' shared volume in cm³
+    and deepest vertex in mm) of one pair of ``(vertices, faces)`` hands."""
+    (rv, rf), (lv, lf) = pair
+    moved = drop.displacement(np.concatenate([rv, lv]), np.concatenate([rf, lf + len(rv)]), (35,), physics.GRAVITY)[0]
+    between = metrics.hand_hand_penetration(rv, rf, lv, lf, voxel=RANKING_VOXEL_M)
+    return float(moved), between.volume_cm3, between.depth_mm
+
+
+def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: int,
+                       hand_for: Callable[[str], HandModel], spread_weight: float = SPREAD_WEIGHT_PER_CM,
+                       processes: int | None = None) -> list[tuple[Grasp, Grasp]]:
+    """``keep`` two-hand pairs that hold ``obj`` and differ, in their original order.
+
+    A pair is held when the object stays in the drop test with both hands static; its score
+    adds both hands' penetration into the object (cm³, weighed as for one hand) and the two
+    hands' shared volume (:data:`HAND_HAND_WEIGHT_CM` a cm³). The choice spreads over pairs
+    as told apart by :func:`~cgen_tool.measure.metrics.pair_features` (the left hand's pose
+    and its place from the right one count). Both hands of a kept pair carry the pair's
+    ``sim_displacement_cm``, ``hand_hand_volume_cm3`` and ``hand_hand_depth_mm``, and their
+    own ``penetration_volume_cm3`` and grasp type."""
+    posed = [tuple(hand_for(g.side).skin_grasp(g) for g in pair) for pair in pairs]
+    meshes = [tuple((p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy())
+                    for g, p in zip(pair, hands)) for pair, hands in zip(pairs, posed)]
+    with physics.DropTest(obj.vertices, obj.faces) as drop:
+        measured = forked_map(_pair_measures, meshes, drop, processes)
+    scores = []
+    for pair, hands, (moved, shared, depth) in zip(pairs, meshes, measured):
+        total = moved + HAND_HAND_WEIGHT_CM * shared
+        for grasp, (v, f) in zip(pair, hands):
+            try:
+                volume = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
+            except ValueError:
+                volume = 0.0
+            grasp.scores.update(sim_displacement_cm=moved, penetration_volume_cm3=float(volume),
+                                hand_hand_volume_cm3=shared, hand_hand_depth_mm=depth)
+            total += PENETRATION_WEIGHT_CM * volume
+        scores.append(total)
+    chosen = np.arange(len(pairs))
+    if keep < len(pairs):
+        features = metrics.pair_features(*(np.stack([p[k].keypoints[0].numpy() for p in posed]) for k in (0, 1)))
+        chosen = np.sort(spread_choice(np.array(scores), features, keep, spread_weight))
+    for i in chosen:
+        score_grasp_types(obj, list(pairs[i]), list(posed[i]), hand_for)
+    return [pairs[i] for i in chosen]
 
 
 def rescore(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[Grasp]:

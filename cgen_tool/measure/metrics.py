@@ -483,13 +483,18 @@ def pair_diversity(right: np.ndarray, left: np.ndarray, n_clusters: int = DIVERS
     ``[N, 21, 3]`` (metres, the left hand's as they are) put in the right hand's canonical
     frame, so that the left hand's pose and where it is from the right one both count; 126
     values a pair, in cm."""
+    return _cluster_diversity(pair_features(right, left), n_clusters, seed)
+
+
+def pair_features(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """``[N, 126]`` cm: each pair's right and left keypoints ``[N, 21, 3]`` (metres) in the right
+    hand's canonical frame (:func:`canonical_keypoints`), flattened: how pairs are told apart."""
     right, left = np.asarray(right, dtype=np.float64), np.asarray(left, dtype=np.float64)
     if right.shape != left.shape or right.ndim != 3 or right.shape[1:] != (21, 3) or len(right) == 0:
         raise ValueError(f"pair diversity expects two keypoint sets [N, 21, 3], got {right.shape} and {left.shape}")
     origin, rotation = _canonical_frame(right)
     both = np.concatenate([right, left], axis=1) - origin[:, None]
-    return _cluster_diversity((np.einsum("nij,nkj->nki", rotation, both) * M_TO_CM).reshape(len(right), -1),
-                              n_clusters, seed)
+    return (np.einsum("nij,nkj->nki", rotation, both) * M_TO_CM).reshape(len(right), -1)
 
 
 def _cluster_diversity(features: np.ndarray, n_clusters: int, seed: int) -> tuple[float, float]:
