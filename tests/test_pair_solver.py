@@ -157,7 +157,7 @@ def test_the_selection_keeps_pairs_that_hold_and_drops_one_whose_hand_let_go(set
     assert len(pairs) == 2
     copy = lambda g: Grasp(g.side, g.pose.copy(), g.shape.copy(), g.trans.copy())  # noqa: E731
     right, left = copy(pairs[0][0]), copy(pairs[0][1])
-    left.trans = left.trans - 0.1 * np.sign(left.trans - right.trans)               # let go: 10 cm off
+    left.trans = left.trans + 0.1 * np.sign(left.trans - right.trans)               # let go: 10 cm off
     candidates = [(copy(r), copy(lf)) for r, lf, *_ in pairs] + [(right, left)]
     kept = keep_holding_pairs(obj, candidates, 2, hands_by_side(hand), processes=1)
     assert [c for c in candidates if any(c is k for k in kept)] == candidates[:2]     # in order, the loose one out
