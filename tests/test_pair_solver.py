@@ -166,3 +166,34 @@ def test_the_selection_keeps_pairs_that_hold_and_drops_one_whose_hand_let_go(set
             assert g.scores["sim_displacement_cm"] <= 2.0 and g.scores["hand_hand_volume_cm3"] == 0.0
             assert {"penetration_volume_cm3", "hand_hand_depth_mm", "thumb_opposition"} <= set(g.scores)
     assert right.scores["sim_displacement_cm"] > 2.0                                   # measured, and it fell
+
+
+def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_do(setting, tmp_path):
+    """A tiny two-hand model (60 steps on the two pairs' maps) gives samples that become
+    right-left pairs sharing a sample number; a one-hand model and an object too small for
+    two hands are refused."""
+    from cgen_tool.generation.pipeline import GenerateRequest, generate_pairs, load_generator
+    from cgen_tool.learn.training import CVAEConfig, MapsCache, export_model, load_model, train
+
+    hand, obj, pairs, points, normals, pair_solver = setting
+    maps = [pair_maps(hand, pair_solver.solver.sdf, points, normals, posed(hand, r), posed(hand, left, mirrored=True))
+            for r, left, *_ in pairs]
+    cache = MapsCache(points=np.stack([points - points.mean(0)] * len(maps)).astype(np.float32),
+                      normals=np.stack([normals] * len(maps)).astype(np.float32),
+                      contact=np.stack([m.contact for m in maps]), part=np.stack([m.part for m in maps]),
+                      direction=np.stack([m.direction for m in maps]), object_id=np.zeros(len(maps), int),
+                      split=np.array(["train"] * len(maps)), n_parts=32)
+    train(cache, tmp_path / "train", CVAEConfig.tiny(), epochs=60, batch_size=2, lr=3e-3, kl_warmup_epochs=0,
+          n_points=256, progress=False, log=lambda line: None)
+    model = load_model(export_model(tmp_path / "train" / "last.pt", tmp_path / "two.pt"))
+    request = GenerateRequest(samples=1, candidates=4.0, preset="fast", seed=0)
+    grasps = generate_pairs(obj, model, pair_solver.solver, request)
+    assert [(g.side, g.sample) for g in grasps] == [("right", 0), ("left", 0)]
+    for g in grasps:
+        assert {"sim_displacement_cm", "hand_hand_depth_mm", "penetration_volume_cm3"} <= set(g.scores)
+        assert np.isfinite(g.pose).all() and np.isfinite(g.trans).all()
+    with pytest.raises(CgenError, match="two-hand model .*32 part labels.*16"):
+        generate_pairs(obj, load_generator(), pair_solver.solver, request)
+    ball = trimesh.creation.icosphere(3, 0.04)
+    with pytest.raises(CgenError, match="8 cm across is too small for two hands .*--side either"):
+        generate_pairs(ObjectMesh("ball", ball.vertices, ball.faces), model, pair_solver.solver, request)

@@ -6,8 +6,11 @@
                 -> the ones that hold the object best   [cgen_tool.generation.selection]
                 -> Grasp objects in the object's own frame
 
-Left hands are solved on the mirrored object and mirrored back (in the solver); a
-bimanual request splits the samples between a right and a left hand.
+Left hands are solved on the mirrored object and mirrored back (in the solver); an
+``either`` request splits the samples between a right and a left hand. Two hands holding the
+object together (:func:`generate_pairs`) need a two-hand model (32 part labels): each sample
+is a right and a left grasp sharing a ``sample`` number, fitted at once by
+:class:`~cgen_tool.contact.pair_solver.PairSolver` and chosen as pairs.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ MAPS_A_WORKER = 8
 # Maps drawn per map kept for a "grasp here" region: those with the most contact inside are kept.
 REGION_OVERSAMPLE = 3
 REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
+# Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
+MIN_TWO_HAND_SIZE_M = 0.15
 
 
 @dataclass(frozen=True)
@@ -184,6 +189,57 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
         kept[side] = iter(keep_holding(obj, candidates, wanted.count(side), hand_for))
     in_order = (next(kept[side], None) for side in wanted)   # 'either': right and left alternate again
     return [g for g in in_order if g is not None]
+
+
+def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
+                   hand_for: Callable[[str], HandModel] | None = None,
+                   on_step: Callable[[str], None] | None = None) -> list[Grasp]:
+    """Two-hand samples: ``request.samples`` pairs, each a right and a left grasp (in that
+    order) with one ``sample`` number, from a two-hand model's maps, both hands solved at
+    once and the pairs that hold best with both hands static kept, spread (``request.side``
+    is not read)."""
+    from cgen_tool.contact.pair_solver import PAIR_PARTS, PairSolver, split_pair_maps
+    from cgen_tool.generation.selection import keep_holding_pairs
+
+    on_step = on_step or (lambda what: None)
+    where = obj.source or obj.name
+    if model.config.n_parts != PAIR_PARTS:
+        raise CgenError(f"two-hand samples need a two-hand model ({PAIR_PARTS} part labels); this one has "
+                        f"{model.config.n_parts} (one hand)")
+    size = float(np.ptp(np.asarray(obj.vertices), axis=0).max())
+    if size < MIN_TWO_HAND_SIZE_M:
+        raise CgenError(f"{where}: {size * 100:.0f} cm across is too small for two hands (at least "
+                        f"{MIN_TWO_HAND_SIZE_M * 100:.0f} cm); use --side either for one-hand grasps of both sides")
+    if request.region is not None:
+        raise CgenError("a \"grasp here\" region is for one hand; two-hand samples take no --region")
+    if request.samples < 1 or not request.candidates >= 1.0:
+        raise CgenError(f"the number of samples must be at least 1 and candidates at least 1 (got "
+                        f"{request.samples}, {request.candidates})")
+    points, normals, centre = object_points(obj, request.seed)
+    n = max(request.samples, round(request.samples * request.candidates))
+    preset = load_solver_preset(request.preset)
+    if request.object_depth_m is not None:
+        preset = dataclasses.replace(preset, object_depth_m=request.object_depth_m)
+    on_step("sampling contact maps")
+    maps = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32), n, request.seed,
+                       request.lock)
+    # a pair needs both hands touching: a sample that gives one hand no contact is no pair
+    maps = [m for m in maps if all(np.clip(one.contact, 0, 1).sum() >= 1.0 for one in split_pair_maps(m))]
+    if not maps:
+        raise CgenError(f"{where}: none of the model's {n} samples puts both hands on the object; raise --candidates")
+    on_step(f"solving {len(maps)} pairs of hands")
+    pairs = PairSolver(solver).solve(maps, preset, request.seed, ObjectSDF(obj.vertices - centre, obj.faces))
+    for pair in pairs:   # back to the object's own frame
+        for g in pair:
+            g.trans = g.trans + centre
+            g.maps.points = g.maps.points + centre
+    on_step("choosing the pairs that hold best")
+    kept = keep_holding_pairs(obj, pairs, request.samples, hand_for or hands_by_side(solver.hand))
+    grasps = []
+    for k, (right, left) in enumerate(kept):
+        right.sample = left.sample = k
+        grasps += [right, left]
+    return grasps
 
 
 def maps_in_region(model: ContactGenCVAE, obj: ObjectMesh, local: np.ndarray, normals: np.ndarray,
