@@ -61,8 +61,9 @@ def sample_groups(grasps: Sequence[Grasp]) -> list[list[int]]:
     groups: list[list[int]] = []
     for index, grasp in enumerate(grasps):
         last = groups[-1] if groups else None
-        if (grasp.sample is not None and last is not None and len(last) == 1
-                and grasps[last[0]].sample == grasp.sample and grasps[last[0]].side == "right" and grasp.side == "left"):
+        first = grasps[last[0]] if last is not None and len(last) == 1 else None
+        if (grasp.sample is not None and first is not None and first.sample == grasp.sample
+                and (first.side, grasp.side) == ("right", "left")):
             last.append(index)
         else:
             groups.append([index])

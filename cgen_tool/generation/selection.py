@@ -114,7 +114,8 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     return score_grasp_types(obj, [grasps[i] for i in chosen], [posed[i] for i in chosen], hand_for)
 
 
-def _pair_measures(drop: physics.DropTest, pair: tuple[tuple[np.ndarray, np.ndarray], ...]) -> tuple[float, float, float]:
+def _pair_measures(drop: physics.DropTest,
+                   pair: tuple[tuple[np.ndarray, np.ndarray], ...]) -> tuple[float, float, float]:
     """(drop-test displacement in cm with both hands static, the hands' shared volume in cm³
     and deepest vertex in mm) of one pair of ``(vertices, faces)`` hands."""
     (rv, rf), (lv, lf) = pair

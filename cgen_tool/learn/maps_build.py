@@ -115,7 +115,8 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
         if params.shape[1] != (2 if pairs else 1) * width:
             raise CgenError(f"{folder}: {name}: params have {params.shape[1]} columns, the hand needs {width}"
                             + (f" (a pair {2 * width})" if pairs else ""))
-        if pairs and not np.array_equal(params[:, POSE_DIM:POSE_DIM + s], params[:, width + POSE_DIM:width + POSE_DIM + s]):
+        shapes_of = (params[:, POSE_DIM:POSE_DIM + s], params[:, width + POSE_DIM:width + POSE_DIM + s])
+        if pairs and not np.array_equal(*shapes_of):
             raise CgenError(f"{folder}: {name}: the two hands of a pair have different shapes; pairs need one")
         pts = torch.as_tensor(points, dtype=hand.dtype)
         centre = bounding_box_centre(points)

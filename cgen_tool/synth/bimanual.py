@@ -281,7 +281,8 @@ class PairSynthesiser:
                     break
                 if round_ >= cfg.give_up_after and len(kept) < cfg.give_up_rate * tried:
                     break
-                placed = self._place_pairs(eligible, per_template, right_surface, left_surface, rng, stats, misfits, fitted)
+                placed = self._place_pairs(eligible, per_template, right_surface, left_surface, rng, stats, misfits,
+                                           fitted)
                 if not placed:
                     break
                 tried += len(placed)
@@ -396,7 +397,8 @@ class PairSynthesiser:
             moved = readings[0]                  # the stored pair's
             scores = {"hand_hand_depth_mm": between.depth_mm, "sim_displacement_cm": moved,
                       "max_depth_mm": max(right["scores"]["max_depth_mm"], left["scores"]["max_depth_mm"]),
-                      "right_depth_mm": right["scores"]["max_depth_mm"], "left_depth_mm": left["scores"]["max_depth_mm"]}
+                      "right_depth_mm": right["scores"]["max_depth_mm"],
+                      "left_depth_mm": left["scores"]["max_depth_mm"]}
             grasp_r.scores, grasp_l.scores = dict(scores), dict(scores)
             kept.append((grasp_r, grasp_l, name, scores))
             kept_keypoints.append(keypoints)

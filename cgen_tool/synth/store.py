@@ -232,7 +232,8 @@ def read_grasp_arrays(path: Path) -> tuple[list["Grasp"], dict[str, np.ndarray]]
         return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans")}
 
 
-def object_pairs(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[tuple[Grasp, Grasp]]]]:
+def object_pairs(out_dir: Path, per_object: int | None = None
+                 ) -> Iterator[tuple[str, ObjectMesh, list[tuple[Grasp, Grasp]]]]:
     """``(name, ObjectMesh, [(right Grasp, left Grasp)])`` per finished object of a two-hand
     dataset (``synth --hands two``): the object rebuilt from its spec and its first ``per_object`` pairs."""
     from cgen_tool.core.types import Grasp
@@ -251,7 +252,8 @@ def object_pairs(out_dir: Path, per_object: int | None = None) -> Iterator[tuple
 
     for obj in iter_objects(out_dir):
         params = obj["params"][:per_object].astype(np.float64)
-        yield obj["name"], build_mesh(obj["spec"]), [(grasp("right", p[:width]), grasp("left", p[width:])) for p in params]
+        pairs = [(grasp("right", p[:width]), grasp("left", p[width:])) for p in params]
+        yield obj["name"], build_mesh(obj["spec"]), pairs
 
 
 def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[Grasp]]]:
