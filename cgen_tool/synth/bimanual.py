@@ -30,7 +30,6 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,10 +37,10 @@ import torch
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.hand_layout import MIRROR, mirror_pose
 from cgen_tool.core.paths import presets_dir
-from cgen_tool.core.presets import read_json
 from cgen_tool.core.types import Grasp, ObjectMesh
 from cgen_tool.measure import metrics, physics
-from cgen_tool.synth.synthesiser import Surface, SynthesisStats, Synthesiser, load_template
+from cgen_tool.synth.synthesiser import (Surface, SynthesisStats, Synthesiser, load_template, object_size_m,
+                                         read_template)
 
 LAYOUTS = ("sides", "ends", "cap", "under")
 UP = np.array([0.0, 1.0, 0.0])
@@ -92,25 +91,12 @@ def _hand_template_path(name: str) -> str:
 
 def load_pair_template(name_or_path: str | os.PathLike) -> PairTemplate:
     """A pair template preset by name, or a JSON file; :class:`CgenError` on bad content."""
-    path = Path(name_or_path)
-    if path.suffix != ".json":
-        path = presets_dir() / "grasps_two" / f"{name_or_path}.json"
-        if not path.exists():
-            raise CgenError(f"unknown pair template '{name_or_path}' (known: {', '.join(pair_template_names())})")
-    spec = read_json(path, "pair template")
-    where = f"pair template '{path.stem}'"
-    for key in ("right", "left", "layout", "object_size_cm"):
-        if key not in spec:
-            raise CgenError(f"{where}: missing '{key}'")
+    path, spec, where = read_template(name_or_path, "grasps_two", "pair template", pair_template_names,
+                                      ("right", "left", "layout", "object_size_cm"))
     if spec["layout"] not in LAYOUTS:
         raise CgenError(f"{where}: 'layout' must be one of {', '.join(LAYOUTS)}")
-    size = spec["object_size_cm"]
-    if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, (int, float)) for v in size)
-            or not 0 < size[0] < size[1]):
-        raise CgenError(f"{where}: 'object_size_cm' must be [min, max] with 0 < min < max")
     return PairTemplate(name=path.stem, description=str(spec.get("description", "")), right=str(spec["right"]),
-                        left=str(spec["left"]), layout=spec["layout"],
-                        size_range=(float(size[0]) / 100.0, float(size[1]) / 100.0))
+                        left=str(spec["left"]), layout=spec["layout"], size_range=object_size_m(spec, where))
 
 
 def load_pair_templates(names: Sequence[str] | None = None) -> list[PairTemplate]:

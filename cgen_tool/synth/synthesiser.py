@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,18 +93,36 @@ def template_names() -> list[str]:
     return sorted(p.stem for p in (presets_dir() / "grasps").glob("*.json"))
 
 
-def load_template(name_or_path: str | os.PathLike, hand: HandModel) -> GraspTemplate:
-    """A template preset by name, or a template JSON file; :class:`CgenError` on bad content."""
+def read_template(name_or_path: str | os.PathLike, folder: str, what: str, known: Callable[[], list[str]],
+                  keys: Sequence[str]) -> tuple[Path, dict, str]:
+    """``(path, spec, where)`` of a template: a preset named in ``presets/<folder>/`` or a JSON
+    file, holding ``keys``; ``where`` names it for error lines (``what`` and its name)."""
     path = Path(name_or_path)
     if path.suffix != ".json":
-        path = presets_dir() / "grasps" / f"{name_or_path}.json"
+        path = presets_dir() / folder / f"{name_or_path}.json"
         if not path.exists():
-            raise CgenError(f"unknown grasp template '{name_or_path}' (known: {', '.join(template_names()) or 'none'})")
-    spec = read_json(path, "grasp template")
-    where = f"grasp template '{path.stem}'"
-    for key in ("open", "closed", "touch", "object_size_cm"):
+            raise CgenError(f"unknown {what} '{name_or_path}' (known: {', '.join(known()) or 'none'})")
+    spec = read_json(path, what)
+    where = f"{what} '{path.stem}'"
+    for key in keys:
         if key not in spec:
             raise CgenError(f"{where}: missing '{key}'")
+    return path, spec, where
+
+
+def object_size_m(spec: dict, where: str) -> tuple[float, float]:
+    """A template's ``object_size_cm`` ``[min, max]``, checked, in metres."""
+    size = spec["object_size_cm"]
+    if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, (int, float)) for v in size)
+            or not 0 < size[0] < size[1]):
+        raise CgenError(f"{where}: 'object_size_cm' must be [min, max] with 0 < min < max")
+    return float(size[0]) / 100.0, float(size[1]) / 100.0
+
+
+def load_template(name_or_path: str | os.PathLike, hand: HandModel) -> GraspTemplate:
+    """A template preset by name, or a template JSON file; :class:`CgenError` on bad content."""
+    path, spec, where = read_template(name_or_path, "grasps", "grasp template", template_names,
+                                      ("open", "closed", "touch", "object_size_cm"))
     angles = {}
     for key in ("open", "closed"):
         if not isinstance(spec[key], dict):
@@ -117,10 +135,7 @@ def load_template(name_or_path: str | os.PathLike, hand: HandModel) -> GraspTemp
     uses_thumb = bool(spec.get("uses_thumb", any(t.startswith("thumb") for t in touch)))
     if uses_thumb and not any(t.startswith("thumb") for t in touch):
         raise CgenError(f"{where}: uses_thumb is true but no thumb part is in 'touch'")
-    size = spec["object_size_cm"]
-    if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, (int, float)) for v in size)
-            or not 0 < size[0] < size[1]):
-        raise CgenError(f"{where}: 'object_size_cm' must be [min, max] with 0 < min < max")
+    size_range = object_size_m(spec, where)
     approach = spec.get("approach", "palm")
     if approach not in APPROACHES:
         raise CgenError(f"{where}: 'approach' must be one of {', '.join(APPROACHES)}")
@@ -129,7 +144,7 @@ def load_template(name_or_path: str | os.PathLike, hand: HandModel) -> GraspTemp
         open_angles=angles["open"], closed_angles=angles["closed"],
         touch=tuple(sorted({PART_NAMES.index(t) for t in touch})), uses_thumb=uses_thumb,
         palm_contact=bool(spec.get("palm_contact", "palm" in touch)),
-        size_range=(float(size[0]) / 100.0, float(size[1]) / 100.0), approach=approach,
+        size_range=size_range, approach=approach,
     )
 
 
