@@ -137,7 +137,7 @@ def test_hands_asked_for_the_same_place_are_kept_out_of_each_other(setting):
         v_r = hand.skin_grasp(r).vertices[0].double().numpy()
         v_l = hand.mirrored().skin_grasp(left).vertices[0].double().numpy()
     between = metrics.hand_hand_penetration(v_r, hand.faces.numpy(), v_l, hand.mirrored().faces.numpy())
-    assert between.depth_mm < 0.25 * asked.depth_mm and between.volume_cm3 < 1.0, (asked, between)
+    assert between.depth_mm <= 2.0 and between.volume_cm3 <= 0.2, (asked, between)   # the targets for pairs
     np.testing.assert_allclose(r.scores["hand_hand_depth_mm"], between.depth_mm, atol=2.0)
 
 
