@@ -94,7 +94,9 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
 
 def pair_views(hands: dict[str, HandModel], mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
     """A two-hand pair (one params row: the right hand's values, then the left's) from the
-    body's side, a little above and from below (where hands carrying from beneath are seen)."""
+    body's side, a little above and from below (:func:`cgen_tool.results.folder.pair_cameras`)."""
+    from cgen_tool.results.folder import pair_cameras
+
     half = len(params) // 2
     meshes, wrists = [render.RenderMesh(mesh.vertices, mesh.faces, base_color=OBJECT)], []
     for side, values in (("right", params[:half]), ("left", params[half:])):
@@ -103,21 +105,7 @@ def pair_views(hands: dict[str, HandModel], mesh, params: np.ndarray, size=(320,
                                         base_color=render.HAND_COLORS[side]))
         wrists.append(hp.joint_positions[0, 0].numpy())
     scene = render.Scene(meshes)
-    pts = np.concatenate([m.vertices for m in meshes])
-    centre = 0.5 * (pts.min(0) + pts.max(0))
-    body = np.mean(wrists, axis=0) - centre
-    body[1] = 0.0
-    body = body / max(np.linalg.norm(body), 1e-9)
-    radius = float(np.linalg.norm(pts - centre, axis=1).max())
-    fov = 35.0
-    distance = radius * 1.05 / math.sin(math.radians(fov) / 2)
-    up = np.array([0.0, 1.0, 0.0])
-    views = []
-    for direction in (body + 0.45 * up, body - 0.8 * up):
-        direction = direction / np.linalg.norm(direction)
-        views.append(scene.render(render.Camera(eye=centre + distance * direction, target=centre, up=up, fov_deg=fov),
-                                  *size))
-    return views
+    return [scene.render(camera, *size) for camera in pair_cameras(scene, np.stack(wrists))]
 
 
 def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[str]:

@@ -197,3 +197,40 @@ def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_
     ball = trimesh.creation.icosphere(3, 0.04)
     with pytest.raises(CgenError, match="8 cm across is too small for two hands .*--side either"):
         generate_pairs(ObjectMesh("ball", ball.vertices, ball.faces), model, pair_solver.solver, request)
+
+
+def test_a_results_folder_numbers_a_pair_as_one_sample(setting, tmp_path):
+    """Beside a one-hand sample, a pair's hands are one sample: hand_000_right/left, one
+    number in grasps.json, one stage variant with both hands, one preview row."""
+    import json
+
+    from pxr import Usd
+
+    from cgen_tool.hand.model import hands_by_side
+    from cgen_tool.results.folder import ExportOptions, write_object_results
+    from exporters.params import read_params
+
+    hand, obj, pairs, *_ = setting
+    right, left = (Grasp(g.side, g.pose, g.shape, g.trans, sample=0) for g in pairs[0][:2])
+    alone = Grasp("right", pairs[1][0].pose, pairs[1][0].shape, pairs[1][0].trans)
+    folder = write_object_results(tmp_path, "crate", obj, [right, left, alone], hands_by_side(hand),
+                                  ExportOptions(turntable=True))
+    names = sorted(p.name for p in folder.iterdir())
+    assert {"hand_000_right.obj", "hand_000_left.obj", "hand_001.obj", "preview.png", "turntable.gif"} <= set(names)
+    assert "hand_002.obj" not in names
+    assert [r["sample"] for r in json.loads((folder / "grasps.json").read_text())["grasps"]] == [0, 0, 1]
+    assert [g.sample for g in read_params(folder / "grasps.json")] == [0, 0, None]
+    stage = Usd.Stage.Open(str(folder / "stage.usda"))
+    assert stage.GetPrimAtPath("/Root").GetVariantSet("sample").GetVariantNames() == ["sample_000", "sample_001"]
+    mesh = trimesh.load(folder / "hand_000_left.obj", process=False, force="mesh")
+    with torch.no_grad():
+        expected = hand.mirrored().skin_grasp(left).vertices[0].double().numpy()
+    from scipy.spatial import cKDTree
+
+    gaps, _ = cKDTree(expected).query(np.asarray(mesh.vertices))   # (vertices split at UV seams repeat)
+    assert gaps.max() < 1e-5 and len(np.unique(np.asarray(mesh.vertices).round(6), axis=0)) == len(expected)
+    from PIL import Image
+
+    with Image.open(folder / "preview.png") as image:
+        width, height = image.size
+    assert width == 4 * 320 and 240 < height < 2 * 240          # one row of four views: two samples, not three

@@ -6,8 +6,9 @@
                    <object>.usda     the object's own layer
                    shot.usda, samples/sample_NNN.usda
                                      optional: stages that each select one sample
-                   sample_NNN.glb    optional: animated glTF, one per sample
-                   hand_000.obj ...  each posed hand mesh
+                   sample_NNN.glb    optional: animated glTF, one per one-hand sample
+                   hand_000.obj ...  each posed hand mesh (a two-hand sample's: hand_NNN_right.obj
+                                     and hand_NNN_left.obj)
                    preview.png       a contact sheet: every sample from two views
                    contact.png       the first sample's contact map as a heat map
                    turntable.gif     optional, the first sample turning
@@ -38,7 +39,7 @@ import numpy as np
 from cgen_tool.render import scene as render
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
-from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from cgen_tool.hand.model import HandModel
 
 OBJECT_FILE = "object.obj"
@@ -95,12 +96,15 @@ def check_options(options: ExportOptions) -> None:
         load_exporter(name)
 
 
-def scene_meshes(obj: ObjectMesh, grasp: Grasp, hand: HandModel) -> list[render.RenderMesh]:
-    posed = hand.skin_grasp(grasp)
-    return [
-        render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR),
-        render.RenderMesh(posed.vertices[0].numpy(), hand.faces.numpy(), base_color=render.SKIN_COLOR),
-    ]
+def sample_meshes(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[render.RenderMesh]:
+    """The object and the hands of one sample (one, or a two-hand pair: each in its side's tone)."""
+    meshes = [render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR)]
+    for grasp in grasps:
+        hand = hand_for(grasp.side)
+        colour = render.SKIN_COLOR if len(grasps) == 1 else render.HAND_COLORS[grasp.side]
+        meshes.append(render.RenderMesh(hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy(),
+                                        base_color=colour))
+    return meshes
 
 
 def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
@@ -112,15 +116,35 @@ def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
     return render.clearest_views(scene, candidates, hand_mesh)
 
 
+def pair_cameras(scene: render.Scene, wrists: np.ndarray, fov_deg: float = 35.0) -> list[render.Camera]:
+    """Two views of a two-hand sample from the body's side, where its two ``wrists [2, 3]``
+    are: a little above, and from below (where hands carrying from beneath are seen)."""
+    centre, radius = scene.bounding_sphere()
+    body = np.mean(wrists, axis=0) - centre
+    body[1] = 0.0
+    body = body / max(float(np.linalg.norm(body)), 1e-9)
+    distance = radius * 1.05 / np.sin(np.radians(fov_deg) / 2)
+    up = np.array([0.0, 1.0, 0.0])
+    views = [body + 0.45 * up, body - 0.8 * up]
+    return [render.Camera(eye=centre + distance * v / np.linalg.norm(v), target=centre, up=up, fov_deg=fov_deg)
+            for v in views]
+
+
 def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
                   size: tuple[int, int] = (320, 240)) -> np.ndarray:
-    """Every grasp from two views, side by side: two grasps to a row of four cells."""
+    """Every sample from two views, side by side: two samples to a row of four cells."""
     images, labels = [], []
-    for k, grasp in enumerate(grasps):
-        scene = render.Scene(scene_meshes(obj, grasp, hand_for(grasp.side)))
-        for camera in preview_cameras(scene, hand_mesh=1):
+    for k, group in enumerate(sample_groups(grasps)):
+        members = [grasps[i] for i in group]
+        scene = render.Scene(sample_meshes(obj, members, hand_for))
+        if len(members) == 2:
+            wrists = np.stack([hand_for(g.side).skin_grasp(g).joint_positions[0, 0].numpy() for g in members])
+            cameras = pair_cameras(scene, wrists)
+        else:
+            cameras = preview_cameras(scene, hand_mesh=1)
+        for camera in cameras:
             images.append(scene.render(camera, *size))
-            labels.append(f"sample {k} ({grasp.side})")
+            labels.append(f"sample {k} ({' and '.join(g.side for g in members)})")
     return render.contact_sheet(images, columns=4, labels=labels)
 
 
@@ -227,26 +251,31 @@ def write_object_results(out_dir: Path, name: str, obj: ObjectMesh, grasps: list
         export_stage(partial / f"stage.{options.stage_format}", obj, grasps, hand_for, options.export_preset,
                      options.fps, options.approach_frames, options.hold_frames, lift_frames=options.lift_frames,
                      naming=options.joint_names, provenance=options.provenance, sample_stages=options.sample_stages)
+        groups = sample_groups(grasps)
         if options.animated_glb:
             from exporters.gltf import export_animated_glb
 
-            for k, grasp in enumerate(grasps):
-                export_animated_glb(partial / f"sample_{k:03d}.glb", obj, grasp, hand_for(grasp.side),
-                                    options.export_preset, options.fps, options.approach_frames,
-                                    options.hold_frames, lift_frames=options.lift_frames,
-                                    naming=options.joint_names, contact=grasps)
-        for k, grasp in enumerate(grasps):
-            hand = hand_for(grasp.side)
-            uv = None if hand.asset.uv is None else (hand.asset.uv, hand.asset.face_uv)
-            write_mesh(partial / f"hand_{k:03d}.{options.mesh_format}",
-                       hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy(), uv=uv)
+            for k, group in enumerate(groups):
+                if len(group) == 1:       # (an animated glTF holds one hand)
+                    grasp = grasps[group[0]]
+                    export_animated_glb(partial / f"sample_{k:03d}.glb", obj, grasp, hand_for(grasp.side),
+                                        options.export_preset, options.fps, options.approach_frames,
+                                        options.hold_frames, lift_frames=options.lift_frames,
+                                        naming=options.joint_names, contact=grasps)
+        for k, group in enumerate(groups):
+            for i in group:
+                grasp, hand = grasps[i], hand_for(grasps[i].side)
+                uv = None if hand.asset.uv is None else (hand.asset.uv, hand.asset.face_uv)
+                stem = f"hand_{k:03d}" if len(group) == 1 else f"hand_{k:03d}_{grasp.side}"
+                write_mesh(partial / f"{stem}.{options.mesh_format}", hand.skin_grasp(grasp).vertices[0].numpy(),
+                           hand.faces.numpy(), uv=uv)
         if options.previews:
             render.write_png(partial / "preview.png", preview_sheet(obj, grasps, hand_for, options.preview_size))
             contact = contact_image(obj, grasps)
             if contact is not None:
                 render.write_png(partial / "contact.png", contact)
         if options.turntable:
-            frames = render.turntable(scene_meshes(obj, grasps[0], hand_for(grasps[0].side)), n_frames=36,
+            frames = render.turntable(sample_meshes(obj, [grasps[i] for i in groups[0]], hand_for), n_frames=36,
                                       width=options.preview_size[0], height=options.preview_size[1])
             render.write_gif(partial / "turntable.gif", frames, fps=12)
         for exporter in options.exporters:
