@@ -68,7 +68,8 @@ def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: st
              model: str | os.PathLike | None = None, units: str | None = None,
              up: str | None = None, region: str | None = None) -> GenerateResult:
     """Grasps on ``object`` (a file or an :class:`ObjectMesh`), as ``cgen-tool generate``
-    makes them: ``samples`` of them, ``side`` right, left or both, reproducible by ``seed``;
+    makes them: ``samples`` of them, ``side`` right, left, either or two (pairs: a two-hand
+    model, given as ``model`` until one is shipped), reproducible by ``seed``;
     ``up`` the file's up axis, ``region`` "grasp here" (``ball:X,Y,Z,R`` or
     ``box:X0,Y0,Z0,X1,Y1,Z1`` in the file's units and axes)."""
     from cgen_tool.app.operators.generate import GenerateParams
@@ -80,7 +81,7 @@ def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: st
                             lock=lock, model=Path(model) if model else None, units=units, up=up, region=region)
     check(params)
     mesh = object if isinstance(object, ObjectMesh) else load_object(object, units, up)
-    generator = Generator.load(params.model)
+    generator = Generator.load(params.model_path())
     return GenerateResult(mesh, generator(mesh, params.request()), generator.hand_for)
 
 

@@ -55,7 +55,7 @@ def test_the_readme_example_runs(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("values, needle", [
     ({"samples": 0}, "--samples: 0 must be between 1 and 1000"),
-    ({"side": "up"}, "--side: 'up' is not one of right, left, either, both"),
+    ({"side": "up"}, "--side: 'up' is not one of right, left, either, two, both"),
     ({"preset": "slow"}, "--preset: 'slow' is not one of balanced, best, fast"),
     ({"candidates": float("nan")}, "--candidates: nan must be between 1.0 and 20.0"),
 ])

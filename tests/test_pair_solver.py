@@ -3,6 +3,8 @@ the hand-hand term keeping them apart where their maps ask for the same place.""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -168,12 +170,11 @@ def test_the_selection_keeps_pairs_that_hold_and_drops_one_whose_hand_let_go(set
     assert right.scores["sim_displacement_cm"] > 2.0                                   # measured, and it fell
 
 
-def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_do(setting, tmp_path):
-    """A tiny two-hand model (60 steps on the two pairs' maps) gives samples that become
-    right-left pairs sharing a sample number; a one-hand model and an object too small for
-    two hands are refused."""
-    from cgen_tool.generation.pipeline import GenerateRequest, generate_pairs, load_generator
-    from cgen_tool.learn.training import CVAEConfig, MapsCache, export_model, load_model, train
+@pytest.fixture(scope="module")
+def two_hand_model(setting, tmp_path_factory) -> Path:
+    """A tiny two-hand model file: 60 steps on the crate pairs' maps, enough to give maps with
+    contact for both hands on the crate."""
+    from cgen_tool.learn.training import CVAEConfig, MapsCache, export_model, train
 
     hand, obj, pairs, points, normals, pair_solver = setting
     maps = [pair_maps(hand, pair_solver.solver.sdf, points, normals, posed(hand, r), posed(hand, left, mirrored=True))
@@ -183,9 +184,20 @@ def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_
                       contact=np.stack([m.contact for m in maps]), part=np.stack([m.part for m in maps]),
                       direction=np.stack([m.direction for m in maps]), object_id=np.zeros(len(maps), int),
                       split=np.array(["train"] * len(maps)), n_parts=32)
-    train(cache, tmp_path / "train", CVAEConfig.tiny(), epochs=60, batch_size=2, lr=3e-3, kl_warmup_epochs=0,
+    folder = tmp_path_factory.mktemp("two_hand_model")
+    train(cache, folder / "train", CVAEConfig.tiny(), epochs=60, batch_size=2, lr=3e-3, kl_warmup_epochs=0,
           n_points=256, progress=False, log=lambda line: None)
-    model = load_model(export_model(tmp_path / "train" / "last.pt", tmp_path / "two.pt"))
+    return export_model(folder / "train" / "last.pt", folder / "two.pt")
+
+
+def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_do(setting, two_hand_model):
+    """The tiny two-hand model's samples become right-left pairs sharing a sample number; a
+    one-hand model and an object too small for two hands are refused."""
+    from cgen_tool.generation.pipeline import GenerateRequest, generate_pairs, load_generator
+    from cgen_tool.learn.training import load_model
+
+    hand, obj, pairs, points, normals, pair_solver = setting
+    model = load_model(two_hand_model)
     request = GenerateRequest(samples=1, candidates=4.0, preset="fast", seed=0)
     grasps = generate_pairs(obj, model, pair_solver.solver, request)
     assert [(g.side, g.sample) for g in grasps] == [("right", 0), ("left", 0)]
@@ -197,6 +209,29 @@ def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_
     ball = trimesh.creation.icosphere(3, 0.04)
     with pytest.raises(CgenError, match="8 cm across is too small for two hands .*--side either"):
         generate_pairs(ObjectMesh("ball", ball.vertices, ball.faces), model, pair_solver.solver, request)
+
+
+def test_generate_side_two_writes_pairs_and_says_when_there_is_no_two_hand_model(two_hand_model, tmp_path,
+                                                                               monkeypatch, capsys):
+    import json
+
+    from cli_run import assert_one_line_error, run_cli
+
+    crate_file = tmp_path / "crate.obj"
+    trimesh.creation.box((0.26, 0.24, 0.26)).export(crate_file)
+    code, out, err = run_cli(monkeypatch, capsys, "generate", str(crate_file), "--units", "m", "--side", "two",
+                             "--model", str(two_hand_model), "-n", "1", "--candidates", "4", "--preset", "fast",
+                             "--no-previews", "--out", str(tmp_path / "out"))
+    assert code == 0, err
+    folder = tmp_path / "out" / "crate"
+    assert (folder / "hand_000_right.obj").exists() and (folder / "hand_000_left.obj").exists()
+    records = json.loads((folder / "grasps.json").read_text())["grasps"]
+    assert [(r["side"], r["sample"]) for r in records] == [("right", 0), ("left", 0)]
+    assert "wrote 2 grasps" in out and "(1 two-hand pair)" in out
+    code, out, err = run_cli(monkeypatch, capsys, "generate", str(crate_file), "--units", "m", "--side", "two",
+                             "--out", str(tmp_path / "none"))
+    assert_one_line_error(code, err, "contactgen_two.pt: --side two needs a two-hand model")
+    assert not (tmp_path / "none").exists()
 
 
 def test_a_results_folder_numbers_a_pair_as_one_sample(setting, tmp_path):

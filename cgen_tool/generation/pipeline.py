@@ -37,8 +37,9 @@ from cgen_tool.generation.selection import holds_region, keep_holding, rescore
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
+TWO_HAND_MODEL = "contactgen_two.pt"    # the two-hand model, once one is shipped
 POINTS = 2048
-SIDES = ("right", "left", "either")   # either: independent one-hand samples, sides alternating
+SIDES = ("right", "left", "either", "two")   # either: one-hand samples, sides alternating; two: pairs
 # Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
 # the solver's fixed cost (starts, per-step overhead) again, 3-4 s on one thread.
 MAPS_A_WORKER = 8
@@ -61,8 +62,18 @@ class GenerateRequest:
     object_depth_m: float | None = None   # the solver preset's depth into the object, changed (skin on skin: less)
 
 
-def default_model_path() -> Path:
-    return model_dir() / DEFAULT_MODEL
+def default_model_path(side: str = "right") -> Path:
+    """The shipped model for ``side``: the one-hand model, or for ``two`` the two-hand one."""
+    return model_dir() / (TWO_HAND_MODEL if side == "two" else DEFAULT_MODEL)
+
+
+def two_hand_model_path() -> Path:
+    """The shipped two-hand model, or a one-line error saying how to make one while none is."""
+    path = default_model_path("two")
+    if not path.exists():
+        raise CgenError(f"{path}: --side two needs a two-hand model and none is shipped yet; train one "
+                        "(synth --hands two, maps, train) and pass it with --model")
+    return path
 
 
 def model_record(path: Path | None = None) -> dict[str, str]:
@@ -129,7 +140,7 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
 def generation_steps(request: GenerateRequest) -> int:
     """How many times :func:`generate_grasps` calls its ``on_step`` without a region: sampling,
     then solving and choosing for each side (a region may add rounds of sampling and solving)."""
-    return 1 + 2 * (2 if request.side == "either" else 1)
+    return 1 + 2 * (2 if request.side == "either" else 1)   # (two: sampling, solving the pairs, choosing)
 
 
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
@@ -141,6 +152,8 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     on_step = on_step or (lambda what: None)
     if request.side not in SIDES:
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
+    if request.side == "two":
+        return generate_pairs(obj, model, solver, request, hand_for, on_step)
     if request.samples < 1:
         raise CgenError(f"the number of samples must be at least 1 (got {request.samples})")
     if not request.candidates >= 1.0:

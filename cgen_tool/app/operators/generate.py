@@ -85,8 +85,9 @@ class RequestParams:
     """What to generate: the request of ``generate``, ``batch`` and the desktop app."""
 
     samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
-    side: str = param("right", "Which hand: right, left, or either (one-hand samples, right and left alternating; "
-                               "'both' is its old name).", choices=("right", "left", "either", "both"))
+    side: str = param("right", "Which hand: right, left, either (one-hand samples, right and left alternating; "
+                               "'both' is its old name), or two (a right and a left hand holding the object "
+                               "together; needs a two-hand model).", choices=("right", "left", "either", "two", "both"))
     seed: int = seed_param("Seed of the samples.")
     lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
                              choices=("contact", "contact+part"))
@@ -114,6 +115,14 @@ class RequestParams:
                                       "alternating); 'both' will go"), stacklevel=2)
             self.side = "either"
 
+    def model_path(self) -> Path | None:
+        """``--model``, or for ``--side two`` the shipped two-hand model (None: the one-hand one)."""
+        if self.model is None and self.side == "two":
+            from cgen_tool.generation.pipeline import two_hand_model_path
+
+            return two_hand_model_path()
+        return self.model
+
     def request(self) -> GenerateRequest:
         from cgen_tool.generation.pipeline import GenerateRequest
 
@@ -124,7 +133,7 @@ class RequestParams:
         """What the outputs record about how they were made (no path of this machine)."""
         from cgen_tool.generation.pipeline import model_record
 
-        return {"model": model_record(self.model), "seed": self.seed,
+        return {"model": model_record(self.model_path()), "seed": self.seed,
                 "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
                              "candidates": self.candidates, "units": self.units, "up": self.up,
                              "region": self.region}}
@@ -187,11 +196,12 @@ def generate_into(out_dir: Path, name: str, mesh: ObjectMesh, note: str, params:
     is a posed hand). ``what`` names the input in warnings."""
     from cgen_tool.core.atomic import ensure_writable_dir
     from cgen_tool.core.lock import output_lock
+    from cgen_tool.core.types import sample_groups
     from cgen_tool.generation.pipeline import Generator, generation_steps
     from cgen_tool.results.folder import check_replaceable, write_object_results
 
     options = params.export_options()
-    generate = Generator.load(params.model)
+    generate = Generator.load(params.model_path())
     out = ensure_writable_dir(out_dir)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
         check_replaceable(out / name)
@@ -215,7 +225,9 @@ def generate_into(out_dir: Path, name: str, mesh: ObjectMesh, note: str, params:
             bar.update(max(0, bar.total - bar.n))
         finally:
             bar.close()
-    ctx.log(f"wrote {len(grasps)} grasps to {folder}")
+    pairs = len(grasps) - len(sample_groups(grasps))
+    ctx.log(f"wrote {len(grasps)} grasps to {folder}"
+            + (f" ({pairs} two-hand pair{'s' if pairs > 1 else ''})" if pairs else ""))
     return GenerateResult(folder, grasps)
 
 
@@ -252,8 +264,8 @@ def batch(params: BatchParams, ctx: Context) -> BatchSummary:
     if params.source is not None:
         source = ParamsSource(params.source)
     else:
-        load_generator(params.model)  # fail now, not once per object, when there is no model
-        source = GenerateSource(params.request(), params.model)
+        load_generator(params.model_path())  # fail now, not once per object, when there is no model
+        source = GenerateSource(params.request(), params.model_path())
     summary = run_batch(params.input_dir, params.out, source, params.export_options(), params.workers, params.units,
                         up=params.up,
                         progress=lambda **kw: ctx.progress(desc="batch", unit="object", **kw), cancel=ctx.cancel,
