@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cgen_tool.learn.cvae import CODES, ContactGenCVAE, CVAEConfig, kl_normal, parameter_count
+from cgen_tool.learn.cvae import CODES, ContactGenCVAE, CVAEConfig, kl_normal, parameter_count, two_hand_model
 from cgen_tool.core.sampling import _fps_torch, farthest_point_sample
 from cgen_tool.learn.pointnet2 import (FeaturePropagation, PointNet2SSG, SetAbstraction, _ball_query_dense,
                                  ball_query, index_points, knn, square_distance,
@@ -312,3 +312,25 @@ def test_locking_contact_and_part_codes(trained):
     assert spread_locked <= spread_free + 1e-6
     with pytest.raises(ValueError):
         model.sample(obj, 4, lock="contact", locked_latents={"contact": torch.zeros(3, 16)})
+
+
+def test_two_hand_model_starts_as_the_one_hand_model_for_either_hand():
+    torch.manual_seed(3)
+    one = ContactGenCVAE(CVAEConfig.tiny()).eval()
+    two = two_hand_model(one)
+    assert two.config.n_parts == 32 and one.config.n_parts == 16
+    obj = batch_of(1).obj
+    latents = {code: torch.randn(2, 16, generator=torch.Generator().manual_seed(k)) for k, code in enumerate(CODES)}
+    with torch.no_grad():
+        feat = one.features(obj).expand(2, -1, -1)
+        contact = one.decode_contact(feat, latents["contact"])
+        assert torch.equal(contact, two.decode_contact(feat, latents["contact"]))
+        p_one = one.decode_part(feat, contact, latents["part"]).softmax(-1)
+        p_two = two.decode_part(feat, contact, latents["part"]).softmax(-1)
+        assert torch.allclose(p_two[..., :16] + p_two[..., 16:], p_one, atol=1e-6)
+        assert torch.allclose(p_two[..., :16], p_two[..., 16:])     # either hand, evenly
+        part = p_one.argmax(-1)
+        d_one = one.decode_direction(feat, part, latents["direction"])
+        assert torch.allclose(two.decode_direction(feat, part + 16, latents["direction"]), d_one, atol=1e-6)
+    with pytest.raises(ValueError, match="16-label"):
+        two_hand_model(two)

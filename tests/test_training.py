@@ -257,3 +257,17 @@ def test_a_fine_tuning_run_starts_from_the_models_weights(tmp_path, trained_dir,
     assert scratch["history"][0]["val"]["total"] > 1.2 * best
     with pytest.raises(CgenError, match="config differs"):
         run(cache, tmp_path / "other", 1, config=CVAEConfig(), init=path)
+
+
+def test_a_one_hand_model_starts_a_two_hand_run(tmp_path, trained_dir, cache):
+    """``init`` with a 16-label model on a 32-label cache widens it (:func:`two_hand_model`):
+    the run trains a 32-label model whose first epoch is far better than a fresh one's."""
+    from dataclasses import replace
+
+    path = export_model(trained_dir / "best.pt", tmp_path / "model.pt")
+    left = np.arange(len(cache)) % 2 == 1                  # every other example: the left hand's maps
+    two = replace(cache, part=np.where(left[:, None], cache.part + 16, cache.part), n_parts=32)
+    scratch = run(two, tmp_path / "scratch", 1, lr=1e-9, config=None, init=None)
+    tuned = run(two, tmp_path / "tuned", 1, lr=1e-9, config=None, init=path)
+    assert load_model(tuned["last"]).config.n_parts == 32
+    assert tuned["history"][0]["val"]["total"] < 0.8 * scratch["history"][0]["val"]["total"]

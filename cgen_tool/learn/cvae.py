@@ -49,7 +49,7 @@ a 0.2 m ball would hold all of a mug.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 import torch.nn.functional as F
@@ -346,6 +346,29 @@ class ContactGenCVAE(nn.Module):
                 latents[code] = torch.randn(n, size, generator=generator, dtype=p.dtype, device=p.device)
         contact, part, direction = self.decode(obj.to(p.dtype), latents)
         return contact, part, direction, latents
+
+
+def two_hand_model(model: ContactGenCVAE) -> ContactGenCVAE:
+    """A 32-label model (labels 16..31: the left hand's parts, measured mirrored) that starts
+    as ``model``, a 16-label one, for either hand: the part embedding and the part decoder's
+    output rows are copied for the second hand, so each part's two labels first share its
+    probability evenly and its directions, and training on two-hand maps only has to learn
+    which hand touches where.
+
+    >>> two_hand_model(ContactGenCVAE(CVAEConfig.tiny())).config.n_parts
+    32
+    """
+    if model.config.n_parts != N_PARTS:
+        raise ValueError(f"two_hand_model widens a {N_PARTS}-label model, got {model.config.n_parts} labels")
+    wide = ContactGenCVAE(replace(model.config, n_parts=2 * N_PARTS))
+    state = model.state_dict()
+    head = model.dec_part.rest.net[-1]
+    twice = {"part_embed.weight": model.part_embed.weight}
+    twice.update({f"dec_part.rest.net.{len(model.dec_part.rest.net) - 1}.{name}": value
+                  for name, value in head.named_parameters()})
+    wide.load_state_dict({k: torch.cat([v, v]) if k in twice else v for k, v in state.items()})
+    wide.metadata = dict(getattr(model, "metadata", {}) or {})
+    return wide.train(model.training)
 
 
 def parameter_count(model: nn.Module) -> int:

@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
-from cgen_tool.learn.cvae import ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count
+from cgen_tool.learn.cvae import ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count, two_hand_model
 from cgen_tool.core.errors import CgenError, one_line
 
 KEYS = ("points", "normals", "contact", "part", "direction", "object_id", "split")
@@ -442,8 +442,9 @@ def train(cache: MapsCache | str | os.PathLike, out_dir: str | os.PathLike, conf
     subsets of this many points per example. ``threads``: torch CPU threads for the run
     (restored afterwards; 1 is steadier on a machine shared with other jobs). ``log``: a
     callable for one-line messages (default: tqdm.write). ``init``: a fresh run starts from this
-    model file's weights and config (fine-tuning, e.g. the shipped model on hand-on-hand data);
-    a resumed run ignores it. ``out_dir`` is locked for the run
+    model file's weights and config (fine-tuning, e.g. the shipped model on hand-on-hand data;
+    a 16-label model on a two-hand cache starts as :func:`two_hand_model` of it); a resumed
+    run ignores it. ``out_dir`` is locked for the run
     (:mod:`cgen_tool.core.lock`; ``wait``: wait for another run on it rather than fail). Returns
     ``{"epoch", "best_val", "last", "best", "history"}``.
     """
@@ -484,6 +485,8 @@ def _train(cache, out_dir, config, epochs, batch_size, lr, seed, resume, kl_warm
     start = None
     if ckpt is None and init is not None:
         start = load_model(init)
+        if start.config.n_parts == N_PARTS and cache.n_parts == 2 * N_PARTS:
+            start = two_hand_model(start)      # a one-hand model as the start of a two-hand one
         if config is not None and config != start.config:
             raise CgenError(f"{init}: its model config differs from the one asked for; leave --model out to "
                             "fine-tune it as it is")
