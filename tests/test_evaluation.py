@@ -182,3 +182,32 @@ def test_eval_hold_reports_the_six_directions_and_the_grasp_type(monkeypatch, ca
     assert 1.0 <= touching_row["hold_directions"] <= 2.0            # pushed up into the palm it stays
     assert away_row["hold_directions"] == 0.0 and away_row["palm_contact"] == 0.0
     assert summary["overall"]["held_three"] == 0.0 and "simulation_displacement" not in touching_row
+
+
+def test_eval_measures_two_hand_pairs_as_pairs(monkeypatch, capsys, tmp_path):
+    """A folder of (right, left) pairs gets the pair figures: each hand's penetration and
+    contact, the hands' shared volume; the same grasps unpaired are one-hand grasps, and
+    the cache keeps the two apart."""
+    box, touching, away = box_under_the_palm()
+    right = Grasp("right", touching.pose, touching.shape, touching.trans, sample=0)
+    left = Grasp("left", away.pose, away.shape, away.trans, sample=0)       # 20 cm above: touches nothing
+    folder = tmp_path / "results" / "pair"
+    folder.mkdir(parents=True)
+    write_mesh(folder / "object.obj", box.vertices, box.faces)
+    write_params(folder / "grasps.json", [right, left])
+    monkeypatch.setenv("CGEN_TOOL_CACHE", str(tmp_path / "cache"))
+    code, out, err = run_cli(monkeypatch, capsys, "eval", str(tmp_path / "results"), "--hold")
+    assert code == 0, err
+    assert "RL cm³" in out and "R pen cm³" in out
+    row = json.loads((tmp_path / "results" / "eval.json").read_text())["pair"]
+    alone = evaluation.evaluate_grasps(box, [touching], evaluation.hands_by_side(HandModel.builtin("right")))
+    assert row["penetration_volume_right"] == pytest.approx(alone["penetration_volume"][0], rel=1e-6)
+    assert row["penetration_volume_right"] > 0.0
+    assert row["penetration_volume_left"] == 0.0 and row["hand_hand_volume"] == 0.0
+    assert row["contact_right"] == 1.0 and row["contact_left"] == 0.0 and row["hand_hand_depth_2mm"] == 1.0
+    assert 0.0 <= row["hold_directions"] <= 6.0 and "simulation_displacement" in row and "contact" not in row
+    unpaired = [Grasp(g.side, g.pose, g.shape, g.trans) for g in (right, left)]
+    single = evaluation.evaluate_objects([("pair", box, unpaired)], simulate=False, cache=tmp_path / "cache2")
+    paired = evaluation.evaluate_objects([("pair", box, [right, left])], simulate=False, cache=tmp_path / "cache2")
+    assert single["pair"]["contact_2mm"] == 0.5 and "hand_hand_volume" not in single["pair"]
+    assert paired["pair"]["hand_hand_volume"] == 0.0 and "contact_2mm" not in paired["pair"]

@@ -27,7 +27,7 @@ from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError, CgenWarning
 from cgen_tool.core.executor import ExecutorChoice, Failure, in_order, running_on
-from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
 from cgen_tool.hand.asset import BUILTIN_ASSET
 from cgen_tool.hand.model import HandModel, hands_by_side, right_hand_keypoints
@@ -75,11 +75,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
             if hold:
-                held = physics.hold_test(drop, verts, faces)
-                out["hold_directions"].append(float(held.directions_held))
-                out["held_all_six"].append(float(held.directions_held == len(physics.HOLD_DIRECTIONS)))
-                out["held_three"].append(float(held.directions_held >= 3))
-                out["held_down"].append(float(held.held_down))
+                _add_hold(out, physics.hold_test(drop, verts, faces))
             keypoints.append(right_hand_keypoints(posed, grasp.side))
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
@@ -89,21 +85,40 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
     return result
 
 
+def _add_hold(out: dict[str, list[float]], held: physics.HoldTest) -> None:
+    out["hold_directions"].append(float(held.directions_held))
+    out["held_all_six"].append(float(held.directions_held == len(physics.HOLD_DIRECTIONS)))
+    out["held_three"].append(float(held.directions_held >= 3))
+    out["held_down"].append(float(held.held_down))
+
+
 PAIR_FIGURES = ("hand_hand_volume", "hand_hand_depth", "hand_hand_depth_2mm", "penetration_volume_right",
                 "penetration_volume_left", "contact_right", "contact_left")
 
 
+def two_hand_pairs(grasps: list[Grasp]) -> list[tuple[Grasp, Grasp]] | None:
+    """The grasps as (right, left) two-hand pairs when every sample is one
+    (:func:`~cgen_tool.core.types.sample_groups`), else None: one-hand grasps."""
+    groups = sample_groups(grasps)
+    if not groups or any(len(group) != 2 for group in groups):
+        return None
+    return [(grasps[i], grasps[j]) for i, j in groups]
+
+
 def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: Callable[[str], HandModel],
-                   simulate: bool = True) -> dict[str, object]:
+                   simulate: bool = True, hold: bool = False) -> dict[str, object]:
     """Per two-hand pair (right, left): the hands' shared volume (cm³) and deepest vertex in each
     other (mm, and whether within 2 mm), each hand's penetration volume into the object (cm³)
-    and contact (within 2 mm), the drop test with both hands static (cm, 0.15 s), and the
-    pairs' diversity (:func:`metrics.pair_diversity`) where there are enough of them."""
+    and contact (within 2 mm), the drop test with both hands static (cm, 0.15 s), with ``hold``
+    the six-direction hold test of both hands together, and the pairs' diversity
+    (:func:`metrics.pair_diversity`) where there are enough of them."""
     out: dict[str, list[float]] = {k: [] for k in PAIR_FIGURES}
     if simulate:
         out["simulation_displacement"] = []
+    if hold:
+        out.update({k: [] for k in HOLD})
     keypoints: dict[str, list[np.ndarray]] = {"right": [], "left": []}
-    with physics.DropTest(obj.vertices, obj.faces) if simulate else contextlib.nullcontext() as drop:
+    with physics.DropTest(obj.vertices, obj.faces) if simulate or hold else contextlib.nullcontext() as drop:
         for index, pair in enumerate(pairs):
             meshes = {}
             for grasp, side in zip(pair, ("right", "left")):
@@ -125,11 +140,12 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
             out["hand_hand_volume"].append(between.volume_cm3)
             out["hand_hand_depth"].append(between.depth_mm)
             out["hand_hand_depth_2mm"].append(float(between.depth_mm <= 2.0))
+            (right_v, right_f), (left_v, left_f) = meshes["right"], meshes["left"]
+            both, faces = np.concatenate([right_v, left_v]), np.concatenate([right_f, left_f + len(right_v)])
             if simulate:
-                (right_v, right_f), (left_v, left_f) = meshes["right"], meshes["left"]
-                both = np.concatenate([right_v, left_v])
-                faces = np.concatenate([right_f, left_f + len(right_v)])
                 out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
+            if hold:
+                _add_hold(out, physics.hold_test(drop, both, faces))
     result: dict[str, object] = dict(out)
     result["keypoints_right"], result["keypoints_left"] = (np.stack(keypoints[s]) for s in ("right", "left"))
     if len(pairs) > metrics.DIVERSITY_CLUSTERS:
@@ -161,7 +177,7 @@ def _result_key(base: bytes, obj: ObjectMesh, grasps: list[Grasp], simulate: boo
     digest.update(repr((simulate, hold, physics.GRAVITY, len(grasps))).encode())
     arrays = [np.asarray(obj.vertices, np.float64), np.asarray(obj.faces, np.int64)]
     for grasp in grasps:
-        digest.update(grasp.side.encode())
+        digest.update(f"{grasp.side} {grasp.sample}".encode())
         arrays += [np.asarray(a, np.float64) for a in (grasp.pose, grasp.shape, grasp.trans)]
     for array in arrays:            # shapes too, so that no two inputs hash the same bytes
         digest.update(repr(array.shape).encode())
@@ -184,9 +200,13 @@ def _read_result(path: Path) -> dict[str, object] | None:
 
 def _measure(obj: ObjectMesh, grasps: list[Grasp], simulate: bool, hold: bool, path: Path | None,
              hand_for: Callable[[str], HandModel] | None = None) -> dict[str, object]:
-    """:func:`evaluate_grasps`, stored at ``path`` as soon as it is known (a cache that
-    cannot be written is skipped). Run in the pool's workers, or here without one."""
-    result = evaluate_grasps(obj, grasps, hand_for or hands_by_side(HandModel.builtin("right")), simulate, hold)
+    """:func:`evaluate_grasps`, or :func:`evaluate_pairs` for two-hand pairs, stored at ``path``
+    as soon as it is known (a cache that cannot be written is skipped). Run in the pool's
+    workers, or here without one."""
+    hand_for = hand_for or hands_by_side(HandModel.builtin("right"))
+    pairs = two_hand_pairs(grasps)
+    result = (evaluate_grasps(obj, grasps, hand_for, simulate, hold) if pairs is None
+              else evaluate_pairs(obj, pairs, hand_for, simulate, hold))
     if path is not None:
         _store_result(path, result)
     return result
@@ -209,7 +229,7 @@ def _evaluated(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simulate: b
                cache: Path | None, cancel: CancelToken | None = None, failures: dict[str, str] | None = None,
                executor: ExecutorChoice | None = None, hold: bool = False
                ) -> Iterator[tuple[str, dict[str, object] | None]]:
-    """``(name, evaluate_grasps result)`` in the order of ``items`` (None for an object
+    """``(name, evaluate_grasps or evaluate_pairs result)`` in the order of ``items`` (None for an object
     without grasps, or one whose measuring failed and is recorded in ``failures``): from
     ``cache`` where an earlier run stored it, else measured, by ``workers`` one-thread
     processes when there are several (or on the Ray cluster ``executor`` chooses, whose
@@ -254,7 +274,9 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     """``(name, object, grasps)`` triples -> :func:`metrics.summarise`'s per-object and overall
     figures, with the diversity of all grasps pooled in ``overall`` (``entropy_pooled``,
     ``cluster_size_pooled``: the papers' figures, measured over a whole test set; absent
-    where :func:`metrics.informative_diversity` gives none).
+    where :func:`metrics.informative_diversity` gives none). An object whose grasps are
+    two-hand pairs gets :func:`evaluate_pairs`' figures, and the pairs are pooled apart
+    (``pair_entropy_pooled``, ``pair_cluster_size_pooled``).
 
     ``workers`` > 1 measures objects in that many processes (``executor``: or on Ray). With a ``cache`` folder each
     object's measurements are stored there, keyed by its mesh, its grasps and the code
@@ -267,19 +289,27 @@ def evaluate_objects(items: Iterable[tuple[str, ObjectMesh, list[Grasp]]], simul
     results = _evaluated(items, simulate, workers, cache, cancel, failures, executor, hold)
     if progress is not None:
         results = progress(results, len(items) if isinstance(items, Sized) else None)
-    per_object, pooled = {}, []
+    per_object, pooled, pooled_pairs = {}, [], ([], [])
     for name, result in results:
         if result is None:
             continue
         result = dict(result)
-        pooled.append(result.pop("keypoints"))
+        if "keypoints" in result:
+            pooled.append(result.pop("keypoints"))
+        else:
+            pooled_pairs[0].append(result.pop("keypoints_right"))
+            pooled_pairs[1].append(result.pop("keypoints_left"))
         per_object[name] = result
     if not per_object:
         raise CgenError(next(iter(failures.values())) if failures else "no grasps to evaluate")
     summary = metrics.summarise(per_object)
-    diverse = metrics.informative_diversity(np.concatenate(pooled))
+    overall = summary["overall"]
+    diverse = metrics.informative_diversity(np.concatenate(pooled)) if pooled else None
     if diverse is not None:
-        summary["overall"]["entropy_pooled"], summary["overall"]["cluster_size_pooled"] = diverse
+        overall["entropy_pooled"], overall["cluster_size_pooled"] = diverse
+    right, left = (np.concatenate(k) if k else np.zeros((0, 21, 3)) for k in pooled_pairs)
+    if len(right) > metrics.DIVERSITY_CLUSTERS:
+        overall["pair_entropy_pooled"], overall["pair_cluster_size_pooled"] = metrics.pair_diversity(right, left)
     return summary
 
 
@@ -324,6 +354,9 @@ MAX_ENTROPY = f"max ln {metrics.DIVERSITY_CLUSTERS} = {np.log(metrics.DIVERSITY_
 def format_table(summary: dict[str, dict[str, float]]) -> str:
     """A fixed-width table, one row per object and the overall row last, then the pooled diversity."""
     columns = [("penetration_volume", "pen cm³"), ("contact", "contact"), ("contact_2mm", "c@2mm"),
+               ("penetration_volume_right", "R pen cm³"), ("penetration_volume_left", "L pen cm³"),
+               ("contact_right", "R c@2mm"), ("contact_left", "L c@2mm"), ("hand_hand_volume", "RL cm³"),
+               ("hand_hand_depth", "RL mm"), ("hand_hand_depth_2mm", "RL <=2mm"),
                ("simulation_displacement", "sim cm"), ("simulation_displacement_1s", "sim1s cm"),
                ("thumb_opposition", "thumb opp"), ("open_palm", "open palm"), ("held_all_six", "held 6"),
                ("held_three", "held >=3"), ("entropy", "entropy"), ("cluster_size", "clus cm")]
@@ -337,6 +370,9 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     if "entropy_pooled" in overall:
         lines.append(f"all grasps pooled: entropy {overall['entropy_pooled']:.3f} ({MAX_ENTROPY}), "
                      f"cluster size {overall['cluster_size_pooled']:.3f} cm")
+    if "pair_entropy_pooled" in overall:
+        lines.append(f"all two-hand pairs pooled: entropy {overall['pair_entropy_pooled']:.3f} ({MAX_ENTROPY}), "
+                     f"cluster size {overall['pair_cluster_size_pooled']:.3f} cm")
     return "\n".join(lines)
 
 
@@ -361,8 +397,17 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
             ("held in all six directions, 1 s (share)", "held_all_six"),
             ("held in at least three directions (share)", "held_three"),
             ("held along down (share)", "held_down"),
+            ("right hand: penetration volume (cm³, mean)", "penetration_volume_right"),
+            ("left hand: penetration volume (cm³, mean)", "penetration_volume_left"),
+            ("right hand: contact ratio within 2 mm", "contact_right"),
+            ("left hand: contact ratio within 2 mm", "contact_left"),
+            ("hand-hand shared volume (cm³, mean)", "hand_hand_volume"),
+            ("hand-hand deepest penetration (mm, mean)", "hand_hand_depth"),
+            ("hand-hand deepest within 2 mm (share of pairs)", "hand_hand_depth_2mm"),
             (f"entropy, all grasps pooled ({MAX_ENTROPY})", "entropy_pooled"),
-            ("cluster size, all grasps pooled (cm)", "cluster_size_pooled")]
+            ("cluster size, all grasps pooled (cm)", "cluster_size_pooled"),
+            (f"entropy, all two-hand pairs pooled ({MAX_ENTROPY})", "pair_entropy_pooled"),
+            ("cluster size, all two-hand pairs pooled (cm)", "pair_cluster_size_pooled")]
     head = "| metric | value |" + (f" {reference_name} |" if reference else "") + " ContactGen paper |"
     lines = [head, "|---|---:|" + ("---:|" if reference else "") + "---:|"]
     for label, key in rows:
