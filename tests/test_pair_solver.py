@@ -269,3 +269,55 @@ def test_a_results_folder_numbers_a_pair_as_one_sample(setting, tmp_path):
     with Image.open(folder / "preview.png") as image:
         width, height = image.size
     assert width == 4 * 320 and 240 < height < 2 * 240          # one row of four views: two samples, not three
+
+
+def test_the_app_generates_two_hand_pairs_edits_either_hand_and_exports_them(two_hand_model, tmp_path):
+    """Side "two" in the app: each pair is one sample with both hands drawn; the Edit panel
+    moves the hand it is set to, undo restores it, and the export keeps pairs together."""
+    import json
+
+    from cgen_tool.app.desktop import viewport
+    from cgen_tool.app.desktop.model import AppModel
+
+    crate_file = tmp_path / "crate.obj"
+    trimesh.creation.box((0.26, 0.24, 0.26)).export(crate_file)
+    app = AppModel(config=tmp_path / "config", work_dir=tmp_path / "work")
+    try:
+        assert app.open_object(crate_file, units="m")
+        s = app.settings
+        s.side, s.samples, s.preset, s.candidates, s.model = "two", 2, "fast", 4.0, str(two_hand_model)
+        assert app.generate() and app.wait(600), app.message
+        assert len(app.samples) == 2 and all(x.partner is not None for x in app.samples), app.message
+        assert app.message.startswith("2 two-hand samples")
+        first = app.samples[0]
+        assert (first.grasp.side, first.partner.side) == ("right", "left")
+        assert first.score("penetration") == pytest.approx(first.grasp.scores["penetration_volume_cm3"]
+                                                           + first.partner.scores["penetration_volume_cm3"])
+        app.select(0)
+        drawn = viewport.hand_meshes(app, None)
+        assert len(drawn) == 2 and not np.allclose(drawn[0].base_color, drawn[1].base_color)
+        frames = viewport.approach_frames(app)
+        n_vertices = len(app.hand("right").rest_vertices)
+        assert len(frames) == 2 and frames[0].shape[0] > 2 and frames[0].shape == frames[1].shape
+        assert frames[0].shape[1] == n_vertices
+        # the open hands of the approach are farther from each other than the grasping ones
+        gap = [np.linalg.norm(frames[0][k].mean(0) - frames[1][k].mean(0)) for k in (0, -1)]
+        assert gap[0] > gap[1]
+        app.edit_side = "left"
+        app.nudge((0.0, 0.01, 0.0))
+        edited = app.samples[0]
+        np.testing.assert_allclose(edited.partner.trans - first.partner.trans, [0.0, 0.01, 0.0])
+        np.testing.assert_array_equal(edited.grasp.trans, first.grasp.trans)
+        assert edited.partner.sample == first.partner.sample and edited.edited
+        app.undo()
+        np.testing.assert_array_equal(app.samples[0].partner.trans, first.partner.trans)
+        app.mark("discard", 0)
+        assert app.export(tmp_path / "exported") and app.wait(600), app.message
+        folder = tmp_path / "exported" / "crate"
+        assert (folder / "hand_000_right.obj").exists() and (folder / "hand_000_left.obj").exists()
+        assert not (folder / "hand_001_right.obj").exists()
+        records = json.loads((folder / "grasps.json").read_text())["grasps"]
+        assert [(r["side"], r["sample"]) for r in records] == [("right", 0), ("left", 0)]
+        np.testing.assert_allclose(records[1]["trans"], app.samples[1].partner.trans, atol=1e-9)
+    finally:
+        app.close()

@@ -38,7 +38,8 @@ TURN_DEG = 5.0            # one keyboard step of its rotation
 # What the Samples list sorts by: the drop test (cm, lower holds better), the penetration
 # volume (cm3, lower is better) and the fingers touching the object (0 to 4, more is better).
 SCORE_KEYS = {"hold": "sim_displacement_cm", "penetration": "penetration_volume_cm3",
-              "fingers": "fingers_in_contact"}
+              "fingers": "fingers_in_contact", "hands": "hand_hand_volume_cm3"}
+SUMMED = ("penetration", "fingers")   # a two-hand pair's score is its hands' sum; the rest are the pair's
 MAX_UNDO = 100
 MAX_LOG = 200
 SETTINGS_FILE = "app.json"
@@ -99,14 +100,41 @@ class Settings:
 
 @dataclass(frozen=True)
 class Sample:
-    """One result in the Samples list: its grasp, the artist's mark, whether it was edited."""
+    """One result in the Samples list: its grasp (a two-hand pair's right hand, with its left
+    hand as ``partner``), the artist's mark, whether it was edited."""
 
     grasp: Grasp
     mark: str = ""          # "", "keep" or "discard"
     edited: bool = False
+    partner: Grasp | None = None
+
+    @property
+    def grasps(self) -> tuple[Grasp, ...]:
+        """The sample's hands: one, or a pair's right and left."""
+        return (self.grasp,) if self.partner is None else (self.grasp, self.partner)
 
     def score(self, key: str) -> float:
-        return float(self.grasp.scores.get(SCORE_KEYS.get(key, key), math.nan))
+        name = SCORE_KEYS.get(key, key)
+        if key in SUMMED:
+            return float(sum(g.scores.get(name, math.nan) for g in self.grasps))
+        return float(self.grasp.scores.get(name, math.nan))
+
+    def replaced(self, side: str, grasp: Grasp) -> "Sample":
+        """This sample, edited: its hand of ``side`` (a pair's right or left) now ``grasp``,
+        numbered as the hand it replaces (a pair's hands share their sample number)."""
+        if self.partner is None:
+            return Sample(grasp, self.mark, True)
+        if side == "left":
+            return Sample(self.grasp, self.mark, True, dataclasses.replace(grasp, sample=self.partner.sample))
+        return Sample(dataclasses.replace(grasp, sample=self.grasp.sample), self.mark, True, self.partner)
+
+
+def samples_of(grasps: list[Grasp]) -> list[Sample]:
+    """The Samples list of generated grasps: a two-hand pair is one sample."""
+    from cgen_tool.core.types import sample_groups
+
+    return [Sample(grasps[group[0]], partner=grasps[group[1]] if len(group) == 2 else None)
+            for group in sample_groups(grasps)]
 
 
 @dataclass(frozen=True)
@@ -151,6 +179,7 @@ class AppModel:
         self.samples: list[Sample] = []
         self.provenance: dict[str, Any] = {}   # how the samples were generated, as generate recorded it
         self.selected: int | None = None
+        self.edit_side = "right"          # which hand of a two-hand pair the Edit panel moves
         self.region: list[tuple[float, float, float]] = []   # picked points, scene frame, metres
         self.view = View()
         self.log: list[str] = []          # the status lines so far, the latest last
@@ -362,9 +391,11 @@ class AppModel:
 
             self._changing()
             self.provenance = read_extra(result.folder / "grasps.json").get("provenance", {})
-            self.samples = [Sample(g) for g in result.grasps]
+            self.samples = samples_of(result.grasps)
             self.selected = 0 if self.samples else None
-            self._say(f"{len(self.samples)} samples on {self.object.name}")
+            pairs = sum(s.partner is not None for s in self.samples)
+            self._say(f"{len(self.samples)} {'two-hand ' if pairs == len(self.samples) else ''}samples on "
+                      f"{self.object.name}")
         return self._run("generate", self.generate_params(), done)
 
     # -- samples --------------------------------------------------------------------------
@@ -428,7 +459,7 @@ class AppModel:
 
         region = region_in_scene(text, self.object)
         return [k for k, s in enumerate(self.samples)
-                if holds_region(self.object, s.grasp, self.hand(s.grasp.side), region)]
+                if any(holds_region(self.object, g, self.hand(g.side), region) for g in s.grasps)]
 
     # -- edit -----------------------------------------------------------------------------
     def _edit(self, change: Callable[[Grasp], Grasp]) -> None:
@@ -437,8 +468,16 @@ class AppModel:
             return
         self._changing()
         sample = self.samples[self.selected]
-        self.samples[self.selected] = Sample(change(sample.grasp), sample.mark, edited=True)
+        self.samples[self.selected] = sample.replaced(self.edit_side, change(self.edited_grasp()))
         self.revision += 1
+
+    def edited_grasp(self) -> Grasp | None:
+        """The hand the Edit panel acts on: the selected sample's, a pair's right or left one by
+        :attr:`edit_side`."""
+        if self.selected is None:
+            return None
+        sample = self.samples[self.selected]
+        return sample.partner if sample.partner is not None and self.edit_side == "left" else sample.grasp
 
     def nudge(self, offset_m: Any) -> None:
         """Move the selected hand by ``offset_m`` (scene axes, metres)."""
@@ -494,16 +533,15 @@ class AppModel:
             return False
         from cgen_tool.app.operators.edit import RefineParams
 
-        index = self.selected
-        path = self._session_file([self.samples[index].grasp], "edit.json")
+        index, side = self.selected, self.edit_side
+        path = self._session_file([self.edited_grasp()], "edit.json")
         params = RefineParams(grasps=path, object=self.object_path, units=self.units, up=self.up, sample=0,
                               preset=self.settings.preset, out=self.work_dir / "refined.json")
 
         def done(result: Any) -> None:
             self._changing()
-            old = self.samples[index]
-            self.samples[index] = Sample(result.grasps[0], old.mark, edited=True)
-            self._say(f"sample {index} re-solved")
+            self.samples[index] = self.samples[index].replaced(side, result.grasps[0])
+            self._say(f"sample {index} re-solved" + (f" ({side} hand)" if self.samples[index].partner else ""))
         return self._run("refine", params, done)
 
     # -- export ---------------------------------------------------------------------------
@@ -511,7 +549,7 @@ class AppModel:
         from cgen_tool.app.operators.edit import ExportGraspsParams
 
         s = self.settings
-        path = self._session_file([s.grasp for s in self.samples], "session.json")
+        path = self._session_file([g for sample in self.samples for g in sample.grasps], "session.json")
         chosen = self.kept()
         samples = None if chosen == list(range(len(self.samples))) else ",".join(map(str, chosen))
         return ExportGraspsParams(grasps=path, object=self.object_path, units=self.units, up=self.up,
@@ -596,7 +634,7 @@ class AppModel:
             if not self.open_object(result.folder / "object.obj", units="m", up="y"):
                 return
             self.provenance = read_extra(result.folder / "grasps.json").get("provenance", {})
-            self.samples = [Sample(g) for g in result.grasps]
+            self.samples = samples_of(result.grasps)
             self.selected = 0 if self.samples else None
             self.view.sequence = False
             self._say(f"{len(self.samples)} {side} hands on {result.folder.name}")

@@ -83,7 +83,7 @@ def object_colours(model: AppModel) -> np.ndarray:
     colours = np.tile(np.asarray(OBJECT_GREY), (len(obj.vertices), 1))
     sample = model.samples[model.selected] if model.selected is not None else None
     if model.view.heat_map and sample is not None:
-        contact = object_contact(obj, [sample.grasp])
+        contact = object_contact(obj, list(sample.grasps))
         if contact is not None:
             colours = render.heat_colors(contact)
     if model.region:
@@ -95,15 +95,20 @@ def object_colours(model: AppModel) -> np.ndarray:
     return colours
 
 
-def hand_meshes(model: AppModel, frame_vertices: np.ndarray | None) -> list[render.RenderMesh]:
-    """The selected sample's hand (at the timeline's frame when given), skin or part colours."""
+def hand_meshes(model: AppModel, frame_vertices: list[np.ndarray] | None) -> list[render.RenderMesh]:
+    """The selected sample's hands (at the timeline's frame when given, one ``[V, 3]`` a hand),
+    skin or part colours; a two-hand pair's hands each in its hand's colour."""
     if model.selected is None:
         return []
-    grasp = model.samples[model.selected].grasp
-    hand = model.hand(grasp.side)
-    vertices = frame_vertices if frame_vertices is not None else hand.skin_grasp(grasp).vertices[0].numpy()
-    colours = render.part_colors(hand.part_labels.numpy()) if model.view.part_colours else None
-    return [render.RenderMesh(vertices, hand.faces.numpy(), colors=colours, base_color=render.SKIN_COLOR)]
+    sample = model.samples[model.selected]
+    meshes = []
+    for k, grasp in enumerate(sample.grasps):
+        hand = model.hand(grasp.side)
+        vertices = frame_vertices[k] if frame_vertices is not None else hand.skin_grasp(grasp).vertices[0].numpy()
+        colours = render.part_colors(hand.part_labels.numpy()) if model.view.part_colours else None
+        base = render.SKIN_COLOR if sample.partner is None else render.HAND_COLORS[grasp.side]
+        meshes.append(render.RenderMesh(vertices, hand.faces.numpy(), colors=colours, base_color=base))
+    return meshes
 
 
 def sequence_meshes(model: AppModel) -> list[render.RenderMesh]:
@@ -123,20 +128,23 @@ def sequence_meshes(model: AppModel) -> list[render.RenderMesh]:
             for side in here.tracks]
 
 
-def approach_frames(model: AppModel) -> np.ndarray | None:
-    """``[K, V, 3]`` the selected hand over the stage's approach animation (blender preset)."""
+def approach_frames(model: AppModel) -> list[np.ndarray] | None:
+    """``[K, V, 3]`` for each hand of the selected sample: its approach animation in the stage
+    (the export preset's)."""
     from exporters.animation import hand_sample, resolve_settings, sample_vertices
 
     if model.selected is None:
         return None
-    grasp = model.samples[model.selected].grasp
-    hand = model.hand(grasp.side)
-    sample = hand_sample(grasp, hand, np.zeros(48), resolve_settings(model.settings.export_preset))
-    return sample_vertices(sample, hand)
+    settings = resolve_settings(model.settings.export_preset)
+    frames = []
+    for grasp in model.samples[model.selected].grasps:
+        hand = model.hand(grasp.side)
+        frames.append(sample_vertices(hand_sample(grasp, hand, np.zeros(48), settings), hand))
+    return frames
 
 
 def render_view(model: AppModel, camera: OrbitCamera, width: int, height: int,
-                frames: np.ndarray | None = None) -> np.ndarray:
+                frames: list[np.ndarray] | None = None) -> np.ndarray:
     """``[H, W, 3]`` uint8: the app's scene. ``frames``: :func:`approach_frames`, shown at the
     view's time. Object opacity below 1 blends in the view without the object."""
     meshes: list[render.RenderMesh] = []
@@ -147,7 +155,7 @@ def render_view(model: AppModel, camera: OrbitCamera, width: int, height: int,
     else:
         vertices = None
         if frames is not None and model.view.time < 1.0:
-            vertices = frames[int(round(model.view.time * (len(frames) - 1)))]
+            vertices = [hand[int(round(model.view.time * (len(hand) - 1)))] for hand in frames]
         meshes += hand_meshes(model, vertices)
     background = np.asarray(BACKGROUND)
     if not meshes:

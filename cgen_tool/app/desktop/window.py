@@ -23,7 +23,7 @@ from cgen_tool.core.presets import preset_names
 
 PANEL_EM = 22              # width of the side panel, in font heights
 DRAG_SCALE = 0.5           # the view renders at this scale while the mouse drags it
-SIDES = ("right", "left", "either")
+SIDES = ("right", "left", "either", "two")
 SORT_KEYS = ("", "hold", "penetration", "fingers")
 SHORTCUTS = (
     ("N / P", "next / previous sample"), ("K / D", "keep / discard the sample"),
@@ -44,7 +44,7 @@ class AppWindow:
         self.window = self.app.create_window("cgen-tool", width, height)
         self.camera = viewport.OrbitCamera()
         self.pick = viewport.Picker()
-        self.frames: np.ndarray | None = None       # the selected sample's approach animation
+        self.frames: list[np.ndarray] | None = None    # the selected sample's approach, a hand each
         self._frames_of: Any = None
         self._shown = (-1, None)                    # (model revision, camera state) last drawn
         self._drag: tuple[float, float] | None = None
@@ -197,7 +197,10 @@ class AppWindow:
     def _edit_panel(self) -> gui.Widget:
         section = self._section("Edit", open_=False)
         self.finger = self._combo(FINGERS, FINGERS[0], lambda v: None)
+        self.edit_side = self._combo(("right", "left"), self.model.edit_side,
+                                     lambda v: setattr(self.model, "edit_side", v))
         step = np.radians(10.0)
+        section.add_child(self._row(gui.Label("two-hand pair: edit the"), self.edit_side, gui.Label("hand")))
         section.add_child(self._row(gui.Label("move"), *[
             self._button(text, lambda d=d: self.model.nudge(np.asarray(d) * NUDGE_M))
             for text, d in (("-X", (-1, 0, 0)), ("+X", (1, 0, 0)), ("-Y", (0, -1, 0)), ("+Y", (0, 1, 0)),
@@ -346,8 +349,10 @@ class AppWindow:
             mark = {"keep": "[keep] ", "discard": "[x] "}.get(s.mark, "")
             fingers = s.score("fingers")
             touching = "- fingers" if fingers != fingers else f"{int(fingers)} finger{'' if fingers == 1 else 's'}"
-            items.append(f"{mark}{k:02d} {s.grasp.side[0].upper()}  drop {_number(s.score('hold'))} cm  pen "
-                         f"{_number(s.score('penetration'))} cm3  {touching}{'  edited' if s.edited else ''}")
+            hands = "R+L" if s.partner is not None else s.grasp.side[0].upper()
+            between = f"  hands {_number(s.score('hands'))} cm3" if s.partner is not None else ""
+            items.append(f"{mark}{k:02d} {hands}  drop {_number(s.score('hold'))} cm  pen "
+                         f"{_number(s.score('penetration'))} cm3{between}  {touching}{'  edited' if s.edited else ''}")
         if len(items) != self._listed:      # the list's height follows its items at the next layout
             self._listed = len(items)
             self.window.set_needs_layout()
@@ -379,8 +384,8 @@ class AppWindow:
             return
         v = self.model.object.vertices
         if self.model.selected is not None:
-            grasp = self.model.samples[self.model.selected].grasp
-            v = np.concatenate([v, self.model.hand(grasp.side).skin_grasp(grasp).vertices[0].numpy()])
+            for grasp in self.model.samples[self.model.selected].grasps:
+                v = np.concatenate([v, self.model.hand(grasp.side).skin_grasp(grasp).vertices[0].numpy()])
         centre = 0.5 * (v.min(0) + v.max(0))
         w, h = self.view_size()
         self.camera.frame(centre, float(np.linalg.norm(v - centre, axis=1).max()), w / h)

@@ -175,13 +175,15 @@ def export(params: ExportGraspsParams, ctx: Context) -> ExportResult:
     its grasps or those of --samples, as generate would have written them."""
     from cgen_tool.core.atomic import check_writable_dir, ensure_writable_dir
     from cgen_tool.core.lock import output_lock
+    from cgen_tool.core.types import sample_groups
     from cgen_tool.hand.model import HandModel, hands_by_side
     from cgen_tool.results.folder import check_options, check_output_name, check_replaceable, write_object_results
 
     grasps, extra, loaded = params.read()
     options = params.export_options(extra.get("provenance", {}))
     check_options(options)
-    chosen = [grasps[k] for k in sample_list(params.samples, len(grasps))]
+    groups = sample_groups(grasps)               # a two-hand pair is one sample
+    chosen = [grasps[i] for k in sample_list(params.samples, len(groups)) for i in groups[k]]
     name = check_output_name(loaded.mesh.name, str(params.object or params.grasp_file()))
     check_writable_dir(params.out)
     out = ensure_writable_dir(params.out)
