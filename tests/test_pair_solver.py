@@ -204,6 +204,15 @@ def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_
     for g in grasps:
         assert {"sim_displacement_cm", "hand_hand_depth_mm", "penetration_volume_cm3"} <= set(g.scores)
         assert np.isfinite(g.pose).all() and np.isfinite(g.trans).all()
+    # the object's colours: where the right hand's map touches red, the left's blue
+    from exporters.looks import hand_contacts, object_colors
+
+    dense = ObjectMesh(obj.name, *trimesh.remesh.subdivide_to_size(obj.vertices, obj.faces, 0.01))
+    contacts, colours = hand_contacts(dense, grasps), object_colors(dense, grasps)
+    assert set(contacts) == {"right", "left"}
+    for side, (mine, other) in (("right", (0, 2)), ("left", (2, 0))):
+        touched = contacts[side] > 0.5
+        assert touched.any() and (colours[touched, mine] > colours[touched, other] + 0.2).all()
     with pytest.raises(CgenError, match="two-hand model .*32 part labels.*16"):
         generate_pairs(obj, load_generator(), pair_solver.solver, request)
     ball = trimesh.creation.icosphere(3, 0.04)

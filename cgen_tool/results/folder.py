@@ -149,15 +149,19 @@ def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str]
 
 
 def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = (480, 360)) -> np.ndarray | None:
-    """The object coloured by the first sample's contact map, from two views; None without maps."""
-    from exporters.looks import object_contact
+    """The object coloured by the first sample's contact map, from two views (a heat map; a
+    two-hand pair's by hand, right red and left blue); None without maps."""
+    from exporters.looks import hand_contacts, object_colors
 
-    contact = object_contact(obj, grasps)
-    if contact is None:
+    contacts = hand_contacts(obj, grasps)
+    if not contacts:
         return None
-    scene = render.Scene([render.RenderMesh(obj.vertices, obj.faces, colors=render.heat_colors(contact))])
+    pair = len(contacts) == 2
+    colours = object_colors(obj, grasps) if pair else render.heat_colors(next(iter(contacts.values())))
+    scene = render.Scene([render.RenderMesh(obj.vertices, obj.faces, colors=colours)])
     views = [scene.render(render.framing_camera(scene, az, PREVIEW_ELEVATION), *size) for az in PREVIEW_AZIMUTHS]
-    return render.contact_sheet(views, columns=2, labels=["contact map", "contact map (back)"])
+    title = "contact: right hand red, left blue" if pair else "contact map"
+    return render.contact_sheet(views, columns=2, labels=[title, f"{title} (back)"])
 
 
 def output_name(path: str | Path) -> str:

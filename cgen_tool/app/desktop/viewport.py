@@ -77,15 +77,19 @@ class OrbitCamera:
 def object_colours(model: AppModel) -> np.ndarray:
     """``[V, 3]`` the object's colours: grey, or the selected sample's contact heat map, with
     the picked region tinted."""
-    from exporters.looks import object_contact
+    from exporters.looks import object_colors, object_contact
 
     obj = model.object
     colours = np.tile(np.asarray(OBJECT_GREY), (len(obj.vertices), 1))
     sample = model.samples[model.selected] if model.selected is not None else None
     if model.view.heat_map and sample is not None:
-        contact = object_contact(obj, list(sample.grasps))
-        if contact is not None:
-            colours = render.heat_colors(contact)
+        if sample.partner is not None:      # a two-hand pair: where each hand touches, in its colour
+            colours = object_colors(obj, list(sample.grasps))
+            colours = colours if colours is not None else np.tile(np.asarray(OBJECT_GREY), (len(obj.vertices), 1))
+        else:
+            contact = object_contact(obj, [sample.grasp])
+            if contact is not None:
+                colours = render.heat_colors(contact)
     if model.region:
         radius = model.settings.region_radius_cm / 100.0
         near = np.zeros(len(obj.vertices), bool)
