@@ -26,7 +26,8 @@ class TrainParams:
                               choices=MODEL_SIZES)
     resume: bool = param(True, "Continue from OUT/last.pt when it exists.")
     init: Path | None = param(None, "Start a fresh run from this model file's weights (fine-tuning), e.g. "
-                                    "model/contactgen_cpu.pt on hand-on-hand data.")
+                                    "model/contactgen_cpu.pt on hand-on-hand data; a one-hand model on two-hand maps "
+                                    "starts both hands from it.")
     export: Path | None = param(None, "At the end, also write an inference model file from best.pt.")
     threads: int | None = param(None, "CPU threads for torch [default: all cores; 1 is steadier on a busy "
                                       "machine].", minimum=1)
