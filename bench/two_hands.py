@@ -1,6 +1,6 @@
 """Benchmark and checks: two hands holding one object (``--side two``).
 
-    python bench/two_hands.py [--objects 10] [--samples 20] [--model model/contactgen_two.pt]
+    python bench/two_hands.py [--objects 14] [--samples 20] [--model model/contactgen_two.pt]
                               [--reference data/synth_two_val] [--out DIR] [--workers 2]
                               [--sheet docs/images/two_hands.png] [--report docs/two_hands_eval.md]
 
@@ -9,8 +9,8 @@ imports, model, solve, selection, stage, meshes, previews) on the first held-out
 object, with its peak resident memory, against ``generate`` of as many one-hand grasps on the
 bundled mug, measured in the same run.
 
-Quality: ``batch --side two`` over the first ``--objects`` objects of the library's
-``two_val`` split, then ``eval`` of the results: the hand-hand, per-hand, drop-test and
+Quality: ``batch --side two`` over one object of each of the first ``--objects`` families of
+the library's ``two_val`` split, then ``eval`` of the results: the hand-hand, per-hand, drop-test and
 diversity figures of the issue's checks, beside the synthesised pairs of the same objects
 (``--reference``, a ``synth --hands two --objects two_val`` folder) where given. Writes a
 contact sheet of the first pairs of each object (the object coloured where each hand touches
@@ -73,10 +73,15 @@ def cli(*args: str) -> tuple[float, float]:
     return wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 
 
+def held_out(n: int) -> list:
+    """The first ``n`` families' first objects of the ``two_val`` split (three of each family)."""
+    return library("two_val")[::3][:n]
+
+
 def write_objects(folder: Path, n: int) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for spec in library("two_val")[:n]:
+    for spec in held_out(n):
         mesh = build_object(spec)
         path = folder / f"{spec.name.replace('/', '_')}.obj"
         trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(path)
@@ -141,7 +146,8 @@ def check_lines(overall: dict, reference: dict | None) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--objects", type=int, default=10, help="held-out two-hand objects measured [10]")
+    parser.add_argument("--objects", type=int, default=14,
+                        help="held-out two-hand objects measured, one a family [14: all families]")
     parser.add_argument("--samples", type=int, default=20, help="pairs per object [20]")
     parser.add_argument("--model", type=Path, default=ROOT / "model" / "contactgen_two.pt")
     parser.add_argument("--reference", type=Path, default=ROOT / "data" / "synth_two_val",
@@ -180,7 +186,7 @@ def main() -> None:
         batch_min = (time.perf_counter() - started) / 60
         cli("eval", str(root / "results"), "--workers", str(args.workers))
         summary = json.loads((root / "results" / "eval.json").read_text())
-        names = [spec.name for spec in library("two_val")[:args.objects]]
+        names = [spec.name for spec in held_out(args.objects)]
         reference = reference_figures(args.reference, names, args.samples)
         n_pairs = sum(len(sample_groups(read_params(f / GRASPS_FILE)))
                       for f in sorted((root / "results").iterdir()) if (f / GRASPS_FILE).exists())
