@@ -109,6 +109,29 @@ def test_both_hands_come_back_from_their_maps(setting):
         assert between.depth_mm == 0.0 and r.scores["hand_hand_depth_mm"] == left.scores["hand_hand_depth_mm"] == 0.0
 
 
+def test_pairs_solved_in_two_forked_processes_are_the_pairs_of_one(setting, monkeypatch):
+    import functools
+
+    from cgen_tool.generation import pipeline as generation
+
+    hand, obj, pairs, points, normals, pair_solver = setting
+    sdf = pair_solver.solver.sdf
+    maps = [pair_maps(hand, sdf, points, normals, posed(hand, r), posed(hand, left, mirrored=True))
+            for r, left, *_ in pairs]
+    maps = (maps * 2)[:4]
+    solve = functools.partial(pair_solver.solve, preset="fast", seed=0, object_sdf=ObjectSDF(obj.vertices, obj.faces))
+    here = solve(maps)
+    monkeypatch.setattr(generation, "MAPS_A_WORKER", 2)
+    forked = generation.shared_out(solve, maps, processes=2)
+    assert len(forked) == 4
+    for a, b in zip(here, forked):                  # the same pairs, in the same order
+        for x, y in zip(a, b):
+            assert x.side == y.side
+            np.testing.assert_allclose(y.pose, x.pose, atol=1e-4)
+            np.testing.assert_allclose(y.trans, x.trans, atol=1e-5)
+    assert np.abs(here[0][0].trans - here[1][0].trans).max() > 0.01      # and the pairs differ
+
+
 def moved(pose: HandPose, rotation: np.ndarray, shift: np.ndarray) -> HandPose:
     """Posed hands turned by ``rotation`` about the origin, then shifted."""
     r = torch.as_tensor(rotation, dtype=pose.vertices.dtype)

@@ -119,22 +119,28 @@ def sample_maps(model: ContactGenCVAE, points: np.ndarray, normals: np.ndarray, 
                         direction=direction[k].numpy()) for k in range(n)]
 
 
-def _solve_share(solve: Callable[[list[ContactMaps]], list[Grasp]], maps: list[ContactMaps]) -> list[Grasp]:
+def _solve_share(solve: Callable[[list[ContactMaps]], list], maps: list[ContactMaps]) -> list:
     return solve(maps)
+
+
+def shared_out(solve: Callable[[list[ContactMaps]], list], maps: list[ContactMaps], processes: int | None = None
+               ) -> list:
+    """``solve(maps)`` with the maps shared out over forked workers (:func:`forking.forked_map`),
+    at least :data:`MAPS_A_WORKER` each, the results in order. Each map is solved on its own
+    (every share draws the same starts from the same seed), so the split changes nothing but
+    the last bits of rounding; on tensors this small two processes of one thread beat one
+    process of two (40 maps: 10.6-11.2 s against 14.9-17.5 s on 2 cores)."""
+    processes = default_processes() if processes is None else processes
+    workers = max(1, min(processes, len(maps) // MAPS_A_WORKER))
+    shares = [[maps[i] for i in share] for share in np.array_split(np.arange(len(maps)), workers)]
+    return [result for solved in forked_map(_solve_share, shares, solve, workers) for result in solved]
 
 
 def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, preset: SolverPreset | str, seed: int,
                 object_sdf: ObjectSDF | None = None, processes: int | None = None) -> list[Grasp]:
-    """``solver.solve(maps, side, preset, seed, object_sdf)`` with the maps shared out over
-    forked workers (:func:`forking.forked_map`), at least :data:`MAPS_A_WORKER` each. Each hand is solved
-    on its own, so the split changes nothing but the last bits of rounding; on tensors this
-    small two processes of one thread beat one process of two (40 maps: 10.6-11.2 s
-    against 14.9-17.5 s on 2 cores)."""
-    processes = default_processes() if processes is None else processes
-    workers = max(1, min(processes, len(maps) // MAPS_A_WORKER))
-    shares = [[maps[i] for i in share] for share in np.array_split(np.arange(len(maps)), workers)]
-    solve = functools.partial(solver.solve, side=side, preset=preset, seed=seed, object_sdf=object_sdf)
-    return [grasp for solved in forked_map(_solve_share, shares, solve, workers) for grasp in solved]
+    """``solver.solve(maps, side, preset, seed, object_sdf)``, :func:`shared_out`."""
+    return shared_out(functools.partial(solver.solve, side=side, preset=preset, seed=seed, object_sdf=object_sdf),
+                      maps, processes)
 
 
 def generation_steps(request: GenerateRequest) -> int:
@@ -241,7 +247,8 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     if not maps:
         raise CgenError(f"{where}: none of the model's {n} samples puts both hands on the object; raise --candidates")
     on_step(f"solving {len(maps)} pairs of hands")
-    pairs = PairSolver(solver).solve(maps, preset, request.seed, ObjectSDF(obj.vertices - centre, obj.faces))
+    pairs = shared_out(functools.partial(PairSolver(solver).solve, preset=preset, seed=request.seed,
+                                         object_sdf=ObjectSDF(obj.vertices - centre, obj.faces)), maps)
     for pair in pairs:   # back to the object's own frame
         for g in pair:
             g.trans = g.trans + centre
