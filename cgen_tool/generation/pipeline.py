@@ -45,6 +45,9 @@ SIDES = ("right", "left", "either", "two")   # either: one-hand samples, sides a
 MAPS_A_WORKER = 8
 # Maps drawn per map kept for a "grasp here" region: those with the most contact inside are kept.
 REGION_OVERSAMPLE = 3
+# Two-hand maps drawn per pair solved: those whose weaker hand has the most contact are solved
+# (a map that barely touches with one hand gives a hand that floats and a pair that drops).
+PAIR_OVERSAMPLE = 2
 REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
 # Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
 MIN_TWO_HAND_SIZE_M = 0.15
@@ -240,10 +243,12 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     if request.object_depth_m is not None:
         preset = dataclasses.replace(preset, object_depth_m=request.object_depth_m)
     on_step("sampling contact maps")
-    maps = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32), n, request.seed,
-                       request.lock)
+    drawn = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32),
+                        n * PAIR_OVERSAMPLE, request.seed, request.lock)
     # a pair needs both hands touching: a sample that gives one hand no contact is no pair
-    maps = [m for m in maps if all(np.clip(one.contact, 0, 1).sum() >= 1.0 for one in split_pair_maps(m))]
+    weaker = np.array([min(np.clip(one.contact, 0, 1).sum() for one in split_pair_maps(m)) for m in drawn])
+    strongest = [i for i in np.argsort(-weaker, kind="stable")[:n] if weaker[i] >= 1.0]
+    maps = [drawn[i] for i in sorted(strongest)]
     if not maps:
         raise CgenError(f"{where}: none of the model's {n} samples puts both hands on the object; raise --candidates")
     on_step(f"solving {len(maps)} pairs of hands")

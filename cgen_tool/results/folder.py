@@ -53,6 +53,9 @@ PREVIEW_AZIMUTHS = (35.0, 215.0)
 PREVIEW_ELEVATION = 25.0
 # How far from the object's bounding box a hand may be and still be published (metres).
 MAX_REACH_M = 1.0
+# The contact picture colours vertices: a coarse object (a box of 12 triangles) is drawn split
+# into edges of at most this share of its size, so that the colours show where the contact is.
+CONTACT_EDGE_SHARE = 1 / 80
 
 
 @dataclass(frozen=True)
@@ -151,11 +154,15 @@ def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str]
 def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = (480, 360)) -> np.ndarray | None:
     """The object coloured by the first sample's contact map, from two views (a heat map; a
     two-hand pair's by hand, right red and left blue); None without maps."""
+    import trimesh
+
     from exporters.looks import hand_contacts, object_colors
 
-    contacts = hand_contacts(obj, grasps)
-    if not contacts:
+    if not any(g.maps is not None for g in grasps):
         return None
+    edge_m = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) * CONTACT_EDGE_SHARE
+    obj = ObjectMesh(obj.name, *trimesh.remesh.subdivide_to_size(obj.vertices, obj.faces, edge_m, max_iter=12))
+    contacts = hand_contacts(obj, grasps)
     pair = len(contacts) == 2
     colours = object_colors(obj, grasps) if pair else render.heat_colors(next(iter(contacts.values())))
     scene = render.Scene([render.RenderMesh(obj.vertices, obj.faces, colors=colours)])
