@@ -353,3 +353,33 @@ def test_the_app_generates_two_hand_pairs_edits_either_hand_and_exports_them(two
         np.testing.assert_allclose(records[1]["trans"], app.samples[1].partner.trans, atol=1e-9)
     finally:
         app.close()
+
+
+def test_pair_support_is_high_for_hands_that_press_together_or_carry_from_below():
+    """Two patches of a box's surface: opposite faces and both under it hold, one face alone
+    or two adjacent faces do not, and a hand with little contact counts for little."""
+    from cgen_tool.contact.pair_solver import FULL_CONTACT_POINTS, pair_support
+
+    box = trimesh.creation.box((0.3, 0.2, 0.2))
+    points, faces = trimesh.sample.sample_surface_even(box, 3000, seed=0)
+    normals = box.face_normals[faces]
+
+    def maps(right_face, left_face, left_weight=1.0):
+        contact, part = np.zeros(len(points)), np.zeros(len(points), int)
+        for (axis, sign), label, weight, shift in ((right_face, 0, 1.0, -0.07), (left_face, 16, left_weight, 0.07)):
+            centre = np.zeros(3)
+            centre[(axis + 1) % 3] = shift                # on one face, the hands side by side
+            on = np.isclose(normals[:, axis], sign)
+            on &= np.linalg.norm(np.delete(points - centre, axis, 1), axis=1) < 0.05   # a patch on the face
+            contact[on], part[on] = weight, label + 1
+        return ContactMaps(points, normals, contact, part, np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+
+    assert pair_support(maps((0, 1), (0, -1))) == pytest.approx(1.0)      # palms on the two ends
+    assert pair_support(maps((1, -1), (1, -1))) == pytest.approx(1.0)     # both under it
+    assert pair_support(maps((0, 1), (0, 1))) == 0.0                      # both on one end
+    assert pair_support(maps((0, 1), (2, 1))) == pytest.approx(0.0, abs=1e-9)   # two faces at a right angle
+    few = maps((0, 1), (0, -1), left_weight=0.0)
+    assert pair_support(few) == 0.0                                       # the left hand does not touch
+    weak = maps((0, 1), (0, -1), left_weight=0.1)
+    share = np.clip(split_pair_maps(weak)[1].contact, 0, 1).sum() / FULL_CONTACT_POINTS
+    assert 0.0 < share < 1.0 and pair_support(weak) == pytest.approx(share)

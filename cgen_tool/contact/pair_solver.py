@@ -27,6 +27,8 @@ from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.objects.sdf import ObjectSDF
 
 PAIR_PARTS = 2 * NUM_JOINTS
+# Contact-weighted points of a hand's map (of 2048 on the object) from which it counts as touching in full.
+FULL_CONTACT_POINTS = 20.0
 
 
 def split_pair_maps(maps: ContactMaps) -> tuple[ContactMaps, ContactMaps]:
@@ -42,6 +44,28 @@ def split_pair_maps(maps: ContactMaps) -> tuple[ContactMaps, ContactMaps]:
                         maps.direction),
             ContactMaps(maps.points, maps.normals, np.where(right, 0.0, contact),
                         np.where(right, 0, part - NUM_JOINTS), np.asarray(maps.direction) @ MIRROR))
+
+
+def pair_support(maps: ContactMaps, up: tuple[float, float, float] = (0.0, 1.0, 0.0)) -> float:
+    """How well a two-hand map's contacts could hold the object with both hands static, 0 to 1,
+    from each hand's contact-weighted mean surface normal: 1 where the hands press against
+    each other (opposed normals) or both carry it from below (normals pointing down), 0 where
+    they press the same way; scaled down where a hand touches at fewer than
+    :data:`FULL_CONTACT_POINTS` points (0 below one). A two-contact stand-in for force
+    closure, cheap enough to rank maps before any hand is solved."""
+    mean_normals, touching = [], []
+    for one in split_pair_maps(maps):
+        weight = np.clip(np.asarray(one.contact, np.float64), 0.0, 1.0)
+        if weight.sum() < 1.0:
+            return 0.0
+        mean = weight @ np.asarray(one.normals, np.float64)
+        mean_normals.append(mean / max(float(np.linalg.norm(mean)), 1e-9))
+        touching.append(min(1.0, float(weight.sum()) / FULL_CONTACT_POINTS))
+    right, left = mean_normals
+    down = -np.asarray(up, np.float64)
+    squeeze = max(0.0, -float(right @ left))
+    carry = max(0.0, float(right @ down)) * max(0.0, float(left @ down))
+    return max(squeeze, carry) * min(touching)
 
 
 def mirrored_pose(posed: HandPose) -> HandPose:

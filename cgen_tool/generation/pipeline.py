@@ -45,9 +45,9 @@ SIDES = ("right", "left", "either", "two")   # either: one-hand samples, sides a
 MAPS_A_WORKER = 8
 # Maps drawn per map kept for a "grasp here" region: those with the most contact inside are kept.
 REGION_OVERSAMPLE = 3
-# Two-hand maps drawn per pair solved: those whose weaker hand has the most contact are solved
-# (a map that barely touches with one hand gives a hand that floats and a pair that drops).
-PAIR_OVERSAMPLE = 2
+# Two-hand maps drawn per pair solved: those whose hands would hold best are solved
+# (pair_solver.pair_support; a map whose hands press the same way gives a pair that drops).
+PAIR_OVERSAMPLE = 3
 REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
 # Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
 MIN_TWO_HAND_SIZE_M = 0.15
@@ -220,7 +220,7 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     order) with one ``sample`` number, from a two-hand model's maps, both hands solved at
     once and the pairs that hold best with both hands static kept, spread (``request.side``
     is not read)."""
-    from cgen_tool.contact.pair_solver import PAIR_PARTS, PairSolver, split_pair_maps
+    from cgen_tool.contact.pair_solver import PAIR_PARTS, PairSolver, pair_support
     from cgen_tool.generation.selection import keep_holding_pairs
 
     on_step = on_step or (lambda what: None)
@@ -245,10 +245,10 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     on_step("sampling contact maps")
     drawn = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32),
                         n * PAIR_OVERSAMPLE, request.seed, request.lock)
-    # a pair needs both hands touching: a sample that gives one hand no contact is no pair
-    weaker = np.array([min(np.clip(one.contact, 0, 1).sum() for one in split_pair_maps(m)) for m in drawn])
-    strongest = [i for i in np.argsort(-weaker, kind="stable")[:n] if weaker[i] >= 1.0]
-    maps = [drawn[i] for i in sorted(strongest)]
+    # a pair needs both hands touching (a map that gives one hand no contact has no support)
+    # and holding: its hands pressing against each other or carrying from below
+    support = np.array([pair_support(m) for m in drawn])
+    maps = [drawn[i] for i in sorted(i for i in np.argsort(-support, kind="stable")[:n] if support[i] > 0.0)]
     if not maps:
         raise CgenError(f"{where}: none of the model's {n} samples puts both hands on the object; raise --candidates")
     on_step(f"solving {len(maps)} pairs of hands")
