@@ -45,6 +45,15 @@ SPREAD_WEIGHT_PER_CM = 0.5
 # cm of hold score one cm³ of the two hands inside each other costs: a pair whose hands pass
 # through each other is worse than one that lets the object move a centimetre.
 HAND_HAND_WEIGHT_CM = 2.0
+# The spread over two-hand pairs, per cm of pair_features (126 values: both hands and where
+# one is from the other, so pairs lie about three times as far apart as one hand's grasps).
+# On the 60 candidates of a held-out bar, 20 kept: 0.5 kept pairs dropping 2.56 cm on average
+# (55 % held), 0.2 1.18 cm (80 %), 0.1 1.03 cm (85 %) with pairs 60 cm apart against 67 at 0.5,
+# 0.05 0.53 cm (95 %) but only 48 cm apart.
+PAIR_SPREAD_WEIGHT_PER_CM = 0.1
+# cm of hold score for each hand of a pair that does not touch the object (within 2 mm):
+# such a hand holds nothing, whatever the drop test says of the other.
+NOT_TOUCHING_CM = 5.0
 
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
@@ -125,13 +134,14 @@ def _pair_measures(drop: physics.DropTest,
 
 
 def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: int,
-                       hand_for: Callable[[str], HandModel], spread_weight: float = SPREAD_WEIGHT_PER_CM,
+                       hand_for: Callable[[str], HandModel], spread_weight: float = PAIR_SPREAD_WEIGHT_PER_CM,
                        processes: int | None = None) -> list[tuple[Grasp, Grasp]]:
     """``keep`` two-hand pairs that hold ``obj`` and differ, in their original order.
 
     A pair is held when the object stays in the drop test with both hands static; its score
-    adds both hands' penetration into the object (cm³, weighed as for one hand) and the two
-    hands' shared volume (:data:`HAND_HAND_WEIGHT_CM` a cm³). The choice spreads over pairs
+    adds both hands' penetration into the object (cm³, weighed as for one hand), the two
+    hands' shared volume (:data:`HAND_HAND_WEIGHT_CM` a cm³) and :data:`NOT_TOUCHING_CM` for a
+    hand that does not touch the object. The choice spreads over pairs
     as told apart by :func:`~cgen_tool.measure.metrics.pair_features` (the left hand's pose
     and its place from the right one count). Both hands of a kept pair carry the pair's
     ``sim_displacement_cm``, ``hand_hand_volume_cm3`` and ``hand_hand_depth_mm``, and their
@@ -152,6 +162,8 @@ def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: 
             grasp.scores.update(sim_displacement_cm=moved, penetration_volume_cm3=float(volume),
                                 hand_hand_volume_cm3=shared, hand_hand_depth_mm=depth)
             total += PENETRATION_WEIGHT_CM * volume
+            if metrics.contact_distance(v, obj.vertices, obj.faces) > metrics.CONTACT_TOLERANCE_M:
+                total += NOT_TOUCHING_CM
         scores.append(total)
     chosen = np.arange(len(pairs))
     if keep < len(pairs):
