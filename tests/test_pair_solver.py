@@ -243,8 +243,8 @@ def test_generation_gives_pairs_of_one_sample_and_refuses_what_two_hands_cannot_
         generate_pairs(ObjectMesh("ball", ball.vertices, ball.faces), model, pair_solver.solver, request)
 
 
-def test_generate_side_two_writes_pairs_and_says_when_there_is_no_two_hand_model(two_hand_model, tmp_path,
-                                                                               monkeypatch, capsys):
+def test_generate_side_two_writes_pairs_with_the_shipped_model_and_refuses_a_small_object(two_hand_model, tmp_path,
+                                                                                        monkeypatch, capsys):
     import json
 
     from cli_run import assert_one_line_error, run_cli
@@ -261,9 +261,18 @@ def test_generate_side_two_writes_pairs_and_says_when_there_is_no_two_hand_model
     assert [(r["side"], r["sample"]) for r in records] == [("right", 0), ("left", 0)]
     assert "wrote 2 grasps" in out and "(1 two-hand pair)" in out
     code, out, err = run_cli(monkeypatch, capsys, "generate", str(crate_file), "--units", "m", "--side", "two",
+                             "-n", "1", "--candidates", "1", "--preset", "fast", "--no-previews",
+                             "--out", str(tmp_path / "shipped"))
+    assert code == 0, err
+    document = json.loads((tmp_path / "shipped" / "crate" / "grasps.json").read_text())
+    assert document["extra"]["provenance"]["model"]["file"] == "contactgen_two.pt"   # the shipped two-hand model
+    assert [r["side"] for r in document["grasps"]] == ["right", "left"]
+    ball_file = tmp_path / "ball.obj"
+    trimesh.creation.icosphere(3, 0.04).export(ball_file)
+    code, out, err = run_cli(monkeypatch, capsys, "generate", str(ball_file), "--units", "m", "--side", "two",
                              "--out", str(tmp_path / "none"))
-    assert_one_line_error(code, err, "contactgen_two.pt: --side two needs a two-hand model")
-    assert not (tmp_path / "none").exists()
+    assert_one_line_error(code, err, "too small for two hands")
+    assert "--side either" in err and not (tmp_path / "none").exists()
 
 
 def test_a_results_folder_numbers_a_pair_as_one_sample(setting, tmp_path):

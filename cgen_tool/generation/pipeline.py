@@ -37,7 +37,7 @@ from cgen_tool.generation.selection import holds_region, keep_holding, rescore
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
-TWO_HAND_MODEL = "contactgen_two.pt"    # the two-hand model, once one is shipped
+TWO_HAND_MODEL = "contactgen_two.pt"    # the two-hand model (32 part labels)
 POINTS = 2048
 SIDES = ("right", "left", "either", "two")   # either: one-hand samples, sides alternating; two: pairs
 # Fewer maps than this to a worker and the fork costs more than it saves: each worker pays
@@ -68,15 +68,6 @@ class GenerateRequest:
 def default_model_path(side: str = "right") -> Path:
     """The shipped model for ``side``: the one-hand model, or for ``two`` the two-hand one."""
     return model_dir() / (TWO_HAND_MODEL if side == "two" else DEFAULT_MODEL)
-
-
-def two_hand_model_path() -> Path:
-    """The shipped two-hand model, or a one-line error saying how to make one while none is."""
-    path = default_model_path("two")
-    if not path.exists():
-        raise CgenError(f"{path}: --side two needs a two-hand model and none is shipped yet; train one "
-                        "(synth --hands two, maps, train) and pass it with --model")
-    return path
 
 
 def model_record(path: Path | None = None) -> dict[str, str]:

@@ -87,7 +87,7 @@ class RequestParams:
     samples: int = param(20, "Grasps per object.", flags=("-n", "--samples"), minimum=1, maximum=1000)
     side: str = param("right", "Which hand: right, left, either (one-hand samples, right and left alternating; "
                                "'both' is its old name), or two (a right and a left hand holding the object "
-                               "together; needs a two-hand model).", choices=("right", "left", "either", "two", "both"))
+                               "together; the shipped two-hand model unless --model says otherwise).", choices=("right", "left", "either", "two", "both"))
     seed: int = seed_param("Seed of the samples.")
     lock: str | None = param(None, "Keep the first sample's contact (and part) code and vary the rest.",
                              choices=("contact", "contact+part"))
@@ -118,9 +118,9 @@ class RequestParams:
     def model_path(self) -> Path | None:
         """``--model``, or for ``--side two`` the shipped two-hand model (None: the one-hand one)."""
         if self.model is None and self.side == "two":
-            from cgen_tool.generation.pipeline import two_hand_model_path
+            from cgen_tool.generation.pipeline import default_model_path
 
-            return two_hand_model_path()
+            return default_model_path("two")
         return self.model
 
     def request(self) -> GenerateRequest:
