@@ -204,6 +204,15 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     return [g for g in in_order if g is not None]
 
 
+def check_two_hand_object(obj: ObjectMesh) -> None:
+    """A one-line error for an object too small for two hands, suggesting ``--side either``."""
+    size = float(np.ptp(np.asarray(obj.vertices), axis=0).max())
+    if size < MIN_TWO_HAND_SIZE_M:
+        raise CgenError(f"{obj.source or obj.name}: {size * 100:.0f} cm across is too small for two hands (at "
+                        f"least {MIN_TWO_HAND_SIZE_M * 100:.0f} cm); use --side either for one-hand grasps of both "
+                        "sides")
+
+
 def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
                    hand_for: Callable[[str], HandModel] | None = None,
                    on_step: Callable[[str], None] | None = None) -> list[Grasp]:
@@ -219,10 +228,7 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     if model.config.n_parts != PAIR_PARTS:
         raise CgenError(f"two-hand samples need a two-hand model ({PAIR_PARTS} part labels); this one has "
                         f"{model.config.n_parts} (one hand)")
-    size = float(np.ptp(np.asarray(obj.vertices), axis=0).max())
-    if size < MIN_TWO_HAND_SIZE_M:
-        raise CgenError(f"{where}: {size * 100:.0f} cm across is too small for two hands (at least "
-                        f"{MIN_TWO_HAND_SIZE_M * 100:.0f} cm); use --side either for one-hand grasps of both sides")
+    check_two_hand_object(obj)
     if request.region is not None:
         raise CgenError("a \"grasp here\" region is for one hand; two-hand samples take no --region")
     if request.samples < 1 or not request.candidates >= 1.0:

@@ -197,10 +197,12 @@ def generate_into(out_dir: Path, name: str, mesh: ObjectMesh, note: str, params:
     from cgen_tool.core.atomic import ensure_writable_dir
     from cgen_tool.core.lock import output_lock
     from cgen_tool.core.types import sample_groups
-    from cgen_tool.generation.pipeline import Generator, generation_steps
+    from cgen_tool.generation.pipeline import Generator, check_two_hand_object, generation_steps
     from cgen_tool.results.folder import check_replaceable, write_object_results
 
     options = params.export_options()
+    if params.side == "two":
+        check_two_hand_object(mesh)      # refused at the door, before the bar
     generate = Generator.load(params.model_path())
     out = ensure_writable_dir(out_dir)
     with output_lock(out / name, inside=False, wait=params.wait, on_wait=ctx.warn):
