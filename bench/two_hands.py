@@ -30,26 +30,22 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 import trimesh
-from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parents[1]
 
 from cgen_tool.app.operators.demo import DEMO_OBJECT  # noqa: E402
 from cgen_tool.core.paths import cache_dir  # noqa: E402
-from cgen_tool.core.types import sample_groups  # noqa: E402
+from cgen_tool.core.types import ObjectMesh, sample_groups  # noqa: E402
 from cgen_tool.evaluation import report as evaluation  # noqa: E402
 from cgen_tool.hand.model import HandModel, hands_by_side  # noqa: E402
 from cgen_tool.objects.library import build_object, library  # noqa: E402
 from cgen_tool.render import scene as render  # noqa: E402
-from cgen_tool.results.folder import GRASPS_FILE, OBJECT_COLOR, pair_cameras  # noqa: E402
+from cgen_tool.results.folder import GRASPS_FILE, sample_views  # noqa: E402
 from cgen_tool.synth import store as dataset  # noqa: E402
-from exporters.looks import OBJECT_GREY, PAIR_CONTACT  # noqa: E402
 from exporters.params import read_params  # noqa: E402
 
 TARGET_S = 60.0
-TOUCH_M = 0.003        # an object vertex this near a hand is drawn in that hand's contact colour
 # (label, eval key, bound, sense) of the issue's checks
 CHECKS = (("hand-hand shared volume, mean (cm³)", "hand_hand_volume", 0.2, "≤"),
           ("pairs with the deepest hand-hand vertex within 2 mm", "hand_hand_depth_2mm", 0.95, "≥"),
@@ -93,27 +89,13 @@ def pair_pictures(folder: Path, hand_for, per_object: int = 2, size=(300, 240)) 
     """Two views of each of the first pairs of one results folder, the object coloured where
     each hand touches it."""
     obj = trimesh.load(folder / "object.obj", process=False, force="mesh")
-    vertices, faces = trimesh.remesh.subdivide_to_size(obj.vertices, obj.faces, 0.01)
+    obj = ObjectMesh(folder.name, np.asarray(obj.vertices), np.asarray(obj.faces))
     grasps = read_params(folder / GRASPS_FILE)
     images, labels = [], []
     for k, group in enumerate(sample_groups(grasps)[:per_object]):
-        colours = np.tile(np.asarray(OBJECT_GREY), (len(vertices), 1))
-        meshes, wrists = [None], []
-        for i in group:
-            grasp = grasps[i]
-            hand = hand_for(grasp.side)
-            with torch.no_grad():
-                posed = hand.skin_grasp(grasp)
-            v = posed.vertices[0].double().numpy()
-            near = cKDTree(v).query(vertices)[0] < TOUCH_M
-            colours[near] = PAIR_CONTACT[grasp.side]
-            meshes.append(render.RenderMesh(v, hand.faces.numpy(), base_color=render.HAND_COLORS[grasp.side]))
-            wrists.append(posed.joint_positions[0, 0].numpy())
-        meshes[0] = render.RenderMesh(vertices, faces, colors=colours, base_color=OBJECT_COLOR)
-        scene = render.Scene(meshes)
-        for camera in pair_cameras(scene, np.stack(wrists)):
-            images.append(scene.render(camera, *size))
-            labels.append(f"{folder.name} #{k}")
+        views = sample_views(obj, [grasps[i] for i in group], hand_for, size, show_touch=True)
+        images += views
+        labels += [f"{folder.name} #{k}"] * len(views)
     return images, labels
 
 
@@ -123,9 +105,6 @@ def reference_figures(folder: Path, names: list[str], per_object: int) -> dict |
         return None
     items = [(name.replace("/", "_"), mesh, [g for pair in pairs for g in pair])
              for name, mesh, pairs in dataset.object_pairs(folder, per_object) if name in names]
-    for _, _, grasps in items:
-        for k in range(0, len(grasps), 2):
-            grasps[k].sample = grasps[k + 1].sample = k // 2
     if not items:
         return None
     return evaluation.evaluate_objects(items, simulate=True, cache=cache_dir() / "evaluation")
@@ -206,7 +185,7 @@ def main() -> None:
         print(f"wrote {args.sheet}")
         if args.report:
             args.report.write_text("\n".join(["# Two hands on one object: generated pairs", "", *lines, "",
-                                              f"![generated pairs]({os.path.relpath(args.sheet, args.report.parent)})",
+                                              f"![generated pairs]({os.path.relpath(args.sheet.resolve(), args.report.resolve().parent)})",
                                               ""]))
             print(f"wrote {args.report}")
 

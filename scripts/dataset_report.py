@@ -39,6 +39,7 @@ from cgen_tool.synth import store as dataset
 from cgen_tool.evaluation import report as evaluation
 from cgen_tool.core.hand_layout import POSE_DIM
 from cgen_tool.hand.model import HandModel  # noqa: E402
+from cgen_tool.results.folder import sample_views  # noqa: E402
 from cgen_tool.core.paths import cache_dir  # noqa: E402
 from cgen_tool.core.rotations import axis_angle_to_matrix  # noqa: E402
 
@@ -92,22 +93,6 @@ def grasp_views(hand: HandModel, mesh, params: np.ndarray, size=(320, 260)) -> l
     return [scene.render(c, *size) for c in render.clearest_views(scene, candidates, mesh=0)]
 
 
-def pair_views(hands: dict[str, HandModel], mesh, params: np.ndarray, size=(320, 260)) -> list[np.ndarray]:
-    """A two-hand pair (one params row: the right hand's values, then the left's) from the
-    body's side, a little above and from below (:func:`cgen_tool.results.folder.pair_cameras`)."""
-    from cgen_tool.results.folder import pair_cameras
-
-    half = len(params) // 2
-    meshes, wrists = [render.RenderMesh(mesh.vertices, mesh.faces, base_color=OBJECT)], []
-    for side, values in (("right", params[:half]), ("left", params[half:])):
-        hp = posed(hands[side], values)
-        meshes.append(render.RenderMesh(hp.vertices[0].numpy(), hands[side].faces.numpy(),
-                                        base_color=render.HAND_COLORS[side]))
-        wrists.append(hp.joint_positions[0, 0].numpy())
-    scene = render.Scene(meshes)
-    return [scene.render(camera, *size) for camera in pair_cameras(scene, np.stack(wrists))]
-
-
 def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[str]:
     """Render ``n`` random accepted grasps (or pairs) of the dataset; returns their captions."""
     hand = HandModel.builtin("right")
@@ -126,8 +111,11 @@ def contact_sheet(folder: Path, out: Path, n: int = 16, seed: int = 0) -> list[s
         if name not in meshes:
             meshes[name] = dataset.build_mesh(spec)
         obj = dataset.read_object(folder / dataset.file_name(name))
-        views = pair_views(hands, meshes[name], obj["params"][k]) if two else grasp_views(hand, meshes[name],
-                                                                                            obj["params"][k])
+        if two:
+            views = sample_views(meshes[name], dataset.row_grasps(obj["params"][k], hand.shape_dim), hands.get,
+                                 size=(320, 260))
+        else:
+            views = grasp_views(hand, meshes[name], obj["params"][k])
         images += views
         labels += [f"{name} #{k}", template]
     render.write_png(out, render.contact_sheet(images, columns=8, labels=labels))

@@ -178,6 +178,9 @@ def test_a_two_hand_dataset_stores_pairs_and_comes_back_from_its_checkpoint(tmp_
 
     (name, mesh, pairs), = dataset.object_pairs(out)
     assert name == "crate" and [(r.side, left.side) for r, left in pairs] == [("right", "left")]
+    assert pairs[0][0].sample == pairs[0][1].sample == 0   # one sample: the evaluation's pairing
+    with pytest.raises(CgenError, match="not 57 or 114"):
+        dataset.row_grasps(stored["params"][0, :-1], 6)
     np.testing.assert_allclose(np.concatenate([pairs[0][0].pose, pairs[0][1].trans]),
                                np.concatenate([stored["params"][0, :48], stored["params"][0, -3:]]), rtol=1e-6)
     figures = evaluate_pairs(mesh, pairs, hands_by_side(HandModel.builtin("right")))

@@ -99,15 +99,65 @@ def check_options(options: ExportOptions) -> None:
         load_exporter(name)
 
 
-def sample_meshes(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[render.RenderMesh]:
-    """The object and the hands of one sample (one, or a two-hand pair: each in its side's tone)."""
-    meshes = [render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR)]
-    for grasp in grasps:
-        hand = hand_for(grasp.side)
-        colour = render.SKIN_COLOR if len(grasps) == 1 else render.HAND_COLORS[grasp.side]
-        meshes.append(render.RenderMesh(hand.skin_grasp(grasp).vertices[0].numpy(), hand.faces.numpy(),
-                                        base_color=colour))
-    return meshes
+def sample_meshes(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                  show_touch: bool = False) -> list[render.RenderMesh]:
+    """The object and the hands of one sample (one, or a two-hand pair: each in its side's tone).
+
+    With ``show_touch`` the object is drawn finely subdivided and coloured where each hand
+    touches it (fading out at the metrics' 2 mm, :func:`cgen_tool.measure.touch.touch_weights`;
+    red, or a pair's right red and left blue): the solved contact, where :func:`contact_image`
+    shows the predicted one."""
+    from cgen_tool.measure.touch import touch_weights
+    from exporters.looks import CONTACT_RED, OBJECT_GREY, PAIR_CONTACT
+
+    hands = [(grasp.side, hand_for(grasp.side)) for grasp in grasps]
+    vertices = [hand.skin_grasp(grasp).vertices[0].numpy() for grasp, (_, hand) in zip(grasps, hands)]
+    meshes = [render.RenderMesh(v, hand.faces.numpy(),
+                                base_color=render.SKIN_COLOR if len(grasps) == 1 else render.HAND_COLORS[side])
+              for v, (side, hand) in zip(vertices, hands)]
+    if not show_touch:
+        return [render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR)] + meshes
+    fine = _subdivided(obj)
+    colours = np.tile(np.asarray(OBJECT_GREY), (len(fine.vertices), 1))
+    for v, (side, hand) in zip(vertices, hands):
+        touch = touch_weights(np.asarray(fine.vertices, np.float64), np.asarray(v, np.float64), hand.faces.numpy())
+        tone = np.array(CONTACT_RED if len(grasps) == 1 else PAIR_CONTACT[side])
+        colours = (1.0 - touch[:, None]) * colours + touch[:, None] * tone
+    return [render.RenderMesh(fine.vertices, fine.faces, colors=colours, base_color=OBJECT_COLOR)] + meshes
+
+
+def _subdivided(obj: ObjectMesh) -> ObjectMesh:
+    """``obj`` with no edge longer than :data:`CONTACT_EDGE_SHARE` of its size, so that colour
+    painted on its vertices shows on coarse meshes (a 12-triangle box) too."""
+    import trimesh
+
+    edge_m = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) * CONTACT_EDGE_SHARE
+    return ObjectMesh(obj.name, *trimesh.remesh.subdivide_to_size(obj.vertices, obj.faces, edge_m, max_iter=12))
+
+
+def sample_views(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                 size: tuple[int, int] = (320, 240), show_touch: bool = False) -> list[np.ndarray]:
+    """Pictures of one sample: a hand from opposite sides (:func:`preview_cameras`), a two-hand
+    pair from the body's side (:func:`pair_cameras`). With ``show_touch`` (as for
+    :func:`sample_meshes`) the object follows alone, seen from each hand's side, so that the
+    contact the hands cover shows: three pictures of a hand, four of a pair."""
+    meshes = sample_meshes(obj, grasps, hand_for, show_touch)
+    scene = render.Scene(meshes)
+    if len(grasps) == 2:
+        wrists = np.stack([hand_for(g.side).skin_grasp(g).joint_positions[0, 0].numpy() for g in grasps])
+        cameras = pair_cameras(scene, wrists)
+    else:
+        cameras = preview_cameras(scene, hand_mesh=1)
+    views = [scene.render(camera, *size) for camera in cameras]
+    if show_touch:
+        alone = render.Scene(meshes[:1])
+        centre = alone.bounding_sphere()[0]
+        for hand in meshes[1:]:
+            towards = np.mean(hand.vertices, axis=0) - centre
+            towards = towards / max(float(np.linalg.norm(towards)), 1e-9)
+            azimuth, elevation = np.degrees(np.arctan2(towards[0], towards[2])), np.degrees(np.arcsin(towards[1]))
+            views.append(alone.render(render.framing_camera(alone, azimuth, elevation), *size))
+    return views
 
 
 def preview_cameras(scene: render.Scene, hand_mesh: int) -> list[render.Camera]:
@@ -139,29 +189,20 @@ def preview_sheet(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str]
     images, labels = [], []
     for k, group in enumerate(sample_groups(grasps)):
         members = [grasps[i] for i in group]
-        scene = render.Scene(sample_meshes(obj, members, hand_for))
-        if len(members) == 2:
-            wrists = np.stack([hand_for(g.side).skin_grasp(g).joint_positions[0, 0].numpy() for g in members])
-            cameras = pair_cameras(scene, wrists)
-        else:
-            cameras = preview_cameras(scene, hand_mesh=1)
-        for camera in cameras:
-            images.append(scene.render(camera, *size))
-            labels.append(f"sample {k} ({' and '.join(g.side for g in members)})")
+        views = sample_views(obj, members, hand_for, size)
+        images += views
+        labels += [f"sample {k} ({' and '.join(g.side for g in members)})"] * len(views)
     return render.contact_sheet(images, columns=4, labels=labels)
 
 
 def contact_image(obj: ObjectMesh, grasps: list[Grasp], size: tuple[int, int] = (480, 360)) -> np.ndarray | None:
     """The object coloured by the first sample's contact map, from two views (a heat map; a
     two-hand pair's by hand, right red and left blue); None without maps."""
-    import trimesh
-
     from exporters.looks import hand_contacts, object_colors
 
     if not any(g.maps is not None for g in grasps):
         return None
-    edge_m = float(np.ptp(np.asarray(obj.vertices), axis=0).max()) * CONTACT_EDGE_SHARE
-    obj = ObjectMesh(obj.name, *trimesh.remesh.subdivide_to_size(obj.vertices, obj.faces, edge_m, max_iter=12))
+    obj = _subdivided(obj)
     contacts = hand_contacts(obj, grasps)
     pair = len(contacts) == 2
     colours = object_colors(obj, grasps) if pair else render.heat_colors(next(iter(contacts.values())))

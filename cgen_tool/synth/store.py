@@ -232,45 +232,47 @@ def read_grasp_arrays(path: Path) -> tuple[list["Grasp"], dict[str, np.ndarray]]
         return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans")}
 
 
-def object_pairs(out_dir: Path, per_object: int | None = None
-                 ) -> Iterator[tuple[str, ObjectMesh, list[tuple[Grasp, Grasp]]]]:
-    """``(name, ObjectMesh, [(right Grasp, left Grasp)])`` per finished object of a two-hand
-    dataset (``synth --hands two``): the object rebuilt from its spec and its first ``per_object`` pairs."""
+def row_grasps(row: np.ndarray, shape_dim: int, sample: int | None = None) -> list[Grasp]:
+    """The grasps of one stored params row (:func:`params_width`): a right hand, or a two-hand
+    pair's right then left hand (a row twice as wide), both numbered ``sample``."""
     from cgen_tool.core.types import Grasp
     from cgen_tool.core.hand_layout import POSE_DIM
 
+    row = np.asarray(row, dtype=np.float64)
+    width, s = POSE_DIM + shape_dim + 3, POSE_DIM + shape_dim
+    if len(row) not in (width, 2 * width):
+        raise CgenError(f"a stored grasp row has {len(row)} values, not {width} or {2 * width}")
+    return [Grasp(side, p[:POSE_DIM], p[POSE_DIM:s], p[s:], sample=sample)
+            for side, p in zip(("right", "left"), (row[:width], row[width:]) if len(row) > width else (row,))]
+
+
+def _dataset_settings(out_dir: Path, two: bool) -> dict[str, Any]:
+    """The settings of a finished dataset of one-hand grasps or (``two``) two-hand pairs."""
     manifest = read_manifest(out_dir)
     if manifest is None:
         raise CgenError(f"{out_dir}: no {MANIFEST}; not a synthesis folder")
-    if manifest["settings"].get("side") != "two":
-        raise CgenError(f"{out_dir}: a one-hand dataset; this reads two-hand pairs")
-    width = params_width(manifest["settings"]) // 2
-    s = POSE_DIM + manifest["settings"]["shape_dim"]
+    if (manifest["settings"].get("side") == "two") != two:
+        raise CgenError(f"{out_dir}: a {'one' if two else 'two'}-hand dataset; this reads "
+                        f"{'two-hand pairs' if two else 'one-hand grasps'}")
+    return manifest["settings"]
 
-    def grasp(side: str, p: np.ndarray) -> Grasp:
-        return Grasp(side, p[:POSE_DIM], p[POSE_DIM:s], p[s:])
 
+def object_pairs(out_dir: Path, per_object: int | None = None
+                 ) -> Iterator[tuple[str, ObjectMesh, list[tuple[Grasp, Grasp]]]]:
+    """``(name, ObjectMesh, [(right Grasp, left Grasp)])`` per finished object of a two-hand
+    dataset (``synth --hands two``): the object rebuilt from its spec and its first
+    ``per_object`` pairs, each pair's two grasps numbered as its sample."""
+    shape_dim = _dataset_settings(out_dir, two=True)["shape_dim"]
     for obj in iter_objects(out_dir):
-        params = obj["params"][:per_object].astype(np.float64)
-        pairs = [(grasp("right", p[:width]), grasp("left", p[width:])) for p in params]
+        pairs = [tuple(row_grasps(row, shape_dim, k)) for k, row in enumerate(obj["params"][:per_object])]
         yield obj["name"], build_mesh(obj["spec"]), pairs
 
 
 def object_grasps(out_dir: Path, per_object: int | None = None) -> Iterator[tuple[str, ObjectMesh, list[Grasp]]]:
     """``(name, ObjectMesh, [Grasp])`` per finished object, for :mod:`cgen_tool.evaluation.report`:
     the object rebuilt from its spec and its first ``per_object`` grasps (right hands)."""
-    from cgen_tool.core.types import Grasp
-    from cgen_tool.core.hand_layout import POSE_DIM
-
-    manifest = read_manifest(out_dir)
-    if manifest is None:
-        raise CgenError(f"{out_dir}: no {MANIFEST}; not a synthesis folder")
-    if manifest["settings"].get("side") == "two":
-        raise CgenError(f"{out_dir}: a two-hand dataset; this reads one-hand grasps")
-    s = POSE_DIM + manifest["settings"]["shape_dim"]
+    shape_dim = _dataset_settings(out_dir, two=False)["shape_dim"]
     for obj in iter_objects(out_dir):
-        params = obj["params"][:per_object].astype(np.float64)
-        grasps = [Grasp("right", p[:POSE_DIM], p[POSE_DIM:s], p[s:]) for p in params]
-        yield obj["name"], build_mesh(obj["spec"]), grasps
+        yield obj["name"], build_mesh(obj["spec"]), [row_grasps(row, shape_dim)[0] for row in obj["params"][:per_object]]
 
 
