@@ -219,3 +219,31 @@ def test_previews_turn_away_from_an_object_hiding_the_hand():
     centre, _ = scene.bounding_sphere()
     first, second = (np.subtract(c.eye, centre) / np.linalg.norm(np.subtract(c.eye, centre)) for c in cameras)
     assert first @ second < math.cos(math.radians(50))           # still two different sides
+
+
+def test_sample_views_show_where_each_hand_touches():
+    from cgen_tool.core.types import Grasp, ObjectMesh
+    from cgen_tool.hand.model import hands_by_side
+    from cgen_tool.results.folder import sample_views
+    from exporters.looks import PAIR_CONTACT
+
+    hand = HandModel.builtin("right")
+    hand_for = hands_by_side(hand)
+
+    def grasp(side: str, trans=(0.0, 0.0, 0.0)) -> Grasp:
+        return Grasp(side, np.zeros(48), hand.asset.shape_space.default.copy(), np.array(trans), sample=0)
+
+    def share(image: np.ndarray, tone) -> float:
+        return float(np.mean(np.all(np.abs(image.astype(int) - 255 * np.array(tone)) < 60, axis=-1)))
+
+    box = trimesh.creation.box((0.1, 0.03, 0.1))   # through the palms of both hands at rest
+    obj = ObjectMesh("box", np.asarray(box.vertices), np.asarray(box.faces))
+    pair = [grasp("right"), grasp("left")]
+    assert len(sample_views(obj, pair, hand_for, (160, 120))) == 2
+    views = sample_views(obj, pair, hand_for, (160, 120), show_touch=True)
+    assert len(views) == 4                          # and the object alone from each hand's side
+    alone = views[2:]
+    assert max(share(v, PAIR_CONTACT["right"]) for v in alone) > 0.001
+    assert max(share(v, PAIR_CONTACT["left"]) for v in alone) > 0.01
+    away = sample_views(obj, [grasp("right", (0.5, 0.0, 0.0))], hand_for, (160, 120), show_touch=True)
+    assert len(away) == 3 and share(away[2], PAIR_CONTACT["right"]) == 0.0
