@@ -29,19 +29,19 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 
 from cgen_tool.app.operators.demo import DEMO_OBJECT  # noqa: E402
 from cgen_tool.core.paths import cache_dir  # noqa: E402
-from cgen_tool.core.types import ObjectMesh, sample_groups  # noqa: E402
+from cgen_tool.core.types import sample_groups  # noqa: E402
+from cgen_tool.objects.loading import load_object  # noqa: E402
 from cgen_tool.evaluation import report as evaluation  # noqa: E402
 from cgen_tool.hand.model import HandModel, hands_by_side  # noqa: E402
 from cgen_tool.objects.library import build_object, library  # noqa: E402
 from cgen_tool.render import scene as render  # noqa: E402
-from cgen_tool.results.folder import GRASPS_FILE, sample_views  # noqa: E402
+from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE, sample_views  # noqa: E402
 from cgen_tool.synth import store as dataset  # noqa: E402
 from exporters.params import read_params  # noqa: E402
 
@@ -88,8 +88,7 @@ def write_objects(folder: Path, n: int) -> list[Path]:
 def pair_pictures(folder: Path, hand_for, per_object: int = 2, size=(300, 240)) -> tuple[list, list]:
     """Two views of each of the first pairs of one results folder, the object coloured where
     each hand touches it."""
-    obj = trimesh.load(folder / "object.obj", process=False, force="mesh")
-    obj = ObjectMesh(folder.name, np.asarray(obj.vertices), np.asarray(obj.faces))
+    obj = load_object(folder / OBJECT_FILE, units="m").mesh
     grasps = read_params(folder / GRASPS_FILE)
     images, labels = [], []
     for k, group in enumerate(sample_groups(grasps)[:per_object]):

@@ -40,7 +40,7 @@ from cgen_tool.render import scene as render
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
-from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.model import HandModel, HandPose
 
 OBJECT_FILE = "object.obj"
 GRASPS_FILE = "grasps.json"
@@ -100,28 +100,29 @@ def check_options(options: ExportOptions) -> None:
 
 
 def sample_meshes(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
-                  show_touch: bool = False) -> list[render.RenderMesh]:
+                  show_touch: bool = False, posed: list[HandPose] | None = None) -> list[render.RenderMesh]:
     """The object and the hands of one sample (one, or a two-hand pair: each in its side's tone).
 
     With ``show_touch`` the object is drawn finely subdivided and coloured where each hand
     touches it (fading out at the metrics' 2 mm, :func:`cgen_tool.measure.touch.touch_weights`;
     red, or a pair's right red and left blue): the solved contact, where :func:`contact_image`
-    shows the predicted one."""
+    shows the predicted one. ``posed``: the grasps' skinned hands, when the caller has them."""
     from cgen_tool.measure.touch import touch_weights
     from exporters.looks import CONTACT_RED, OBJECT_GREY, PAIR_CONTACT
 
-    hands = [(grasp.side, hand_for(grasp.side)) for grasp in grasps]
-    vertices = [hand.skin_grasp(grasp).vertices[0].numpy() for grasp, (_, hand) in zip(grasps, hands)]
-    meshes = [render.RenderMesh(v, hand.faces.numpy(),
-                                base_color=render.SKIN_COLOR if len(grasps) == 1 else render.HAND_COLORS[side])
-              for v, (side, hand) in zip(vertices, hands)]
+    posed = posed or [hand_for(g.side).skin_grasp(g) for g in grasps]
+    vertices = [p.vertices[0].numpy() for p in posed]
+    meshes = [render.RenderMesh(v, hand_for(g.side).faces.numpy(),
+                                base_color=render.SKIN_COLOR if len(grasps) == 1 else render.HAND_COLORS[g.side])
+              for v, g in zip(vertices, grasps)]
     if not show_touch:
         return [render.RenderMesh(obj.vertices, obj.faces, base_color=OBJECT_COLOR)] + meshes
     fine = _subdivided(obj)
     colours = np.tile(np.asarray(OBJECT_GREY), (len(fine.vertices), 1))
-    for v, (side, hand) in zip(vertices, hands):
-        touch = touch_weights(np.asarray(fine.vertices, np.float64), np.asarray(v, np.float64), hand.faces.numpy())
-        tone = np.array(CONTACT_RED if len(grasps) == 1 else PAIR_CONTACT[side])
+    for v, g in zip(vertices, grasps):
+        touch = touch_weights(np.asarray(fine.vertices, np.float64), np.asarray(v, np.float64),
+                              hand_for(g.side).faces.numpy())
+        tone = np.array(CONTACT_RED if len(grasps) == 1 else PAIR_CONTACT[g.side])
         colours = (1.0 - touch[:, None]) * colours + touch[:, None] * tone
     return [render.RenderMesh(fine.vertices, fine.faces, colors=colours, base_color=OBJECT_COLOR)] + meshes
 
@@ -141,11 +142,11 @@ def sample_views(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str],
     pair from the body's side (:func:`pair_cameras`). With ``show_touch`` (as for
     :func:`sample_meshes`) the object follows alone, seen from each hand's side, so that the
     contact the hands cover shows: three pictures of a hand, four of a pair."""
-    meshes = sample_meshes(obj, grasps, hand_for, show_touch)
+    posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
+    meshes = sample_meshes(obj, grasps, hand_for, show_touch, posed)
     scene = render.Scene(meshes)
     if len(grasps) == 2:
-        wrists = np.stack([hand_for(g.side).skin_grasp(g).joint_positions[0, 0].numpy() for g in grasps])
-        cameras = pair_cameras(scene, wrists)
+        cameras = pair_cameras(scene, np.stack([p.joint_positions[0, 0].numpy() for p in posed]))
     else:
         cameras = preview_cameras(scene, hand_mesh=1)
     views = [scene.render(camera, *size) for camera in cameras]
