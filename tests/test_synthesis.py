@@ -338,12 +338,13 @@ def test_grasp_arrays_read_back_what_was_written_and_nothing_when_absent(tmp_pat
     from cgen_tool.core.types import Grasp
 
     rng = np.random.default_rng(3)
-    grasps = [Grasp("right", rng.normal(size=48), rng.normal(size=10), rng.normal(size=3)) for _ in range(4)]
+    grasps = [Grasp(side, rng.normal(size=48), rng.normal(size=10), rng.normal(size=3), sample=sample)
+              for side, sample in (("right", None), ("left", None), ("right", 0), ("left", 0))]   # then a pair
     path = tmp_path / "mug.npz"
     assert dataset.read_grasp_arrays(path) is None
     dataset.write_grasp_arrays(path, grasps, seconds=2.5)
     back, extra = dataset.read_grasp_arrays(path)
-    assert [g.side for g in back] == ["right"] * 4
+    assert [(g.side, g.sample) for g in back] == [("right", None), ("left", None), ("right", 0), ("left", 0)]
     for a, b in zip(grasps, back):
         np.testing.assert_array_equal(a.pose, b.pose)
         np.testing.assert_array_equal(a.shape, b.shape)

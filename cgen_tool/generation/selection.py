@@ -133,20 +133,16 @@ def _pair_measures(drop: physics.DropTest,
     return float(moved), between.volume_cm3, between.depth_mm
 
 
-def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: int,
-                       hand_for: Callable[[str], HandModel], spread_weight: float = PAIR_SPREAD_WEIGHT_PER_CM,
-                       processes: int | None = None) -> list[tuple[Grasp, Grasp]]:
-    """``keep`` two-hand pairs that hold ``obj`` and differ, in their original order.
+def pair_hold_scores(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], posed: list[tuple[HandPose, HandPose]],
+                     hand_for: Callable[[str], HandModel], processes: int | None = None) -> np.ndarray:
+    """``[K]`` hold score of two-hand pairs given both hands ``posed``, lower is better.
 
     A pair is held when the object stays in the drop test with both hands static; its score
     adds both hands' penetration into the object (cm³, weighed as for one hand), the two
     hands' shared volume (:data:`HAND_HAND_WEIGHT_CM` a cm³) and :data:`NOT_TOUCHING_CM` for a
-    hand that does not touch the object. The choice spreads over pairs
-    as told apart by :func:`~cgen_tool.measure.metrics.pair_features` (the left hand's pose
-    and its place from the right one count). Both hands of a kept pair carry the pair's
-    ``sim_displacement_cm``, ``hand_hand_volume_cm3`` and ``hand_hand_depth_mm``, and their
-    own ``penetration_volume_cm3`` and grasp type."""
-    posed = [tuple(hand_for(g.side).skin_grasp(g) for g in pair) for pair in pairs]
+    hand that does not touch the object. Both hands of a pair get the pair's
+    ``sim_displacement_cm``, ``hand_hand_volume_cm3`` and ``hand_hand_depth_mm`` scores, and their
+    own ``penetration_volume_cm3``."""
     meshes = [tuple((p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy())
                     for g, p in zip(pair, hands)) for pair, hands in zip(pairs, posed)]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
@@ -165,10 +161,26 @@ def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: 
             if metrics.contact_distance(v, obj.vertices, obj.faces) > metrics.CONTACT_TOLERANCE_M:
                 total += NOT_TOUCHING_CM
         scores.append(total)
+    return np.array(scores)
+
+
+def pair_spread_features(posed: list[tuple[HandPose, HandPose]]) -> np.ndarray:
+    """``[K, 126]`` what the spread over pairs tells them apart by: both hands' keypoints and
+    where one hand is from the other (:func:`~cgen_tool.measure.metrics.pair_features`)."""
+    return metrics.pair_features(*(np.stack([p[k].keypoints[0].numpy() for p in posed]) for k in (0, 1)))
+
+
+def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: int,
+                       hand_for: Callable[[str], HandModel], spread_weight: float = PAIR_SPREAD_WEIGHT_PER_CM,
+                       processes: int | None = None) -> list[tuple[Grasp, Grasp]]:
+    """``keep`` two-hand pairs that hold ``obj`` (:func:`pair_hold_scores`) and differ
+    (:func:`spread_choice` over :func:`pair_spread_features`), in their original order; both
+    hands of a kept pair carry its hold scores and their own grasp type."""
+    posed = [tuple(hand_for(g.side).skin_grasp(g) for g in pair) for pair in pairs]
+    scores = pair_hold_scores(obj, pairs, posed, hand_for, processes)
     chosen = np.arange(len(pairs))
     if keep < len(pairs):
-        features = metrics.pair_features(*(np.stack([p[k].keypoints[0].numpy() for p in posed]) for k in (0, 1)))
-        chosen = np.sort(spread_choice(np.array(scores), features, keep, spread_weight))
+        chosen = np.sort(spread_choice(scores, pair_spread_features(posed), keep, spread_weight))
     for i in chosen:
         score_grasp_types(obj, list(pairs[i]), list(posed[i]), hand_for)
     return [pairs[i] for i in chosen]

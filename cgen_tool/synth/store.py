@@ -213,23 +213,29 @@ def iter_objects(out_dir: Path) -> Iterator[dict[str, Any]]:
 
 
 def write_grasp_arrays(path: Path, grasps: list["Grasp"], **extra: float) -> None:
-    """Right-hand grasps as ``pose``, ``shape`` and ``trans`` arrays (and ``extra`` values)
-    in one ``.npz``, whole or not at all: how generated grasps are kept between runs."""
+    """Grasps as ``pose``, ``shape``, ``trans``, ``side`` and ``sample`` (-1: a sample alone)
+    arrays (and ``extra`` values) in one ``.npz``, whole or not at all: how generated grasps,
+    one-hand or two-hand pairs, are kept between runs."""
     with atomic_write(path) as handle:
         np.savez(handle, pose=np.stack([g.pose for g in grasps]), shape=np.stack([g.shape for g in grasps]),
-                 trans=np.stack([g.trans for g in grasps]), **extra)
+                 trans=np.stack([g.trans for g in grasps]), side=np.array([g.side for g in grasps]),
+                 sample=np.array([-1 if g.sample is None else g.sample for g in grasps]), **extra)
 
 
 def read_grasp_arrays(path: Path) -> tuple[list["Grasp"], dict[str, np.ndarray]] | None:
     """The grasps :func:`write_grasp_arrays` stored at ``path`` and its extra values, or
-    None when nothing is stored there."""
+    None when nothing is stored there. (Files from before sides were stored hold right hands.)"""
     from cgen_tool.core.types import Grasp
 
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
-        grasps = [Grasp("right", p, s, t) for p, s, t in zip(data["pose"], data["shape"], data["trans"])]
-        return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans")}
+        n = len(data["pose"])
+        sides = data["side"] if "side" in data.files else np.full(n, "right")
+        samples = data["sample"] if "sample" in data.files else np.full(n, -1)
+        grasps = [Grasp(str(side), p, s, t, sample=None if k < 0 else int(k))
+                  for p, s, t, side, k in zip(data["pose"], data["shape"], data["trans"], sides, samples)]
+        return grasps, {k: data[k] for k in data.files if k not in ("pose", "shape", "trans", "side", "sample")}
 
 
 def row_grasps(row: np.ndarray, shape_dim: int, sample: int | None = None) -> list[Grasp]:
