@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from cgen_tool.learn.cvae import CVAEConfig
 from cgen_tool.core.errors import CgenError
 from cgen_tool.app.cli import cli
-from cgen_tool.learn.training import (MapsCache, MapsDataset, export_model, kl_weight, load_checkpoint, load_model,
+from cgen_tool.learn.training import (MapsCache, MapsDataset, encode_latent_bank, export_model, kl_weight, load_checkpoint, load_model,
                                 random_rotations, synthetic_cache, train)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -210,6 +210,42 @@ def test_export_and_load_round_trip(tmp_path, trained_dir, cache):
     assert (tmp_path / "half.pt").stat().st_size < path.stat().st_size
     c = half.sample(obj, 4, generator=torch.Generator().manual_seed(0))
     assert float((c[0] - a[0]).abs().max()) < 0.05
+
+
+def test_a_latent_bank_is_stored_with_the_model_and_sampled_from(tmp_path, trained_dir, cache):
+    """With the training maps' posterior codes in the file, samples decode those codes (plus
+    their posterior noise), not the prior's; the same seed gives the same samples."""
+    from cgen_tool.learn.cvae import CODES
+
+    model = load_model(trained_dir / "best.pt")
+    bank = encode_latent_bank(model, cache)
+    assert bank.mean.shape == (len(cache.indices("train")), len(CODES), model.config.latent)
+    assert bool((bank.std > 0).all()) and bool(torch.isfinite(bank.mean).all())
+    banked = load_model(export_model(trained_dir / "best.pt", tmp_path / "banked.pt", latent_bank=bank))
+    torch.testing.assert_close(banked.latent_bank.mean, bank.mean, atol=2e-3, rtol=2e-3)   # kept in float16
+    assert load_model(export_model(trained_dir / "best.pt", tmp_path / "plain.pt")).latent_bank is None
+    obj = MapsDataset(cache, "val", augment=False).batch(np.array([0])).obj[0]
+    *maps, latents = banked.sample(obj, 64, generator=torch.Generator().manual_seed(0))
+    mean, std = banked.latent_bank.mean, banked.latent_bank.std
+    for i, code in enumerate(CODES):   # each code within a few posterior stds of one bank row, the same row for all three
+        gap = ((latents[code][:, None] - mean[None, :, i]) / std[None, :, i]).abs().amax(-1)   # [64, K]
+        if i == 0:
+            rows = gap.argmin(1)
+        assert bool((gap[torch.arange(64), rows] < 6.0).all())
+    prior = model.sample(obj, 64, generator=torch.Generator().manual_seed(0))[3]
+    assert not torch.allclose(prior["contact"], latents["contact"])
+    again = banked.sample(obj, 64, generator=torch.Generator().manual_seed(0))
+    assert all(torch.equal(a, b) for a, b in zip(maps, again[:3]))
+    shared = banked.sample(obj, 8, generator=torch.Generator().manual_seed(1), lock="contact")[3]
+    assert torch.equal(shared["contact"], shared["contact"][:1].expand(8, -1))
+    assert not torch.equal(shared["part"], shared["part"][:1].expand(8, -1))
+    payload = torch.load(tmp_path / "banked.pt", weights_only=True)
+    for name, stored in {"short.pt": {"mean": torch.zeros(3, 3, 5), "std": torch.ones(3, 3, 5)},
+                         "nan.pt": {"mean": torch.full_like(bank.mean, float("nan")), "std": bank.std},
+                         "junk.pt": {"mean": "zeros"}}.items():
+        torch.save({**payload, "latent_bank": stored}, tmp_path / name)
+        with pytest.raises(CgenError, match=f"{name}: bad latent bank"):
+            load_model(tmp_path / name)
 
 
 def test_bad_model_files_are_one_line_errors(tmp_path, trained_dir):

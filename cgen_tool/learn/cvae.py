@@ -63,6 +63,34 @@ LOCKS = (None, "contact", "contact+part")
 
 
 @dataclass(frozen=True)
+class LatentBank:
+    """The posterior codes of a model's training maps (``mean``, ``std`` ``[K, 3, L]``, codes in
+    :data:`CODES` order): drawing a row and its noise samples the aggregate posterior, the
+    codes the decoders were trained on, where the N(0, I) prior may fall in its holes. A
+    two-hand model's prior samples mix the hands' labels over one blob of contact
+    (docs/architecture.md, "Two hands"); codes from the bank give each hand its own place.
+
+    >>> bank = LatentBank(torch.zeros(2, 3, 4), torch.ones(2, 3, 4))
+    >>> bank.draw(5, torch.Generator().manual_seed(0)).shape
+    torch.Size([5, 3, 4])
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.mean.ndim != 3 or self.mean.shape[1] != len(CODES) or self.std.shape != self.mean.shape:
+            raise ValueError(f"a latent bank holds mean and std [K, {len(CODES)}, L], got "
+                             f"{tuple(self.mean.shape)} and {tuple(self.std.shape)}")
+
+    def draw(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[n, 3, L]`` codes: each a random row's mean plus its std times unit noise."""
+        rows = torch.randint(len(self.mean), (n,), generator=generator)
+        noise = torch.randn(n, *self.mean.shape[1:], generator=generator, dtype=self.mean.dtype)
+        return self.mean[rows] + self.std[rows] * noise
+
+
+@dataclass(frozen=True)
 class CVAEConfig:
     """Widths and loss weights of :class:`ContactGenCVAE` (all plain values, saved with checkpoints).
 
@@ -209,6 +237,7 @@ class ContactGenCVAE(nn.Module):
         self.dec_contact = PointDecoder(f, 0, 0, z, cfg.decoder_widths, 1)          # G_c(z_c; O)
         self.dec_part = PointDecoder(f, 1, 0, z, cfg.decoder_widths, cfg.n_parts)   # G_p(z_p; C, O)
         self.dec_direction = PointDecoder(f, 0, e, z, cfg.decoder_widths, 3)        # G_d(z_d; P, O)
+        self.latent_bank: LatentBank | None = None   # what :meth:`sample` draws codes from, if not the prior
 
     # ------------------------------------------------------------------ pieces
 
@@ -313,7 +342,8 @@ class ContactGenCVAE(nn.Module):
     @torch.no_grad()
     def sample(self, obj: torch.Tensor, n: int, generator: torch.Generator | None = None,
                lock: str | None = None, locked_latents: dict[str, torch.Tensor] | None = None):
-        """Draw ``n`` representations for one object from the prior N(0, I).
+        """Draw ``n`` representations for one object from the prior N(0, I), or from
+        :attr:`latent_bank` where the model has one (all of a sample's fresh codes from one row).
 
         ``obj [N, 6]`` or ``[1, N, 6]``. ``lock``: ``None`` (every code fresh for every
         sample), ``"contact"`` (one contact code shared by all samples, part and direction
@@ -330,18 +360,25 @@ class ContactGenCVAE(nn.Module):
         p = next(self.parameters())
         size = self.config.latent
         locked = {None: (), "contact": ("contact",), "contact+part": ("contact", "part")}[lock]
+        bank = self.latent_bank
+        if bank is not None:    # one row for all of a sample's fresh codes, one for the shared ones
+            drawn, shared = (bank.draw(k, generator).to(dtype=p.dtype, device=p.device) for k in (n, 1))
         latents = {}
-        for code in CODES:
+        for i, code in enumerate(CODES):
             if code in locked:
                 given = (locked_latents or {}).get(code)
-                if given is None:
-                    z = torch.randn(1, size, generator=generator, dtype=p.dtype, device=p.device)
-                else:
+                if given is not None:
                     z = torch.as_tensor(given, dtype=p.dtype, device=p.device).reshape(-1, size)
                     if z.shape[0] not in (1, n):
                         raise ValueError(f"locked {code} latent has {z.shape[0]} rows, need 1 or {n}")
                     z = z[:1]     # one shared code: the first sample's when n rows are given
+                elif bank is not None:
+                    z = shared[:, i]
+                else:
+                    z = torch.randn(1, size, generator=generator, dtype=p.dtype, device=p.device)
                 latents[code] = z.expand(n, size).clone()
+            elif bank is not None:
+                latents[code] = drawn[:, i].clone()
             else:
                 latents[code] = torch.randn(n, size, generator=generator, dtype=p.dtype, device=p.device)
         contact, part, direction = self.decode(obj.to(p.dtype), latents)

@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
-from cgen_tool.learn.cvae import ContactGenCVAE, CVAEConfig, N_PARTS, parameter_count, two_hand_model
+from cgen_tool.learn.cvae import CODES, ContactGenCVAE, CVAEConfig, LatentBank, N_PARTS, parameter_count, two_hand_model
 from cgen_tool.core.errors import CgenError, one_line
 
 KEYS = ("points", "normals", "contact", "part", "direction", "object_id", "split")
@@ -351,9 +351,11 @@ def _build_model(config_dict, state_dict, where: Path) -> ContactGenCVAE:
     return model
 
 
-def export_model(checkpoint: str | os.PathLike | dict, path: str | os.PathLike, half: bool = False) -> Path:
+def export_model(checkpoint: str | os.PathLike | dict, path: str | os.PathLike, half: bool = False,
+                 latent_bank: LatentBank | None = None) -> Path:
     """Write a small inference-only model file: the weights (float32, or float16 with
-    ``half``), the config and metadata (epoch, validation loss, parameter count, ...).
+    ``half``), the config and metadata (epoch, validation loss, parameter count, ...), and
+    the ``latent_bank`` to sample from (:func:`encode_latent_bank`, in float16) where given.
     ``checkpoint`` is a training checkpoint file or its loaded dict."""
     source = "" if isinstance(checkpoint, dict) else str(checkpoint)
     ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
@@ -371,6 +373,9 @@ def export_model(checkpoint: str | os.PathLike | dict, path: str | os.PathLike, 
                      "torch": str(torch.__version__), "source": source,
                      "created": datetime.now(timezone.utc).isoformat(timespec="seconds")},
     }
+    if latent_bank is not None:
+        payload["latent_bank"] = {"mean": latent_bank.mean.half().clone(), "std": latent_bank.std.half().clone()}
+        _read_bank(payload["latent_bank"], model.config.latent, Path(source or "checkpoint"))
     path = Path(path)
     _save(payload, path)
     return path
@@ -394,7 +399,38 @@ def load_model(path: str | os.PathLike) -> ContactGenCVAE:
         raise CgenError(f"{path}: not a cgen-tool CVAE model file (bad weights)")
     model = _build_model(data["config"], state, path)
     model.metadata = meta
+    if data.get("latent_bank") is not None:
+        model.latent_bank = _read_bank(data["latent_bank"], model.config.latent, path)
     return model.eval()
+
+
+def _read_bank(stored, latent: int, where: Path) -> LatentBank:
+    try:
+        bank = LatentBank(stored["mean"].float(), stored["std"].float())
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        raise CgenError(f"{where}: bad latent bank ({one_line(exc)})") from None
+    if bank.mean.shape[2] != latent or not (torch.isfinite(bank.mean).all() and torch.isfinite(bank.std).all()):
+        raise CgenError(f"{where}: bad latent bank (codes of {bank.mean.shape[2]} values, or not finite; "
+                        f"the model's are {latent})")
+    return bank
+
+
+@torch.no_grad()
+def encode_latent_bank(model: ContactGenCVAE, cache: MapsCache, split: str = "train",
+                       batch: int = 32) -> LatentBank:
+    """The posterior codes of every ``split`` map of ``cache`` (all its points, unrotated):
+    what :meth:`ContactGenCVAE.sample` draws from once :func:`export_model` stores them."""
+    data = MapsDataset(cache, split, augment=False)
+    if len(data) == 0:
+        raise CgenError(f"{cache.source or 'maps cache'}: no {split} maps to encode")
+    model.eval()
+    means, stds = [], []
+    for start in range(0, len(data), batch):
+        b = data.batch(np.arange(start, min(start + batch, len(data))))
+        post = model.encode(model.features(b.obj), b.contact, b.part, b.direction)
+        means.append(torch.stack([post[k][0] for k in CODES], 1))
+        stds.append(torch.stack([(0.5 * post[k][1]).exp() for k in CODES], 1))
+    return LatentBank(torch.cat(means), torch.cat(stds))
 
 
 # --------------------------------------------------------------------------- training

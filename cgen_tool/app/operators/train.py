@@ -29,6 +29,9 @@ class TrainParams:
                                     "model/contactgen_cpu.pt on hand-on-hand data; a one-hand model on two-hand maps "
                                     "starts both hands from it.")
     export: Path | None = param(None, "At the end, also write an inference model file from best.pt.")
+    latent_bank: bool = param(False, "With --export: store the posterior codes of the training maps in the model "
+                                     "file, so that sampling draws from them rather than from the N(0, I) prior "
+                                     "(the two-hand model's prior samples mix the two hands).", is_flag=True)
     threads: int | None = param(None, "CPU threads for torch [default: all cores; 1 is steadier on a busy "
                                       "machine].", minimum=1)
     progress: bool = param(True, "Show a progress bar.")
@@ -39,8 +42,12 @@ class TrainParams:
 @operator("train", TrainParams)
 def train(params: TrainParams, ctx: Context) -> dict[str, Any]:
     """Train the ContactGen CVAE on a maps cache, resuming from OUT/last.pt."""
-    from cgen_tool.learn.training import PRESETS, export_model, train as train_model
+    from cgen_tool.core.errors import CgenError
+    from cgen_tool.learn.training import (PRESETS, MapsCache, encode_latent_bank, export_model, load_model,
+                                          train as train_model)
 
+    if params.latent_bank and params.export is None:
+        raise CgenError("--latent-bank stores codes in the exported model file: give --export too")
     config = PRESETS[params.model]() if params.model else None
     result = train_model(params.data, params.out, config, params.epochs, params.batch_size, params.lr, params.seed,
                          params.resume, kl_warmup_epochs=params.kl_warmup, n_points=params.points,
@@ -49,6 +56,8 @@ def train(params: TrainParams, ctx: Context) -> dict[str, Any]:
     ctx.log(f"trained {result['epoch']} epochs; checkpoints in {params.out} "
             f"(best validation loss {result['best_val']:.4g})")
     if params.export is not None:
-        written = export_model(result["best"] or result["last"], params.export)
-        ctx.log(f"wrote {written}")
+        chosen = result["best"] or result["last"]
+        bank = encode_latent_bank(load_model(chosen), MapsCache.load(params.data)) if params.latent_bank else None
+        written = export_model(chosen, params.export, latent_bank=bank)
+        ctx.log(f"wrote {written}" + (f" with the codes of {len(bank.mean)} training maps" if bank else ""))
     return result
