@@ -278,6 +278,15 @@ def test_train_command(tmp_path, cache_file):
     assert second.exit_code == 0, second.output
     assert "resuming" in second.output and "epoch 2/2" in second.output
     assert load_model(tmp_path / "model.pt").metadata["epoch"] >= 1
+    assert load_model(tmp_path / "model.pt").latent_bank is None
+    banked = runner.invoke(cli, ["train", *args, "--epochs", "2", "--export", str(tmp_path / "banked.pt"),
+                                 "--latent-bank"])     # a finished run: nothing trained, the same weights exported
+    assert banked.exit_code == 0, banked.output
+    trains = len(MapsCache.load(cache_file).indices("train"))
+    assert f"with the codes of {trains} training maps" in banked.output
+    assert len(load_model(tmp_path / "banked.pt").latent_bank.mean) == trains
+    alone = runner.invoke(cli, ["train", *args, "--epochs", "2", "--latent-bank"])
+    assert isinstance(alone.exception, CgenError) and "give --export too" in str(alone.exception)
     missing = runner.invoke(cli, ["train", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x")])
     assert isinstance(missing.exception, CgenError) and "not found" in str(missing.exception)
 
