@@ -159,20 +159,22 @@ def main() -> None:
     rows["synthesised"] = {args.seeds[0]: [(name, mesh, reference) for name, s, mesh, _, _, _, reference in pools
                                            if s == args.seeds[0]]}
 
-    keys = (("penetration_volume_right", "contact_right", "simulation_displacement", "pair_entropy_pooled",
-             "pair_cluster_size_pooled") if two else
-            ("penetration_volume", "contact", "simulation_displacement", "entropy_pooled", "cluster_size_pooled"))
+    def figures_of(o: dict[str, float]) -> list[float]:
+        """Penetration, contact, drop, pooled entropy and cluster size; a pair's both hands averaged."""
+        if two:
+            return [(o["penetration_volume_right"] + o["penetration_volume_left"]) / 2,
+                    (o["contact_right"] + o["contact_left"]) / 2, o["simulation_displacement"],
+                    o["pair_entropy_pooled"], o["pair_cluster_size_pooled"]]
+        return [o[k] for k in ("penetration_volume", "contact", "simulation_displacement", "entropy_pooled",
+                               "cluster_size_pooled")]
+
     print(f"{'choice':>18} {'pen cm³':>8} {'contact':>8} {'sim cm':>7} {'entropy':>8} {'range':>13} {'cluster cm':>11}")
     displacements = {}
     for label, by_seed in rows.items():
         figures, per_object = [], collections.defaultdict(list)
         for items in by_seed.values():
             summary = evaluation.evaluate_objects(items, workers=args.workers, cache=cache_dir() / "evaluation")
-            o = summary["overall"]
-            if two:   # both hands' penetration and contact
-                o["penetration_volume_right"] = (o["penetration_volume_right"] + o["penetration_volume_left"]) / 2
-                o["contact_right"] = (o["contact_right"] + o["contact_left"]) / 2
-            figures.append([o[k] for k in keys])
+            figures.append(figures_of(summary["overall"]))
             for name, _, _ in items:   # an object with no grasps has no figure
                 per_object[name].append(summary.get(name, {}).get("simulation_displacement", np.nan))
         pen, contact, sim, entropy, cluster = np.mean(figures, axis=0)
