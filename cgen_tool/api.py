@@ -66,19 +66,21 @@ class GenerateResult:
 def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: str = "right", seed: int = 0,
              preset: str = "balanced", candidates: float = 3.0, lock: str | None = None,
              model: str | os.PathLike | None = None, units: str | None = None,
-             up: str | None = None, region: str | None = None) -> GenerateResult:
+             up: str | None = None, region: str | None = None, hold_test: bool = False) -> GenerateResult:
     """Grasps on ``object`` (a file or an :class:`ObjectMesh`), as ``cgen-tool generate``
     makes them: ``samples`` of them, ``side`` right, left, either or two (pairs: a two-hand
-    model, given as ``model`` until one is shipped), reproducible by ``seed``;
+    model, the shipped one unless ``model`` names another), reproducible by ``seed``;
     ``up`` the file's up axis, ``region`` "grasp here" (``ball:X,Y,Z,R`` or
-    ``box:X0,Y0,Z0,X1,Y1,Z1`` in the file's units and axes)."""
+    ``box:X0,Y0,Z0,X1,Y1,Z1`` in the file's units and axes); ``hold_test`` scores each sample's
+    six-direction hold (``hold_directions``, about 4 s a sample)."""
     from cgen_tool.app.operators.generate import GenerateParams
     from cgen_tool.app.registry import check
     from cgen_tool.generation.pipeline import Generator
 
     params = GenerateParams(object=Path("<memory>") if isinstance(object, ObjectMesh) else Path(object),
                             samples=samples, side=side, seed=seed, preset=preset, candidates=candidates,
-                            lock=lock, model=Path(model) if model else None, units=units, up=up, region=region)
+                            lock=lock, model=Path(model) if model else None, units=units, up=up, region=region,
+                            hold_test=hold_test)
     check(params)
     mesh = object if isinstance(object, ObjectMesh) else load_object(object, units, up)
     generator = Generator.load(params.model_path())

@@ -231,7 +231,7 @@ def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
 
 def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(monkeypatch, capsys, tmp_path,
                                                                               tiny_model):
-    """Per-sample stages, animated GLBs, the lift and a naming preset through the CLI; the
+    """Per-sample stages, animated GLBs, the lift, a naming preset and the hold test through the CLI; the
     centimetre preset's Blender warning; provenance in grasps.json and the stage; and not one
     byte of any output naming a folder of this machine."""
     assets = tmp_path / "my assets"
@@ -242,7 +242,7 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
     code, _, err = run_cli(monkeypatch, capsys, "generate", str(obj), "--model", str(tiny_model), "-n", "2",
                            "--side", "both", "--preset", "fast", "--candidates", "1", "--no-previews", "--seed", "5",
                            "--export-preset", "maya", "--joint-names", "mixamo", "--lift-frames", "6",
-                           "--sample-stages", "--gltf", "--out", str(out))
+                           "--sample-stages", "--gltf", "--hold-test", "--out", str(out))
     assert code == 0, err
     assert "import it into Blender with Scale 0.01" in err
     assert "--side both is now called --side either" in err      # the old name still works, and says so
@@ -256,9 +256,11 @@ def test_artist_outputs_record_how_they_were_made_and_no_path_of_this_machine(mo
         scores = record["scores"]
         assert {"thumb_opposition", "fingers_in_contact", "palm_contact", "open_palm"} <= set(scores)
         assert scores["open_palm"] in (0.0, 1.0) and 0 <= scores["fingers_in_contact"] <= 4
+        assert scores["hold_directions"] in range(7) and scores["held_down"] in (0.0, 1.0)   # --hold-test
     provenance = extra["provenance"]
     assert provenance["model"]["file"] == tiny_model.name and len(provenance["model"]["sha256"]) == 64
     assert provenance["seed"] == 5 and provenance["settings"]["side"] == "either" and extra["source"] == "can.ply"
+    assert provenance["settings"]["hold_test"] is True
     stage = Usd.Stage.Open(str(folder / "stage.usda"))
     recorded = stage.GetRootLayer().customLayerData["cgen"]
     assert recorded["model"]["sha256"] == provenance["model"]["sha256"] and recorded["export"]["jointNames"] == "mixamo"

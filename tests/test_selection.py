@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from cgen_tool.generation import selection
@@ -102,3 +105,32 @@ def test_the_spread_choice_is_greedy_on_score_less_distance():
     assert list(selection.spread_choice(scores, features, 2, 0.0)) == [3, 0]
     assert list(selection.spread_choice(scores, features, 2, 0.5)) == [3, 2]       # 2 - 5 beats 1 - 0.05
     assert list(selection.spread_choice(scores, features, 3, 0.5)) == [3, 2, 1]
+
+
+class PlateHand:
+    """A 10 x 10 cm plate, 4 mm thick, standing in for a hand: ``skin_grasp`` puts its centre
+    at the grasp's translation (pybullet, which the hold test runs, is real)."""
+
+    def __init__(self):
+        self.plate = trimesh.creation.box((0.1, 0.004, 0.1))
+        self.faces = torch.as_tensor(np.asarray(self.plate.faces))
+
+    def skin_grasp(self, grasp: Grasp) -> SimpleNamespace:
+        return SimpleNamespace(vertices=torch.as_tensor(np.asarray(self.plate.vertices) + grasp.trans)[None])
+
+
+def test_the_hold_test_scores_a_pair_with_both_hands_together():
+    """A 3 cm cube between a plate under it and one over it: alone, each holds it only where
+    gravity presses the cube onto it (-y, +y); the two as one pair clamp it, held every way."""
+    cube = trimesh.creation.box((0.03, 0.03, 0.03))
+    obj = ObjectMesh("cube", np.asarray(cube.vertices), np.asarray(cube.faces))
+    plates = PlateHand()
+
+    def under_and_over(pair: bool) -> list[Grasp]:
+        return [Grasp(side, np.zeros(48), np.zeros(10), np.array([0.0, y, 0.0]), sample=0 if pair else k)
+                for k, (side, y) in enumerate((("right", -0.017), ("left", 0.017)))]
+
+    apart = selection.score_holds(obj, under_and_over(pair=False), lambda side: plates, processes=2)
+    assert [(g.scores["hold_directions"], g.scores["held_down"]) for g in apart] == [(1.0, 1.0), (1.0, 0.0)]
+    together = selection.score_holds(obj, under_and_over(pair=True), lambda side: plates)
+    assert [(g.scores["hold_directions"], g.scores["held_down"]) for g in together] == [(6.0, 1.0), (6.0, 1.0)]

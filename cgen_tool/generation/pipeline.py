@@ -33,7 +33,7 @@ from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
-from cgen_tool.generation.selection import holds_region, keep_holding, rescore
+from cgen_tool.generation.selection import holds_region, keep_holding, rescore, score_holds
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
@@ -63,6 +63,7 @@ class GenerateRequest:
     candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
     region: str | None = None   # "grasp here": ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 in the asset's units and axes
     object_depth_m: float | None = None   # the solver preset's depth into the object, changed (skin on skin: less)
+    hold_test: bool = False     # run the six-direction hold test on the kept grasps (scores, about 4 s each)
 
 
 def default_model_path(side: str = "right") -> Path:
@@ -140,7 +141,7 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
 def generation_steps(request: GenerateRequest) -> int:
     """How many times :func:`generate_grasps` calls its ``on_step`` without a region: sampling,
     then solving and choosing for each side (a region may add rounds of sampling and solving)."""
-    return 1 + 2 * (2 if request.side == "either" else 1)   # (two: sampling, solving the pairs, choosing)
+    return 1 + 2 * (2 if request.side == "either" else 1) + request.hold_test   # (two: sampling, solving, choosing)
 
 
 def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
@@ -152,8 +153,20 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     on_step = on_step or (lambda what: None)
     if request.side not in SIDES:
         raise CgenError(f"side must be one of {', '.join(SIDES)} (got '{request.side}')")
+    hand_for = hand_for or hands_by_side(solver.hand)
     if request.side == "two":
-        return generate_pairs(obj, model, solver, request, hand_for, on_step)
+        grasps = generate_pairs(obj, model, solver, request, hand_for, on_step)
+    else:
+        grasps = generate_one_hand(obj, model, solver, request, hand_for, on_step)
+    if request.hold_test:
+        on_step("testing the hold in six directions")
+        score_holds(obj, grasps, hand_for)
+    return grasps
+
+
+def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
+                      hand_for: Callable[[str], HandModel], on_step: Callable[[str], None]) -> list[Grasp]:
+    """One-hand samples (``request.side`` right, left or either) of :func:`generate_grasps`."""
     if request.samples < 1:
         raise CgenError(f"the number of samples must be at least 1 (got {request.samples})")
     if not request.candidates >= 1.0:
@@ -169,7 +182,6 @@ def generate_grasps(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolve
     solver_preset = load_solver_preset(request.preset)
     if request.object_depth_m is not None:
         solver_preset = dataclasses.replace(solver_preset, object_depth_m=request.object_depth_m)
-    hand_for = hand_for or hands_by_side(solver.hand)
     solved: dict[str, list[Grasp]] = {side: [] for side in set(sides)}
     # Without a region, one round. With one, rounds of fresh samples until every side has as
     # many grasps holding the region as it keeps, at most REGION_ROUNDS.
@@ -213,6 +225,16 @@ def check_two_hand_object(obj: ObjectMesh) -> None:
                         "sides")
 
 
+def choose_pair_maps(drawn: list[ContactMaps], n: int) -> list[ContactMaps]:
+    """The ``n`` of the ``drawn`` two-hand maps worth solving, in their drawn order: both hands
+    touching (a map that gives one hand no contact has no support) and holding, their hands
+    pressing against each other or carrying from below (:func:`pair_support`)."""
+    from cgen_tool.contact.pair_solver import pair_support
+
+    support = np.array([pair_support(m) for m in drawn])
+    return [drawn[i] for i in sorted(i for i in np.argsort(-support, kind="stable")[:n] if support[i] > 0.0)]
+
+
 def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
                    hand_for: Callable[[str], HandModel] | None = None,
                    on_step: Callable[[str], None] | None = None) -> list[Grasp]:
@@ -220,7 +242,7 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     order) with one ``sample`` number, from a two-hand model's maps, both hands solved at
     once and the pairs that hold best with both hands static kept, spread (``request.side``
     is not read)."""
-    from cgen_tool.contact.pair_solver import PAIR_PARTS, PairSolver, pair_support
+    from cgen_tool.contact.pair_solver import PAIR_PARTS, PairSolver
     from cgen_tool.generation.selection import keep_holding_pairs
 
     on_step = on_step or (lambda what: None)
@@ -242,10 +264,7 @@ def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver
     on_step("sampling contact maps")
     drawn = sample_maps(model, (points - centre).astype(np.float32), normals.astype(np.float32),
                         n * PAIR_OVERSAMPLE, request.seed, request.lock)
-    # a pair needs both hands touching (a map that gives one hand no contact has no support)
-    # and holding: its hands pressing against each other or carrying from below
-    support = np.array([pair_support(m) for m in drawn])
-    maps = [drawn[i] for i in sorted(i for i in np.argsort(-support, kind="stable")[:n] if support[i] > 0.0)]
+    maps = choose_pair_maps(drawn, n)
     if not maps:
         raise CgenError(f"{where}: none of the model's {n} samples puts both hands on the object; raise --candidates")
     on_step(f"solving {len(maps)} pairs of hands")

@@ -24,7 +24,7 @@ import numpy as np
 from cgen_tool.measure import metrics, physics
 from cgen_tool.hand.model import right_hand_keypoints
 from cgen_tool.core.forking import forked_map
-from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from cgen_tool.generation.region import FINGERS_IN_REGION, Region
 from cgen_tool.hand.model import HandModel, HandPose
 
@@ -207,6 +207,33 @@ def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose
                             fingers_in_contact=float(kind.fingers_in_contact),
                             palm_contact=float(kind.palm_contact), open_palm=float(kind.open_palm))
     return grasps
+
+
+def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
+                processes: int | None = None) -> list[Grasp]:
+    """The six-direction hold test (:func:`physics.hold_test`, 1 s of gravity along each of
+    ±x, ±y, ±z; -y is the object's down) of each sample, a pair's two hands together, into
+    its grasps' scores: ``hold_directions`` (0 to 6 held) and ``held_down`` (0 or 1). About
+    4 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
+    for ranking candidates."""
+    meshes = []
+    for group in sample_groups(grasps):
+        vertices, faces = [], []
+        for i in group:
+            hand = hand_for(grasps[i].side)
+            faces.append(hand.faces.numpy() + sum(len(v) for v in vertices))
+            vertices.append(hand.skin_grasp(grasps[i]).vertices[0].numpy().astype(np.float64))
+        meshes.append((np.concatenate(vertices), np.concatenate(faces)))
+    with physics.DropTest(obj.vertices, obj.faces) as drop:
+        tests = forked_map(_held, meshes, drop, processes)
+    for group, test in zip(sample_groups(grasps), tests):
+        for i in group:
+            grasps[i].scores.update(hold_directions=float(test.directions_held), held_down=float(test.held_down))
+    return grasps
+
+
+def _held(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> physics.HoldTest:
+    return physics.hold_test(drop, *hand)
 
 
 def holds_region(obj: ObjectMesh, grasp: Grasp, hand: HandModel, region: Region) -> bool:

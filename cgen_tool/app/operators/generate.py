@@ -104,6 +104,9 @@ class RequestParams:
     up: str | None = param(None, "The assets' up axis, stood up as the scene's +Y so that grasps hold against the "
                                  "object's own down [default: a USD stage's upAxis, else y].",
                            choices=UP_AXES)
+    hold_test: bool = param(False, "Also drop the object into each kept sample's static hands for 1 s with "
+                                   "gravity along each of +-x, +-y, +-z and record the directions held in "
+                                   "grasps.json (hold_directions, held_down; about 4 s a sample).", is_flag=True)
 
     def validate(self) -> None:
         if self.side == "both":
@@ -127,7 +130,8 @@ class RequestParams:
         from cgen_tool.generation.pipeline import GenerateRequest
 
         return GenerateRequest(samples=self.samples, side=self.side, seed=self.seed, lock=self.lock,
-                               preset=self.preset, candidates=self.candidates, region=self.region)
+                               preset=self.preset, candidates=self.candidates, region=self.region,
+                               hold_test=self.hold_test)
 
     def provenance(self) -> dict[str, Any]:
         """What the outputs record about how they were made (no path of this machine)."""
@@ -136,7 +140,7 @@ class RequestParams:
         return {"model": model_record(self.model_path()), "seed": self.seed,
                 "settings": {"samples": self.samples, "side": self.side, "lock": self.lock, "preset": self.preset,
                              "candidates": self.candidates, "units": self.units, "up": self.up,
-                             "region": self.region}}
+                             "region": self.region, "hold_test": self.hold_test}}
 
 
 @dataclass(kw_only=True)
