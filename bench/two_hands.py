@@ -15,6 +15,11 @@ diversity figures of the issue's checks, beside the synthesised pairs of the sam
 (``--reference``, a ``synth --hands two --objects two_val`` folder) where given. Writes a
 contact sheet of the first pairs of each object (the object coloured where each hand touches
 it: right red, left blue) and a Markdown report.
+
+With several ``--seeds`` the batch runs once per seed (a fresh set of candidates each). The
+pooled entropy and cluster size move from one set to the next by as much as the margins of
+their checks (the cluster size by several cm), so those checks take the mean over the seeds,
+and a table lists each seed's; every other figure is the first seed's.
 """
 
 from __future__ import annotations
@@ -109,6 +114,9 @@ def reference_figures(folder: Path, names: list[str], per_object: int) -> dict |
     return evaluation.evaluate_objects(items, simulate=True, cache=cache_dir() / "evaluation")
 
 
+DIVERSITY = ("pair_entropy_pooled", "pair_cluster_size_pooled")
+
+
 def check_lines(overall: dict, reference: dict | None) -> list[str]:
     lines = ["| check | generated | synthesised | target | met |", "|---|---:|---:|---:|---|"]
     rows = list(CHECKS) + [("cluster size, all pairs pooled (cm)", "pair_cluster_size_pooled",
@@ -135,6 +143,8 @@ def main() -> None:
     parser.add_argument("--sheet", type=Path, default=ROOT / "docs" / "images" / "two_hands.png")
     parser.add_argument("--report", type=Path, help="write the figures as Markdown here")
     parser.add_argument("--skip-speed", action="store_true", help="only the quality checks")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="candidate sets, one batch each; the diversity checks take their mean [0]")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="bench_two_hands_") as temp:
@@ -157,19 +167,31 @@ def main() -> None:
             print(speed, flush=True)
             lines += [speed, ""]
 
-        started = time.perf_counter()
-        cli("batch", str(root / "objects"), "--units", "m", "--side", "two", "-n", str(args.samples),
-            "--model", str(args.model), "--workers", str(args.workers), "--no-previews", "--out",
-            str(root / "results"))
-        batch_min = (time.perf_counter() - started) / 60
-        cli("eval", str(root / "results"), "--workers", str(args.workers))
-        summary = json.loads((root / "results" / "eval.json").read_text())
+        summaries, minutes = {}, {}
+        for seed in args.seeds:
+            results = root / ("results" if seed == args.seeds[0] else f"results_seed{seed}")
+            started = time.perf_counter()
+            cli("batch", str(root / "objects"), "--units", "m", "--side", "two", "-n", str(args.samples),
+                "--model", str(args.model), "--workers", str(args.workers), "--no-previews", "--seed", str(seed),
+                "--out", str(results))
+            minutes[seed] = (time.perf_counter() - started) / 60
+            cli("eval", str(results), "--workers", str(args.workers))
+            summaries[seed] = json.loads((results / "eval.json").read_text())
+        summary = summaries[args.seeds[0]]
+        overall = dict(summary["overall"])
+        overall.update({key: sum(s["overall"][key] for s in summaries.values()) / len(summaries) for key in DIVERSITY})
         names = [spec.name for spec in held_out(args.objects)]
         reference = reference_figures(args.reference, names, args.samples)
         n_pairs = sum(len(sample_groups(read_params(f / GRASPS_FILE)))
                       for f in sorted((root / "results").iterdir()) if (f / GRASPS_FILE).exists())
-        lines += [f"{n_pairs} generated pairs on {len(summary) - 1} held-out objects ({batch_min:.1f} min with "
-                  f"{args.workers} workers):", ""] + check_lines(summary["overall"], reference)
+        lines += [f"{n_pairs} generated pairs on {len(summary) - 1} held-out objects "
+                  f"({minutes[args.seeds[0]]:.1f} min with {args.workers} workers, seed {args.seeds[0]}):", ""]
+        lines += check_lines(overall, reference)
+        if len(args.seeds) > 1:
+            lines += ["", f"Entropy and cluster size above: the mean over {len(args.seeds)} candidate sets.", "",
+                      "| seed | entropy | cluster size (cm) |", "|---:|---:|---:|"]
+            lines += [f"| {seed} | {s['overall'][DIVERSITY[0]]:.3f} | {s['overall'][DIVERSITY[1]]:.2f} |"
+                      for seed, s in summaries.items()]
         lines += ["", *evaluation.markdown_table(summary, reference, "synthesised")]
         print("\n".join(lines))
 

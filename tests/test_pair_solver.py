@@ -364,25 +364,29 @@ def test_the_app_generates_two_hand_pairs_edits_either_hand_and_exports_them(two
         app.close()
 
 
+def box_patch_maps(right_face: tuple[int, int], left_face: tuple[int, int], left_weight: float = 1.0) -> ContactMaps:
+    """Two-hand maps on a 30 x 20 x 20 cm box: each hand touching a 5 cm patch of one face,
+    given as (axis, sign) (on one face, the hands side by side); the left hand's contact
+    ``left_weight``."""
+    box = trimesh.creation.box((0.3, 0.2, 0.2))
+    points, faces = trimesh.sample.sample_surface_even(box, 3000, seed=0)
+    normals = box.face_normals[faces]
+    contact, part = np.zeros(len(points)), np.zeros(len(points), int)
+    for (axis, sign), label, weight, shift in ((right_face, 0, 1.0, -0.07), (left_face, 16, left_weight, 0.07)):
+        centre = np.zeros(3)
+        centre[(axis + 1) % 3] = shift
+        on = np.isclose(normals[:, axis], sign)
+        on &= np.linalg.norm(np.delete(points - centre, axis, 1), axis=1) < 0.05   # a patch on the face
+        contact[on], part[on] = weight, label + 1
+    return ContactMaps(points, normals, contact, part, np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+
+
 def test_pair_support_is_high_for_hands_that_press_together_or_carry_from_below():
     """Two patches of a box's surface: opposite faces and both under it hold, one face alone
     or two adjacent faces do not, and a hand with little contact counts for little."""
     from cgen_tool.contact.pair_solver import FULL_CONTACT_POINTS, pair_support
 
-    box = trimesh.creation.box((0.3, 0.2, 0.2))
-    points, faces = trimesh.sample.sample_surface_even(box, 3000, seed=0)
-    normals = box.face_normals[faces]
-
-    def maps(right_face, left_face, left_weight=1.0):
-        contact, part = np.zeros(len(points)), np.zeros(len(points), int)
-        for (axis, sign), label, weight, shift in ((right_face, 0, 1.0, -0.07), (left_face, 16, left_weight, 0.07)):
-            centre = np.zeros(3)
-            centre[(axis + 1) % 3] = shift                # on one face, the hands side by side
-            on = np.isclose(normals[:, axis], sign)
-            on &= np.linalg.norm(np.delete(points - centre, axis, 1), axis=1) < 0.05   # a patch on the face
-            contact[on], part[on] = weight, label + 1
-        return ContactMaps(points, normals, contact, part, np.tile([0.0, 0.0, 1.0], (len(points), 1)))
-
+    maps = box_patch_maps
     assert pair_support(maps((0, 1), (0, -1))) == pytest.approx(1.0)      # palms on the two ends
     assert pair_support(maps((1, -1), (1, -1))) == pytest.approx(1.0)     # both under it
     assert pair_support(maps((0, 1), (0, 1))) == 0.0                      # both on one end
@@ -392,3 +396,23 @@ def test_pair_support_is_high_for_hands_that_press_together_or_carry_from_below(
     weak = maps((0, 1), (0, -1), left_weight=0.1)
     share = np.clip(split_pair_maps(weak)[1].contact, 0, 1).sum() / FULL_CONTACT_POINTS
     assert 0.0 < share < 1.0 and pair_support(weak) == pytest.approx(share)
+
+
+def test_the_maps_solved_are_spread_over_where_the_hands_touch():
+    """Three maps whose hands press a box from opposite faces, two of them the same: two are
+    chosen, the best supported alone, or, as generation chooses, two whose hands lie apart."""
+    from cgen_tool.contact.pair_solver import contact_centres, pair_support
+    from cgen_tool.generation.pipeline import choose_pair_maps
+
+    ends, same, sides = box_patch_maps((0, 1), (0, -1)), box_patch_maps((0, 1), (0, -1)), \
+        box_patch_maps((2, 1), (2, -1), left_weight=0.2)
+    assert pair_support(ends) == pytest.approx(1.0) and 0.5 < pair_support(sides) < 0.9
+    apart_cm = np.linalg.norm(contact_centres(ends) - contact_centres(sides)) * 100
+    assert 20.0 < apart_cm < 40.0
+
+    def chosen(maps, **weight):
+        return [next(k for k, m in enumerate(maps) if m is c) for c in choose_pair_maps(maps, 2, **weight)]
+
+    assert chosen([ends, sides, same], spread_weight=0.0) == [0, 2]
+    assert chosen([ends, sides, same]) == [0, 1]
+    assert chosen([ends, box_patch_maps((0, 1), (0, -1), left_weight=0.0)]) == [0]   # the left hand has no contact

@@ -68,6 +68,17 @@ def pair_support(maps: ContactMaps, up: tuple[float, float, float] = (0.0, 1.0, 
     return max(squeeze, carry) * min(touching)
 
 
+def contact_centres(maps: ContactMaps) -> np.ndarray:
+    """``[6]`` metres: where each hand of a two-hand map touches, the contact-weighted mean of
+    its points (right, then left; the origin for a hand with no contact). What tells apart
+    maps that put the hands at different places, before any hand is solved."""
+    centres = []
+    for one in split_pair_maps(maps):
+        weight = np.clip(np.asarray(one.contact, np.float64), 0.0, 1.0)
+        centres.append(weight @ np.asarray(one.points, np.float64) / max(float(weight.sum()), 1e-9))
+    return np.concatenate(centres)
+
+
 def mirrored_pose(posed: HandPose) -> HandPose:
     """Posed hands reflected through z: mirrored right hands become the left hands they stand for."""
     m = torch.as_tensor(MIRROR, dtype=posed.vertices.dtype)

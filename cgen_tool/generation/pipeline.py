@@ -33,7 +33,8 @@ from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
-from cgen_tool.generation.selection import holds_region, keep_holding, rescore, score_holds
+from cgen_tool.generation.selection import holds_region, keep_holding, rescore, score_holds, spread_choice
+from cgen_tool.measure.metrics import M_TO_CM
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
 DEFAULT_MODEL = "contactgen_cpu.pt"
@@ -48,6 +49,10 @@ REGION_OVERSAMPLE = 3
 # Two-hand maps drawn per pair solved: those whose hands would hold best are solved
 # (pair_solver.pair_support; a map whose hands press the same way gives a pair that drops).
 PAIR_OVERSAMPLE = 3
+# ... and among them, the solved ones spread over where the hands touch: 0.02 of support (0 to 1)
+# a cm apart. On the 14 held-out objects of bench/two_hands.py, two candidate sets, it raised the
+# kept pairs' cluster size by 1.2 and 2.0 cm; their entropy moved by +0.006 and -0.005.
+MAP_SPREAD_WEIGHT_PER_CM = 0.02
 REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
 # Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
 MIN_TWO_HAND_SIZE_M = 0.15
@@ -225,14 +230,21 @@ def check_two_hand_object(obj: ObjectMesh) -> None:
                         "sides")
 
 
-def choose_pair_maps(drawn: list[ContactMaps], n: int) -> list[ContactMaps]:
+def choose_pair_maps(drawn: list[ContactMaps], n: int,
+                     spread_weight: float = MAP_SPREAD_WEIGHT_PER_CM) -> list[ContactMaps]:
     """The ``n`` of the ``drawn`` two-hand maps worth solving, in their drawn order: both hands
     touching (a map that gives one hand no contact has no support) and holding, their hands
-    pressing against each other or carrying from below (:func:`pair_support`)."""
-    from cgen_tool.contact.pair_solver import pair_support
+    pressing against each other or carrying from below (:func:`pair_support`), and placed
+    apart from the others chosen (:func:`spread_choice` over where each hand touches,
+    ``spread_weight`` support a cm)."""
+    from cgen_tool.contact.pair_solver import contact_centres, pair_support
 
     support = np.array([pair_support(m) for m in drawn])
-    return [drawn[i] for i in sorted(i for i in np.argsort(-support, kind="stable")[:n] if support[i] > 0.0)]
+    usable = np.flatnonzero(support > 0.0)
+    if len(usable) > n:
+        places = np.stack([contact_centres(drawn[i]) for i in usable]) * M_TO_CM
+        usable = usable[spread_choice(-support[usable], places, n, spread_weight)]
+    return [drawn[i] for i in sorted(usable)]
 
 
 def generate_pairs(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSolver, request: GenerateRequest,
