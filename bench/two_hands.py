@@ -150,7 +150,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_two_hands_") as temp:
         root = args.out or Path(temp)
         assets = write_objects(root / "objects", args.objects)
-        lines = [f"`python bench/two_hands.py --objects {args.objects} --samples {args.samples}`, model "
+        seeds = f" --seeds {' '.join(map(str, args.seeds))}" if len(args.seeds) > 1 else ""
+        lines = [f"`python bench/two_hands.py --objects {args.objects} --samples {args.samples}{seeds}`, model "
                  f"`{args.model.name}`, {os.cpu_count()} cores.", ""]
         if not args.skip_speed:
             mug = build_object(next(s for s in library("val") if s.name == DEMO_OBJECT))
