@@ -70,7 +70,6 @@ class SolverPreset:
     w_self: float = 3.0
     w_object: float = 3.0
     object_depth_m: float = OBJECT_DEPTH_ALLOWED   # how far the skin may press into what it holds
-    contact_depth_m: float = 0.0   # how far a touching part presses into the object (a grip's preload)
 
     def __post_init__(self):
         if not 0 <= self.start_steps <= self.global_steps:
@@ -354,9 +353,9 @@ class ContactSolver:
             d = part_directions(targets.contact_points, posed, targets.contact_part)
             w = targets.contact_weight
             terms = {
-                "contact": (w * (own + preset.contact_depth_m).abs()).sum(1),
+                "contact": (w * own.abs()).sum(1),
                 "direction": (w * (1 - (d * targets.contact_direction).sum(-1))).sum(1),
-                "penetration": torch.relu(-sdf[:, m:m + p] - preset.contact_depth_m).sum((1, 2)),
+                "penetration": torch.relu(-sdf[:, m:m + p]).sum((1, 2)),
                 "regular": (angles ** 2).sum((1, 2)),
             }
             if use_self:
