@@ -50,8 +50,8 @@ REGION_OVERSAMPLE = 3
 # (pair_solver.pair_support; a map whose hands press the same way gives a pair that drops).
 PAIR_OVERSAMPLE = 3
 # ... and among them, the solved ones spread over where the hands touch: 0.02 of support (0 to 1)
-# a cm apart. On the 14 held-out objects of bench/two_hands.py, two candidate sets, it raised the
-# kept pairs' cluster size by 1.2 and 2.0 cm; their entropy moved by +0.006 and -0.005.
+# a cm apart. On the 14 held-out objects of bench/two_hands.py, three candidate sets, it raised the
+# kept pairs' cluster size by 1.2, 2.0 and 1.0 cm; their entropy moved by +0.006, -0.005 and -0.028.
 MAP_SPREAD_WEIGHT_PER_CM = 0.02
 REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
 # Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
