@@ -25,6 +25,19 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return unit(normals)
 
 
+def joined_meshes(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One ``(vertices [V, 3], faces [F, 3])`` mesh from several, each part's face indices
+    moved past the vertices before it: e.g. a pair's two hands as one static body.
+
+    >>> v, f = joined_meshes([(np.zeros((3, 3)), np.array([[0, 1, 2]]))] * 2)
+    >>> v.shape, f.tolist()
+    ((6, 3), [[0, 1, 2], [3, 4, 5]])
+    """
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return (np.concatenate([v for v, _ in parts]),
+            np.concatenate([np.asarray(f).reshape(-1, 3) + o for (_, f), o in zip(parts, offsets)]))
+
+
 def bounding_box_centre(points: np.ndarray) -> np.ndarray:
     """``[3]`` centre of the axis-aligned bounding box of ``points [N, 3]``.
 

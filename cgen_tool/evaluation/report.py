@@ -26,6 +26,7 @@ from cgen_tool.core import hand_layout, rotations
 from cgen_tool.core.atomic import atomic_write
 from cgen_tool.core.cancel import CancelToken
 from cgen_tool.core.errors import CgenError, CgenWarning
+from cgen_tool.core.geometry import joined_meshes
 from cgen_tool.core.executor import ExecutorChoice, Failure, in_order, running_on
 from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from cgen_tool.results.folder import GRASPS_FILE, OBJECT_FILE
@@ -140,8 +141,7 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
             out["hand_hand_volume"].append(between.volume_cm3)
             out["hand_hand_depth"].append(between.depth_mm)
             out["hand_hand_depth_2mm"].append(float(between.depth_mm <= 2.0))
-            (right_v, right_f), (left_v, left_f) = meshes["right"], meshes["left"]
-            both, faces = np.concatenate([right_v, left_v]), np.concatenate([right_f, left_f + len(right_v)])
+            both, faces = joined_meshes([meshes["right"], meshes["left"]])
             if simulate:
                 out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
             if hold:

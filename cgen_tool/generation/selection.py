@@ -24,6 +24,7 @@ import numpy as np
 from cgen_tool.measure import metrics, physics
 from cgen_tool.hand.model import right_hand_keypoints
 from cgen_tool.core.forking import forked_map
+from cgen_tool.core.geometry import joined_meshes
 from cgen_tool.core.types import Grasp, ObjectMesh, sample_groups
 from cgen_tool.generation.region import FINGERS_IN_REGION, Region
 from cgen_tool.hand.model import HandModel, HandPose
@@ -127,9 +128,8 @@ def _pair_measures(drop: physics.DropTest,
                    pair: tuple[tuple[np.ndarray, np.ndarray], ...]) -> tuple[float, float, float]:
     """(drop-test displacement in cm with both hands static, the hands' shared volume in cm³
     and deepest vertex in mm) of one pair of ``(vertices, faces)`` hands."""
-    (rv, rf), (lv, lf) = pair
-    moved = drop.displacement(np.concatenate([rv, lv]), np.concatenate([rf, lf + len(rv)]), (35,), physics.GRAVITY)[0]
-    between = metrics.hand_hand_penetration(rv, rf, lv, lf, voxel=RANKING_VOXEL_M)
+    moved = drop.displacement(*joined_meshes(list(pair)), (35,), physics.GRAVITY)[0]
+    between = metrics.hand_hand_penetration(*pair[0], *pair[1], voxel=RANKING_VOXEL_M)
     return float(moved), between.volume_cm3, between.depth_mm
 
 
@@ -216,17 +216,15 @@ def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], 
     its grasps' scores: ``hold_directions`` (0 to 6 held) and ``held_down`` (0 or 1). About
     4 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
     for ranking candidates."""
-    meshes = []
-    for group in sample_groups(grasps):
-        vertices, faces = [], []
-        for i in group:
-            hand = hand_for(grasps[i].side)
-            faces.append(hand.faces.numpy() + sum(len(v) for v in vertices))
-            vertices.append(hand.skin_grasp(grasps[i]).vertices[0].numpy().astype(np.float64))
-        meshes.append((np.concatenate(vertices), np.concatenate(faces)))
+    def mesh(grasp: Grasp) -> tuple[np.ndarray, np.ndarray]:
+        hand = hand_for(grasp.side)
+        return hand.skin_grasp(grasp).vertices[0].numpy().astype(np.float64), hand.faces.numpy()
+
+    groups = sample_groups(grasps)
+    bodies = [joined_meshes([mesh(grasps[i]) for i in group]) for group in groups]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
-        tests = forked_map(_held, meshes, drop, processes)
-    for group, test in zip(sample_groups(grasps), tests):
+        tests = forked_map(_held, bodies, drop, processes)
+    for group, test in zip(groups, tests):
         for i in group:
             grasps[i].scores.update(hold_directions=float(test.directions_held), held_down=float(test.held_down))
     return grasps

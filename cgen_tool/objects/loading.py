@@ -35,6 +35,7 @@ import numpy as np
 import trimesh
 
 from cgen_tool.core.errors import CgenError, folded_native_warnings, one_line
+from cgen_tool.core.geometry import joined_meshes
 from cgen_tool.core.types import ObjectMesh
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -303,10 +304,7 @@ def _concatenate(path: Path, parts: list[tuple[np.ndarray, np.ndarray]]) -> tupl
             )
     if not parts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-    vertices = np.concatenate([v for v, _ in parts])
-    faces = np.concatenate([f.reshape(-1, 3) + o for (_, f), o in zip(parts, offsets)])
-    return vertices, faces
+    return joined_meshes(parts)
 
 
 # -- checks and clean-up ------------------------------------------------------------
