@@ -333,6 +333,20 @@ def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downward
     assert all(resting.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
 
 
+def test_a_run_stops_once_the_object_has_moved_too_far_and_one_hand_serves_every_direction():
+    """Pulled off the plate, the object passes 2 cm by the first check and nothing more is
+    simulated; dropping it along several directions into one hand gives what separate runs give."""
+    held, plate = cube(0.03), box((0.1, 0.004, 0.1), (0.0, -0.017, 0.0))
+    up, down = (0.0, 9.8, 0.0), (0.0, -9.8, 0.0)
+    with physics.DropTest(held.vertices, held.faces) as drop:
+        readings = drop.displacement(plate.vertices, plate.faces, (24, 48, 72, 96), up, stop_above=2.0)
+        runs = drop.displacements(plate.vertices, plate.faces, [down, up], (12, 35))
+        alone = [drop.displacement(plate.vertices, plate.faces, (12, 35), g) for g in (down, up)]
+    assert readings[0] > 2.0 and np.isnan(readings[1:]).all()
+    assert runs == alone
+    assert runs[0][1] < 0.5 < runs[1][1]
+
+
 def test_wrench_quality_is_positive_only_for_force_closure():
     """Contacts on all six faces of a cube hold it against any wrench; contacts on one face,
     or on two opposite faces without friction, do not."""

@@ -115,17 +115,23 @@ class DropTest:
                      gravity: tuple[float, float, float] = GRAVITY,
                      stop_above: float = float("inf")) -> list[float]:
         """Displacement (cm) of the centre of mass after each horizon in ``steps`` (ascending,
-        in 1/240 s steps); once one exceeds ``stop_above`` the later ones read NaN. A failed
-        simulation reads :data:`FAILED_SIMULATION_CM` at every horizon."""
+        in 1/240 s steps); once one exceeds ``stop_above`` the run stops and the later ones
+        read NaN. A failed simulation reads :data:`FAILED_SIMULATION_CM` at every horizon."""
+        return self.displacements(hand_vertices, hand_faces, [gravity], steps, stop_above)[0]
+
+    def displacements(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
+                      gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (35,),
+                      stop_above: float = float("inf")) -> list[list[float]]:
+        """:meth:`displacement` under each of ``gravities`` in turn, the object dropped afresh
+        each time into the one hand: the hand's collision mesh is built once for all of them."""
         if self.decomposed is None:
             self.failure = self.failure or "the object has no volume to simulate"
-            return [FAILED_SIMULATION_CM] * len(steps)
+            return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
         pybullet = _pybullet()
         client = pybullet.connect(pybullet.DIRECT)
         try:
             pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
                                                physicsClientId=client)
-            pybullet.setGravity(*gravity, physicsClientId=client)
             shape = pybullet.createCollisionShape(
                 pybullet.GEOM_MESH, vertices=np.asarray(hand_vertices, np.float64).tolist(),
                 indices=np.asarray(hand_faces, np.int64).reshape(-1).tolist(),
@@ -134,27 +140,34 @@ class DropTest:
             pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
             object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
                                                          meshScale=self.scale.tolist(), physicsClientId=client)
-            body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=object_shape,
-                                            basePosition=self.com.tolist(), physicsClientId=client)
-            pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
-            start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-            out, done = [], 0
-            for horizon in steps:
-                if out and out[-1] > stop_above:
-                    out.append(float("nan"))
-                    continue
-                for _ in range(horizon - done):
-                    pybullet.stepSimulation(physicsClientId=client)
-                done = horizon
-                end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
-                out.append(float(np.linalg.norm(end - start) * M_TO_CM))
-            return out
+            return [self._drop(pybullet, client, object_shape, g, steps, stop_above) for g in gravities]
         except Exception as exc:   # pybullet's own errors: a hand mesh it cannot take
             self.failure = f"{exc.__class__.__name__}: {exc}"
             warnings.warn(f"drop test failed ({self.failure}); counted as {FAILED_SIMULATION_CM:g} cm", CgenWarning)
-            return [FAILED_SIMULATION_CM] * len(steps)
+            return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
         finally:
             pybullet.disconnect(physicsClientId=client)
+
+    def _drop(self, pybullet: Any, client: int, object_shape: int, gravity: tuple[float, float, float],
+              steps: Sequence[int], stop_above: float) -> list[float]:
+        """One run: a fresh object body released at rest under ``gravity``, removed afterwards."""
+        pybullet.setGravity(*gravity, physicsClientId=client)
+        body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=object_shape,
+                                        basePosition=self.com.tolist(), physicsClientId=client)
+        pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.5, physicsClientId=client)
+        start = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+        out, done = [], 0
+        for horizon in steps:
+            if out and not out[-1] <= stop_above:    # moved too far (or stopped): no need to go on
+                out.append(float("nan"))
+                continue
+            for _ in range(horizon - done):
+                pybullet.stepSimulation(physicsClientId=client)
+            done = horizon
+            end = np.array(pybullet.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+            out.append(float(np.linalg.norm(end - start) * M_TO_CM))
+        pybullet.removeBody(body, physicsClientId=client)
+        return out
 
 
 def simulation_displacement(
@@ -227,9 +240,6 @@ def _moved(readings: list[float]) -> float:
 def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
               directions: Sequence[str] = tuple(HOLD_DIRECTIONS)) -> HoldTest:
     """The six-direction hold test (the drop test's protocol, 1 s per direction) of one hand."""
-    moved = {}
-    for name in directions:
-        gravity = tuple(9.8 * np.asarray(HOLD_DIRECTIONS[name]))
-        moved[name] = _moved(drop.displacement(hand_vertices, hand_faces, _HOLD_CHECKS, gravity,
-                                               stop_above=HOLD_LIMIT_CM))
-    return HoldTest(moved)
+    gravities = [tuple(9.8 * np.asarray(HOLD_DIRECTIONS[name])) for name in directions]
+    runs = drop.displacements(hand_vertices, hand_faces, gravities, _HOLD_CHECKS, stop_above=HOLD_LIMIT_CM)
+    return HoldTest({name: _moved(readings) for name, readings in zip(directions, runs)})
