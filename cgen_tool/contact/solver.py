@@ -8,6 +8,7 @@ Loss (ContactGen, Sec. 3.3), per hand:
 and beyond the paper
   + λs Σ max(-SDF_b(v), 0) over hand vertices v of non-adjacent parts b   (no finger-finger clipping)
   + λo Σ max(-SDF_object(v) - a, 0) over hand vertices v, given the object  (no hand deeper than a in it)
+and, given the object, the fingers closed onto it at the end (:mod:`cgen_tool.contact.closing`).
 
 Two stages as in the paper: global rotation and translation from several starts derived
 from the maps (each sample keeps its best start once they have settled), then the finger
@@ -24,6 +25,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from cgen_tool.contact.closing import CLOSE_DEGREES, FingerCloser
 from cgen_tool.contact.maps import maps_for_grasp, part_directions
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.types import ContactMaps, Grasp
@@ -70,6 +72,7 @@ class SolverPreset:
     w_self: float = 3.0
     w_object: float = 3.0
     object_depth_m: float = OBJECT_DEPTH_ALLOWED   # how far the skin may press into what it holds
+    close_degrees: float = CLOSE_DEGREES             # how far the fitted fingers may close onto the object; 0: not
 
     def __post_init__(self):
         if not 0 <= self.start_steps <= self.global_steps:
@@ -139,6 +142,7 @@ class ContactSolver:
         self.hand = hand
         self.shape = hand.default_shape() if shape is None else shape.to(hand.dtype)
         self.sdf = sdf or cached_hand_sdf(hand, self.shape)
+        self.closer = FingerCloser.for_hand(hand, self.shape, self.sdf)
         rest_vertices, _ = hand.rest(self.shape)
         labels = hand.part_labels
         self.palm_centre = rest_vertices[0, labels == 0].mean(0)
@@ -331,7 +335,9 @@ class ContactSolver:
         """The descent: with ``global_stage``, rotation and translation from each of the ``k``
         starts of every sample, then its best start alone; then the finger pose too. ``coupling``
         (posed hands -> ``[B]`` metres, weighed as penetration) ties samples together once each
-        has one start left: the two hands of a pair kept out of each other."""
+        has one start left: the two hands of a pair kept out of each other. Given ``object_sdf``
+        and no ``coupling``, the fingers are closed onto the object last (a pair's are not: a
+        finger would close into the other hand)."""
         b = len(rot0) // k
         self_idx, self_cut = self._self_sample(preset.self_points_per_part)
         rot = rot0.clone().requires_grad_(True)
@@ -399,6 +405,8 @@ class ContactSolver:
         # Stage 2: everything, with the finger angles projected into the limits.
         angles.requires_grad_(True)
         descend([rot, angles], preset.pose_steps, preset.pose_lr, fingers=True)
+        if object_sdf is not None and coupling is None and preset.close_degrees > 0:
+            angles = self.closer.close(rot.detach(), trans.detach(), angles.detach(), object_sdf, preset.close_degrees)
         with torch.no_grad():
             terms = loss_terms(True)
             terms["loss"] = total(terms)

@@ -49,10 +49,10 @@ from cgen_tool.objects.loading import sample_surface
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.geometry import unit
 from cgen_tool.core.types import Grasp, ObjectMesh
+from cgen_tool.contact.closing import FingerCloser
 from cgen_tool.core.hand_layout import NUM_JOINTS, PART_NAMES
-from cgen_tool.hand.asset import parts_that_may_overlap
 from cgen_tool.hand.model import HandModel
-from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
+from cgen_tool.hand.sdf import PiecewiseHandSDF
 from cgen_tool.hand.sdf_cache import cached_hand_sdf
 from cgen_tool.objects.sdf import DEFAULT_MARGIN, ObjectSDF
 from cgen_tool.core.paths import presets_dir
@@ -323,23 +323,18 @@ class Synthesiser:
         pads = [np.where((labels == p) & (facing > 0.3))[0] for p in range(NUM_JOINTS)]
         self.pad_groups = [torch.as_tensor(g) for g in pads]
         self.palm_centre = np.asarray(rest_v[0].detach().numpy()[pads[0]].mean(0), dtype=np.float64)
-        self._self_vertices = self._self_sample()
+        self.closer = FingerCloser.for_hand(self.hand, self.shape, self.hand_sdf, self.config.sweep_steps,
+                                            self.config.sweep_self_depth)
+        self._self_vertices = self.closer.watched      # every third finger vertex
         # the parts each watched vertex may overlap, skipped in its lookups
-        self._self_allowed = torch.as_tensor(parts_that_may_overlap())[self.labels[self._self_vertices]]  # [S, 16]
-        self._self_cutoff = pair_cutoffs(~self._self_allowed, dtype=self.hand.dtype)
+        self._self_allowed, self._self_cutoff = self.closer.allowed, self.closer.cutoff   # [S, 16]
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 
     # -- set-up ------------------------------------------------------------------------
-    def _self_sample(self) -> torch.Tensor:
-        """Vertices checked for passing through other fingers: every third of the finger parts."""
-        idx = torch.nonzero(self.labels > 0)[:, 0]
-        return idx[::3]
-
     def _local(self, angles: torch.Tensor):
         """Hands posed by finger angles only (palm fixed at the canonical frame)."""
-        glob = torch.zeros(angles.shape[0], 3, dtype=self.hand.dtype)
-        return self.hand.skin(self.hand.pose_from_angles(glob, angles), self.shape)
+        return self.closer.local(angles)
 
     def _geometry(self, t: GraspTemplate) -> dict:
         """Grasp centre, approach and opposition directions of a template, canonical hand frame."""
@@ -623,36 +618,9 @@ class Synthesiser:
                 rows[power, level::3] = True                   # this joint of every finger
                 if level == 0:
                     rows[~power] = True                        # precision: the whole finger at once
-                moved = self._sweep(angles, target, rows, rot, trans, sdf)
+                moved = self.closer.sweep(angles, target, rows, rot, trans, sdf)
                 angles = torch.where(rows[..., None], moved, angles)
         return self._refine(angles, hyp, rot, trans, sdf, object_points)
-
-    def _sweep(self, start: torch.Tensor, target: torch.Tensor, rows: torch.Tensor, rot, trans,
-               sdf: ObjectSDF) -> torch.Tensor:
-        """Per finger, move the joints in ``rows`` ``[B, 15]`` from ``start`` towards ``target``
-        and stop just before any vertex of the finger enters the object, the palm or another
-        finger (a curl round a thin handle ends on the palm, not through it)."""
-        cfg = self.config
-        b = start.shape[0]
-        ts = torch.linspace(0.0, 1.0, cfg.sweep_steps + 1, dtype=start.dtype)
-        finger_of = torch.where(self.labels > 0, (self.labels - 1) // 3, torch.full_like(self.labels, -1))
-        members = [finger_of == f for f in range(5)]
-        own = finger_of[self._self_vertices]
-        self_members = [own == f for f in range(5)]
-        delta = torch.where(rows[..., None], target - start, torch.zeros_like(start))
-        blocked = torch.zeros(b, 5, dtype=torch.bool)
-        best = torch.zeros(b, 5, dtype=start.dtype)
-        for t in ts[1:]:
-            local = self._local(start + t * delta)
-            s = sdf(self._world(local.vertices, rot, trans))                   # [B, V]
-            inner = self._self_depths_per_vertex(local)                         # [B, S]
-            for f in range(5):
-                hit = (s[:, members[f]].amin(1) < 0.0) | (inner[:, self_members[f]].amin(1) < -cfg.sweep_self_depth)
-                blocked[:, f] |= hit
-                best[:, f] = torch.where(blocked[:, f], best[:, f], t)
-            if blocked.all():
-                break
-        return start + best.repeat_interleave(3, 1)[..., None] * delta
 
     def _refine(self, angles: torch.Tensor, hyp: dict, rot0: torch.Tensor, trans0: torch.Tensor, sdf: ObjectSDF,
                 object_points: torch.Tensor):
@@ -797,16 +765,6 @@ class Synthesiser:
             })
         return candidates
 
-    def _self_depths_per_vertex(self, posed) -> torch.Tensor:
-        """``[B, S]`` signed distance of each sampled finger vertex to the nearest part it is not
-        attached to: exact where negative (inside it), a lower bound elsewhere."""
-        return self._self_distances(posed).amin(-1)
-
-    def _self_distances(self, posed) -> torch.Tensor:
-        """``[B, S, 16]`` depth of each watched finger vertex in each part (1 m for parts it may overlap)."""
-        d = self.hand_sdf.part_distances(posed.vertices[:, self._self_vertices], posed, cutoff=self._self_cutoff)
-        return d.masked_fill(self._self_allowed, 1.0)
-
     def _self_depths(self, posed) -> torch.Tensor:
         """``[B]`` deepest (most negative) signed distance of a finger vertex inside a non-adjacent part."""
-        return self._self_depths_per_vertex(posed).amin(1)
+        return self.closer.self_depths(posed).amin(1)
