@@ -9,7 +9,9 @@ along each of ±x, ±y, ±z) costs seconds a grasp, too much to rank the candida
 (the model report's stored grasps, one object of each family first), the test itself and
 the candidates for a stand-in, with the time each takes:
 
-- ``drop -y 35``: the drop-test displacement the selection uses today (cm; lower is better);
+- ``drop -y 35``: the drop-test displacement along -y alone (cm; lower is better);
+- ``six N``: the object dropped afresh along each of the six directions for N steps
+  (:meth:`~cgen_tool.measure.physics.DropTest.displacements`), the displacements added;
 - ``wrench mu``: :func:`cgen_tool.measure.metrics.wrench_quality` (the Ferrari-Canny epsilon
   of the contact wrenches) for friction coefficients 0.5, 1 and 3 (higher is better);
 - ``digits``: how many of the five digits touch the object;
@@ -75,6 +77,12 @@ def measure_object(name: str, per_object: int, grasps_dir: str) -> list[dict[str
             start = time.perf_counter()
             row["drop -y 35"] = -drop.displacement(verts, faces, (35,))[0]      # negated: higher is better
             row["t drop -y 35"] = time.perf_counter() - start
+            gravities = [tuple(9.8 * np.asarray(d)) for d in physics.HOLD_DIRECTIONS.values()]
+            for steps in (12, 24, 35):
+                start = time.perf_counter()
+                runs = drop.displacements(verts, faces, gravities, (steps,))
+                row[f"six {steps}"] = -float(sum(min(r[0], physics.HOLD_LIMIT_CM) for r in runs))
+                row[f"t six {steps}"] = time.perf_counter() - start
             start = time.perf_counter()
             contacts = metrics.digit_contacts(verts, hand.part_labels.numpy(), obj.vertices, obj.faces)
             row["t contacts"] = time.perf_counter() - start
@@ -123,7 +131,7 @@ def main() -> None:
     combined = rankdata([r["drop -y 35"] for r in rows]) + rankdata([r["wrench mu 1"] for r in rows])
     for row, value in zip(rows, combined):
         row["drop + wrench 1"] = float(value)
-    for key in ("drop -y 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3", "drop + wrench 1", "digits",
+    for key in ("drop -y 35", "six 12", "six 24", "six 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3", "drop + wrench 1", "digits",
                 "opposition"):
         scores = np.array([r[key] for r in rows])
         timing = np.mean([r.get(f"t {key}", 0.0) for r in rows]) * 1000

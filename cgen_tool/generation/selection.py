@@ -8,6 +8,15 @@ asked for and keeps those that best hold the object in the evaluation's drop tes
 (:class:`cgen_tool.measure.physics.DropTest`, gravity -y), weighed against how much of the hand
 the object sinks into (holding by penetrating is not holding).
 
+The -y drop stays the hold score although the issue of holding in every direction asked for
+one that pulls every way. On 480 candidates (60 on the first object of each of eight
+validation families), the mean displacement of six 35-step drops, one along each direction
+of the hold test, tells the grasps held in all six directions from the rest better (area
+under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
+directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.79 against 2.87,
+and it costs ten times the simulation (about 15 s more for 20 grasps on 2 cores). Even the
+full test as the score keeps only 34 %: the candidates, not the ranking, limit the hold.
+
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
 best-holding grasp first, then each time the one that best trades holding against its
@@ -214,7 +223,7 @@ def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], 
     """The six-direction hold test (:func:`physics.hold_test`, 1 s of gravity along each of
     ±x, ±y, ±z; -y is the object's down) of each sample, a pair's two hands together, into
     its grasps' scores: ``hold_directions`` (0 to 6 held) and ``held_down`` (0 or 1). About
-    4 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
+    2-4 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
     for ranking candidates."""
     def mesh(grasp: Grasp) -> tuple[np.ndarray, np.ndarray]:
         hand = hand_for(grasp.side)
