@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 from dataset_report import grasp_views, positive_int, progress_bar  # noqa: E402
 
 import cgen_tool  # noqa: E402
-from cgen_tool import render  # noqa: E402
+from cgen_tool.render import scene as render  # noqa: E402
 from cgen_tool.synth import store as dataset
 from cgen_tool.evaluation import report as evaluation
 from cgen_tool.core.atomic import atomic_write  # noqa: E402
