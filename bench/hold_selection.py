@@ -1,0 +1,152 @@
+"""Benchmark: which hold score should the selection keep the candidates by?
+
+    python bench/hold_selection.py [--objects 8] [--candidates 60] [--keep 20] [--work data/hold_selection]
+
+For the first object of each of the first ``--objects`` validation families, ``--candidates``
+grasps are sampled and solved as ``generate`` solves them (every one kept), then each is
+measured once: the full six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`),
+the object dropped afresh along each of the six directions for 12, 24 and 35 steps (also
+into the hand decimated to 1000 faces, a cheaper collision mesh), and the penetration volume.
+Candidates and measurements are stored under ``--work``, so a rerun only re-chooses.
+
+Then ``--keep`` per object are chosen with the shipped greedy spread
+(:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop (shipped),
+the six drops' mean displacement, and the full test itself (an oracle: the best any ranking
+of these candidates could do). It prints, for each, the kept grasps' share held in all six
+directions, in at least three and along down, their penetration and pooled entropy, and
+the area under the ROC curve of the score over all candidates; then the pool's own hold rate
+and the seconds each measure takes a candidate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import torch
+
+from hold_predictor import auc
+
+from cgen_tool.contact.solver import ContactSolver
+from cgen_tool.core.forking import forked_map
+from cgen_tool.generation import selection
+from cgen_tool.generation.pipeline import GenerateRequest, generate_grasps, load_generator
+from cgen_tool.hand.model import HandModel, hands_by_side, right_hand_keypoints
+from cgen_tool.measure import metrics, physics
+from cgen_tool.objects.library import build_object, library
+from cgen_tool.synth import store as dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+GRAVITIES = [tuple(9.8 * np.asarray(d)) for d in physics.HOLD_DIRECTIONS.values()]   # -y first
+STEPS = (12, 24, 35)
+
+
+def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
+    mesh = mesh.simplify_quadric_decimation(count)
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> dict:
+    """One candidate's full hold test and short drops, with the seconds each took."""
+    started = time.perf_counter()
+    held = physics.hold_test(drop, *hand)
+    full = time.perf_counter()
+    runs = drop.displacements(*hand, GRAVITIES, STEPS)
+    short = time.perf_counter()
+    runs_small = drop.displacements(*decimated(*hand), GRAVITIES, STEPS)
+    return {"directions": held.directions_held, "down": float(held.held_down), "runs": runs,
+            "runs_small": runs_small, "t_full": full - started, "t_six": short - full,
+            "t_small": time.perf_counter() - short}
+
+
+def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tuple[list, list[dict]]:
+    """The object's solved candidates and their measurements, from ``work`` when stored."""
+    obj = build_object(spec)
+    path = work / dataset.file_name(spec.name)
+    stored = dataset.read_grasp_arrays(path)
+    if stored is None:
+        grasps = generate_grasps(obj, model(), solver, GenerateRequest(samples=count, candidates=1.0, seed=0))
+        dataset.write_grasp_arrays(path, grasps)
+    else:
+        grasps = stored[0]
+    measured = path.with_suffix(".json")
+    if measured.exists():
+        return grasps, json.loads(measured.read_text())
+    hands = [(hand_for(g.side).skin_grasp(g).vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy())
+             for g in grasps]
+    with physics.DropTest(obj.vertices, obj.faces) as drop:
+        rows = forked_map(measure, hands, drop)
+    for row, (v, f) in zip(rows, hands):
+        row["penetration"] = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=selection.RANKING_VOXEL_M)
+    measured.write_text(json.dumps(rows))
+    return grasps, rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--objects", type=int, default=8, help="validation families, the first object of each")
+    parser.add_argument("--candidates", type=int, default=60, help="solved per object [60: as 20 grasps solve]")
+    parser.add_argument("--keep", type=int, default=20)
+    parser.add_argument("--work", type=Path, default=ROOT / "data" / "hold_selection")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    args.work.mkdir(parents=True, exist_ok=True)
+
+    firsts: dict[str, object] = {}
+    for spec in library("val"):
+        firsts.setdefault(spec.name.split("/")[0], spec)
+    specs = list(firsts.values())[:args.objects]
+    hand = HandModel.builtin("right")
+    hand_for = hands_by_side(hand)
+    solver = ContactSolver(hand)
+    model = functools.cache(load_generator)      # loaded only when a candidate set is not stored
+
+    objects = []
+    for spec in specs:
+        grasps, rows = candidates_of(spec, args.work, model, solver, args.candidates, hand_for)
+        posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
+        keypoints = np.stack([right_hand_keypoints(p, g.side) for g, p in zip(grasps, posed)])
+        objects.append((rows, selection.pose_features(grasps, posed), keypoints))
+        print(f"{spec.name}: {np.mean([r['directions'] == 6 for r in rows]):.0%} of the candidates held in all six",
+              flush=True)
+
+    def six(key: str, step: int) -> Callable[[dict], float]:
+        return lambda r: float(np.mean([run[STEPS.index(step)] for run in r[key]]))
+
+    drops: dict[str, Callable[[dict], float]] = {
+        "-y drop 35 (shipped)": lambda r: r["runs"][0][STEPS.index(35)],
+        **{f"six drops {n}": six("runs", n) for n in STEPS},
+        "six drops 35, decimated": six("runs_small", 35),
+        "full test (oracle)": lambda r: -float(r["directions"]),
+    }
+    every = [r for rows, _, _ in objects for r in rows]
+    held = np.array([r["directions"] for r in every])
+    print(f"\n{'hold score':<24} {'AUC six':>8} {'kept: six':>10} {'>= 3':>6} {'down':>6} {'pen cm3':>8} {'entropy':>8}")
+    for name, drop in drops.items():
+        score = lambda r: drop(r) + selection.PENETRATION_WEIGHT_CM * r["penetration"]  # noqa: E731
+        kept, kept_keypoints = [], []
+        for rows, features, keypoints in objects:
+            chosen = selection.spread_choice(np.array([score(r) for r in rows]), features, args.keep,
+                                             selection.SPREAD_WEIGHT_PER_CM)
+            kept += [rows[i] for i in chosen]
+            kept_keypoints.append(keypoints[chosen])
+        directions = np.array([r["directions"] for r in kept])
+        entropy, _ = metrics.diversity(np.concatenate(kept_keypoints))
+        area = auc(-np.array([score(r) for r in every]), held == 6)
+        print(f"{name:<24} {area:>8.3f} {np.mean(directions == 6):>10.1%} {np.mean(directions >= 3):>6.1%} "
+              f"{np.mean([r['down'] for r in kept]):>6.1%} {np.mean([r['penetration'] for r in kept]):>8.2f} "
+              f"{entropy:>8.3f}")
+    print(f"\n{len(every)} candidates: {np.mean(held == 6):.1%} held in all six; seconds a candidate: full test "
+          f"{np.mean([r['t_full'] for r in every]):.2f}, six drops to 35 steps {np.mean([r['t_six'] for r in every]):.2f}, "
+          f"decimated {np.mean([r['t_small'] for r in every]):.2f}")
+
+
+if __name__ == "__main__":
+    main()
