@@ -156,3 +156,35 @@ def test_given_the_object_the_hand_stays_out_of_a_large_one(hand, solver, side):
     # Without it a hand sinks centimetres in (45-62 mm measured); with it hardly deeper than the
     # allowance: the term watches a sample of each part's vertices (3.6 and 6.2 mm measured).
     assert without > 20.0 and given < 1000.0 * OBJECT_DEPTH_ALLOWED + 4.0
+
+
+def test_given_the_object_the_solved_fingers_are_closed_onto_it(hand, solver):
+    """The same maps solved with and without the final closing: closed, more fingers end on
+    the sphere's surface, none moves away from it (by more than a sweep step's wobble of the
+    nearest point), and none sinks deeper than the solve allows."""
+    from cgen_tool.generation.pipeline import load_generator, object_points, sample_maps
+    from cgen_tool.core.types import ObjectMesh
+    from cgen_tool.objects.sdf import ObjectSDF
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.04)
+    obj = ObjectMesh("sphere", np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    points, normals, _ = object_points(obj, 0)
+    maps = sample_maps(load_generator(), points.astype(np.float32), normals.astype(np.float32), 4, 1)
+    sdf = ObjectSDF(obj.vertices, obj.faces)
+    fast = load_solver_preset("fast")
+    labels = hand.part_labels
+
+    def finger_gaps_mm(grasps) -> np.ndarray:
+        """``[grasps, 5]`` nearest distance of each finger's skin to the sphere (mm; negative: inside)."""
+        rows = []
+        for g in grasps:
+            d = sdf(hand.skin_grasp(g).vertices)[0]
+            rows.append([float(d[(labels > 3 * f) & (labels <= 3 * f + 3)].min()) * 1000.0 for f in range(5)])
+        return np.array(rows)
+
+    open_ = finger_gaps_mm(solver.solve(maps, "right", dataclasses.replace(fast, close_degrees=0.0), 0, sdf))
+    closed = finger_gaps_mm(solver.solve(maps, "right", fast, 0, sdf))
+    touching = lambda gaps: int((gaps < 2.5).sum())  # noqa: E731
+    assert touching(closed) > touching(open_)
+    assert (closed <= open_ + 0.5).all()                        # closing never lifts a finger off
+    assert closed.min() > -1000.0 * fast.object_depth_m - 4.0   # and never pushes one through
