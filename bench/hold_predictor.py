@@ -77,7 +77,7 @@ def measure_object(name: str, per_object: int, grasps_dir: str) -> list[dict[str
             start = time.perf_counter()
             row["drop -y 35"] = -drop.displacement(verts, faces, (35,))[0]      # negated: higher is better
             row["t drop -y 35"] = time.perf_counter() - start
-            gravities = [tuple(9.8 * np.asarray(d)) for d in physics.HOLD_DIRECTIONS.values()]
+            gravities = list(physics.HOLD_GRAVITIES.values())
             for steps in (12, 24, 35):
                 start = time.perf_counter()
                 runs = drop.displacements(verts, faces, gravities, (steps,))

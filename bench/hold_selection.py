@@ -43,7 +43,7 @@ from cgen_tool.objects.library import build_object, library
 from cgen_tool.synth import store as dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-GRAVITIES = [tuple(9.8 * np.asarray(d)) for d in physics.HOLD_DIRECTIONS.values()]   # -y first
+GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
 
 

@@ -29,8 +29,8 @@ from cgen_tool.hand.model import HandModel, HandPose
 from cgen_tool.hand.sdf import PiecewiseHandSDF, pair_cutoffs
 
 # How far (degrees of flexion beyond the fitted pose, every finger joint) a solved hand's
-# fingers may close. On the six objects above, 40° and running to the joint limits gave the
-# same holds (18 % and 17 % in all six directions): a finger meets the surface well before.
+# fingers may close. On the six objects above, 40° and 90° (clamped to the joint limits) gave
+# the same holds (18 % and 17 % in all six directions): a finger meets the surface well before.
 CLOSE_DEGREES = 40.0
 SWEEP_STEPS = 24          # positions tried along each joint's path
 SELF_DEPTH_M = 0.001      # a finger also stops this deep in the palm or another finger

@@ -14,8 +14,9 @@ validation families), the mean displacement of six 35-step drops, one along each
 of the hold test, tells the grasps held in all six directions from the rest better (area
 under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
 directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.79 against 2.87,
-and it costs ten times the simulation (about 15 s more for 20 grasps on 2 cores). Even the
-full test as the score keeps only 34 %: the candidates, not the ranking, limit the hold.
+and it costs ten times the simulation (0.99 s a candidate, measured with another job sharing
+the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
+limit the hold (``bench/hold_selection.py``).
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the

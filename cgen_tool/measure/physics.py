@@ -209,6 +209,8 @@ _HOLD_CHECKS = tuple(range(24, HOLD_STEPS + 1, 24))   # every 0.1 s: a dropped o
 # Gravity directions in the scene frame (Y-up): the object's own down first, then up, then sideways.
 HOLD_DIRECTIONS = {"-y": (0.0, -1.0, 0.0), "+y": (0.0, 1.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+x": (1.0, 0.0, 0.0),
                    "-z": (0.0, 0.0, -1.0), "+z": (0.0, 0.0, 1.0)}
+# ... and gravity along each, m/s² (as strong as GRAVITY)
+HOLD_GRAVITIES = {name: tuple(-GRAVITY[1] * np.asarray(d)) for name, d in HOLD_DIRECTIONS.items()}
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,6 @@ def _moved(readings: list[float]) -> float:
 def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
               directions: Sequence[str] = tuple(HOLD_DIRECTIONS)) -> HoldTest:
     """The six-direction hold test (the drop test's protocol, 1 s per direction) of one hand."""
-    gravities = [tuple(9.8 * np.asarray(HOLD_DIRECTIONS[name])) for name in directions]
-    runs = drop.displacements(hand_vertices, hand_faces, gravities, _HOLD_CHECKS, stop_above=HOLD_LIMIT_CM)
+    runs = drop.displacements(hand_vertices, hand_faces, [HOLD_GRAVITIES[name] for name in directions], _HOLD_CHECKS,
+                              stop_above=HOLD_LIMIT_CM)
     return HoldTest({name: _moved(readings) for name, readings in zip(directions, runs)})
