@@ -56,6 +56,7 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
     assert kept == [grasps[1], grasps[3]]
     np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [10, 1, 5, 2], atol=1e-4)
     assert [g.scores["penetration_volume_cm3"] for g in grasps] == [0.0] * 4   # far from the box
+    assert [g.scores["thumb_opposition"] for g in grasps] == [0.0] * 4         # every candidate typed, none touches
     assert selection.keep_holding(box(), grasps, 5, hands.get) == grasps              # nothing to choose
 
 
@@ -64,7 +65,7 @@ def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypa
     grasps = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.10, 0.01, 0.05, 0.02, 0.03)]
     posed = [hands[g.side].skin_grasp(g) for g in grasps]
     serial = selection.hold_scores(box(), grasps, posed, hands.get, processes=1)
-    np.testing.assert_allclose(serial, [10, 1, 5, 2, 3], atol=1e-4)
+    np.testing.assert_allclose(serial, np.array([10, 1, 5, 2, 3]) + selection.NO_OPPOSITION_CM, atol=1e-4)  # none opposes
     np.testing.assert_array_equal(selection.hold_scores(box(), grasps, posed, hands.get, processes=2), serial)
 
 
@@ -76,6 +77,19 @@ def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
     volume = through.scores["penetration_volume_cm3"]
     assert 1.0 / selection.PENETRATION_WEIGHT_CM < volume < 64.0     # more than 1 cm's worth, less than the box
     assert kept == [beside]
+
+
+def test_a_hand_whose_thumb_opposes_no_finger_pays_for_it():
+    def measured(moved_cm: float, opposed: bool) -> Grasp:
+        return Grasp("right", np.zeros(48), np.zeros(10), np.zeros(3), scores={
+            "sim_displacement_cm": moved_cm, "penetration_volume_cm3": 0.5, "thumb_opposition": float(opposed)})
+
+    palm_under, pinch = measured(1.0, opposed=False), measured(2.5, opposed=True)
+    scores = selection.weighed_hold([palm_under, pinch])
+    np.testing.assert_allclose(scores, [1.0 + 0.5 * selection.PENETRATION_WEIGHT_CM + selection.NO_OPPOSITION_CM,
+                                        2.5 + 0.5 * selection.PENETRATION_WEIGHT_CM])
+    assert scores[1] < scores[0]                                      # the pinch that drops further is kept first
+    assert list(selection.weighed_hold([palm_under, pinch], no_opposition=0.0).argsort()) == [0, 1]
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

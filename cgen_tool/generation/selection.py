@@ -18,6 +18,10 @@ and it costs ten times the simulation (0.99 s a candidate, measured with another
 the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
 limit the hold (``bench/hold_selection.py``).
 
+A hand whose thumb does not oppose a finger (:class:`~cgen_tool.measure.metrics.GraspType`) is
+rarely what a person would do, even where the drop lets it pass (a palm under the object, a
+hand beside it), so it pays :data:`NO_OPPOSITION_CM` on top of its drop.
+
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
 best-holding grasp first, then each time the one that best trades holding against its
@@ -46,6 +50,12 @@ from cgen_tool.hand.model import HandModel, HandPose
 PENETRATION_WEIGHT_CM = 0.3
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
+# cm of hold score a hand pays whose thumb opposes no finger. Replayed on the 480 candidates of
+# bench/hold_selection.py (60 on the first object of each of eight validation families, 20 kept):
+# 0 keeps 80.6 % opposed, 20.0 % held in all six directions, 40.0 % in at least three, 40.6 %
+# along down, entropy 2.867, clusters 5.28 cm; 1 keeps 87.5 % opposed; 3 keeps 95.0 %, 20.0 %,
+# 43.1 %, 43.1 %, entropy 2.891, clusters 5.05 cm; 10 keeps 100 %, entropy 2.866, 4.91 cm.
+NO_OPPOSITION_CM = 3.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
 # alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
@@ -69,9 +79,9 @@ NOT_TOUCHING_CM = 5.0
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                 processes: int | None = None) -> np.ndarray:
-    """``[K]`` drop-test displacement (cm) plus weighted penetration volume (cm³) per grasp,
-    given each one ``posed`` (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp
-    gets ``sim_displacement_cm`` and ``penetration_volume_cm3`` scores. An open mesh has no
+    """``[K]`` hold score per grasp (:func:`weighed_hold`), given each one ``posed``
+    (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
+    ``sim_displacement_cm``, ``penetration_volume_cm3`` and its grasp type scores. An open mesh has no
     inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
     (default: as many as torch has threads), since pybullet holds the interpreter while it
     steps (:func:`forking.forked_map`)."""
@@ -86,14 +96,17 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
             volume = 0.0
         grasp.scores["sim_displacement_cm"] = float(moved_cm)
         grasp.scores["penetration_volume_cm3"] = float(volume)
+    score_grasp_types(obj, grasps, posed, hand_for)
     return weighed_hold(grasps)
 
 
-def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM) -> np.ndarray:
+def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM,
+                 no_opposition: float = NO_OPPOSITION_CM) -> np.ndarray:
     """``[K]`` hold score of grasps that :func:`hold_scores` has measured: drop-test
-    displacement (cm) plus ``penetration_weight`` times the penetration volume (cm³)."""
+    displacement (cm), plus ``penetration_weight`` times the penetration volume (cm³), plus
+    ``no_opposition`` (cm) where the thumb opposes no finger."""
     return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
-                     for g in grasps])
+                     + no_opposition * (1.0 - g.scores["thumb_opposition"]) for g in grasps])
 
 
 def _dropped(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
@@ -131,7 +144,7 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
         return score_grasp_types(obj, list(grasps), posed, hand_for)
     chosen = np.sort(spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep,
                                    spread_weight))
-    return score_grasp_types(obj, [grasps[i] for i in chosen], [posed[i] for i in chosen], hand_for)
+    return [grasps[i] for i in chosen]
 
 
 def _pair_measures(drop: physics.DropTest,
@@ -199,9 +212,8 @@ def keep_holding_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], keep: 
 def rescore(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel]) -> list[Grasp]:
     """Every score a kept grasp carries (drop test, penetration, grasp type) measured again:
     for grasps changed after their selection, such as an artist's edit."""
-    posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
-    hold_scores(obj, grasps, posed, hand_for)
-    return score_grasp_types(obj, grasps, posed, hand_for)
+    hold_scores(obj, grasps, [hand_for(g.side).skin_grasp(g) for g in grasps], hand_for)
+    return grasps
 
 
 def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose],
