@@ -10,12 +10,15 @@ into the hand decimated to 1000 faces, a cheaper collision mesh), and the penetr
 Candidates and measurements are stored under ``--work``, so a rerun only re-chooses.
 
 Then ``--keep`` per object are chosen with the shipped greedy spread
-(:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop (shipped),
-the six drops' mean displacement, and the full test itself (an oracle: the best any ranking
-of these candidates could do). It prints, for each, the kept grasps' share held in all six
-directions, in at least three and along down, their penetration and pooled entropy, and
-the area under the ROC curve of the score over all candidates; then the pool's own hold rate
-and the seconds each measure takes a candidate.
+(:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop alone, the
+-y drop with the shipped charge for a thumb that opposes no finger
+(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`), that less a bonus for the contact
+wrenches' quality (:func:`cgen_tool.measure.metrics.wrench_quality`, friction 1), the six
+drops' mean displacement, and the full test itself (an oracle: the best any ranking of these
+candidates could do). It prints, for each, the kept grasps' share held in all six
+directions, in at least three and along down, with thumb opposition, their penetration and
+pooled entropy, and the area under the ROC curve of the score over all candidates; then the
+pool's own hold rate and the seconds each measure takes a candidate.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from cgen_tool.synth import store as dataset
 ROOT = Path(__file__).resolve().parents[1]
 GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
+WRENCH_BONUS_CM = 10.0   # cm of hold score per unit of wrench quality in the row that tries it
 
 
 def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tuple[np.ndarray, np.ndarray]:
@@ -89,6 +93,20 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
     return grasps, rows
 
 
+def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None:
+    """Each candidate's thumb opposition and contact wrench quality (about its centroid, with the
+    object's half-diagonal as the torque scale) into its row: cheap, so measured on every run."""
+    labels = hand.part_labels.numpy()
+    centre = obj.vertices.mean(0)
+    reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
+    for row, pose in zip(rows, posed):
+        vertices = pose.vertices[0].numpy()
+        kind = metrics.grasp_type(vertices, labels, pose.keypoints[0].numpy(), obj.vertices, obj.faces)
+        contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
+        row["opposed"] = float(kind.thumb_opposition)
+        row["wrench"] = metrics.wrench_quality(contacts, centre, reach)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", type=int, default=8, help="validation families, the first object of each")
@@ -112,6 +130,7 @@ def main() -> None:
     for spec in specs:
         grasps, rows = candidates_of(spec, args.work, model, solver, args.candidates, hand_for)
         posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
+        add_grasp_types(build_object(spec), rows, posed, hand)
         keypoints = np.stack([right_hand_keypoints(p, g.side) for g, p in zip(grasps, posed)])
         objects.append((rows, selection.pose_features(grasps, posed), keypoints))
         print(f"{spec.name}: {np.mean([r['directions'] == 6 for r in rows]):.0%} of the candidates held in all six",
@@ -120,15 +139,24 @@ def main() -> None:
     def six(key: str, step: int) -> Callable[[dict], float]:
         return lambda r: float(np.mean([run[STEPS.index(step)] for run in r[key]]))
 
+    def drop_y(r: dict) -> float:
+        return r["runs"][0][STEPS.index(35)]
+
+    def opposing(r: dict) -> float:
+        return drop_y(r) + selection.NO_OPPOSITION_CM * (1.0 - r["opposed"])
+
     drops: dict[str, Callable[[dict], float]] = {
-        "-y drop 35 (shipped)": lambda r: r["runs"][0][STEPS.index(35)],
+        "-y drop 35": drop_y,
+        "-y drop 35 + opposition (shipped)": opposing,
+        f"... - {WRENCH_BONUS_CM:g} x wrench quality": lambda r: opposing(r) - WRENCH_BONUS_CM * r["wrench"],
         **{f"six drops {n}": six("runs", n) for n in STEPS},
         "six drops 35, decimated": six("runs_small", 35),
         "full test (oracle)": lambda r: -float(r["directions"]),
     }
     every = [r for rows, _, _ in objects for r in rows]
     held = np.array([r["directions"] for r in every])
-    print(f"\n{'hold score':<24} {'AUC six':>8} {'kept: six':>10} {'>= 3':>6} {'down':>6} {'pen cm3':>8} {'entropy':>8}")
+    print(f"\n{'hold score':<36} {'AUC six':>8} {'kept: six':>10} {'>= 3':>6} {'down':>6} {'opposed':>8} "
+          f"{'pen cm3':>8} {'entropy':>8}")
     for name, drop in drops.items():
         score = lambda r: drop(r) + selection.PENETRATION_WEIGHT_CM * r["penetration"]  # noqa: E731
         kept, kept_keypoints = [], []
@@ -140,9 +168,9 @@ def main() -> None:
         directions = np.array([r["directions"] for r in kept])
         entropy, _ = metrics.diversity(np.concatenate(kept_keypoints))
         area = auc(-np.array([score(r) for r in every]), held == 6)
-        print(f"{name:<24} {area:>8.3f} {np.mean(directions == 6):>10.1%} {np.mean(directions >= 3):>6.1%} "
-              f"{np.mean([r['down'] for r in kept]):>6.1%} {np.mean([r['penetration'] for r in kept]):>8.2f} "
-              f"{entropy:>8.3f}")
+        print(f"{name:<36} {area:>8.3f} {np.mean(directions == 6):>10.1%} {np.mean(directions >= 3):>6.1%} "
+              f"{np.mean([r['down'] for r in kept]):>6.1%} {np.mean([r['opposed'] for r in kept]):>8.1%} "
+              f"{np.mean([r['penetration'] for r in kept]):>8.2f} {entropy:>8.3f}")
     print(f"\n{len(every)} candidates: {np.mean(held == 6):.1%} held in all six; seconds a candidate: full test "
           f"{np.mean([r['t_full'] for r in every]):.2f}, six drops to 35 steps {np.mean([r['t_six'] for r in every]):.2f}, "
           f"decimated {np.mean([r['t_small'] for r in every]):.2f}")

@@ -16,7 +16,10 @@ under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in
 directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.79 against 2.87,
 and it costs ten times the simulation (0.99 s a candidate, measured with another job sharing
 the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
-limit the hold (``bench/hold_selection.py``).
+limit the hold (``bench/hold_selection.py``). A bonus for the quality of the contact wrenches
+(:func:`~cgen_tool.measure.metrics.wrench_quality`, 10 cm a unit) keeps 26 % held in all six
+there, but at entropy 2.79 and 0.46 cm³ of penetration against 2.82 and 0.42: not taken, the
+entropy target is 2.85.
 
 A hand whose thumb does not oppose a finger (:class:`~cgen_tool.measure.metrics.GraspType`) is
 rarely what a person would do, even where the drop lets it pass (a palm under the object, a
@@ -50,11 +53,12 @@ from cgen_tool.hand.model import HandModel, HandPose
 PENETRATION_WEIGHT_CM = 0.3
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
-# cm of hold score a hand pays whose thumb opposes no finger. Replayed on the 480 candidates of
-# bench/hold_selection.py (60 on the first object of each of eight validation families, 20 kept):
-# 0 keeps 80.6 % opposed, 20.0 % held in all six directions, 40.0 % in at least three, 40.6 %
-# along down, entropy 2.867, clusters 5.28 cm; 1 keeps 87.5 % opposed; 3 keeps 95.0 %, 20.0 %,
-# 43.1 %, 43.1 %, entropy 2.891, clusters 5.05 cm; 10 keeps 100 %, entropy 2.866, 4.91 cm.
+# cm of hold score a hand pays whose thumb opposes no finger. On the 480 candidates of
+# bench/hold_selection.py (60 on the first object of each of eight validation families, 20
+# kept), 0 keeps 80.6 % opposed, 20.0 % held in all six directions, 40.0 % in at least three,
+# 40.6 % along down, entropy 2.865; 3 keeps 95.0 % opposed, 20.0 %, 43.1 %, 43.1 %, entropy
+# 2.823 (the pooled entropy moves by 0.05 with the objects' order alone); 1 keeps 87.5 %
+# opposed, 10 all of them.
 NO_OPPOSITION_CM = 3.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
