@@ -86,22 +86,31 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
     """``[K]`` hold score per grasp (:func:`weighed_hold`), given each one ``posed``
     (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
     ``sim_displacement_cm``, ``penetration_volume_cm3`` and its grasp type scores. An open mesh has no
-    inside: the drop test alone ranks. The drop tests run in ``processes`` forked workers
-    (default: as many as torch has threads), since pybullet holds the interpreter while it
-    steps (:func:`forking.forked_map`)."""
-    faces = {side: hand_for(side).faces.numpy() for side in {g.side for g in grasps}}
-    hands = [(p.vertices[0].numpy().astype(np.float64), faces[g.side]) for g, p in zip(grasps, posed)]
+    inside: the drop test alone ranks. Each candidate is measured in one of ``processes`` forked
+    workers (default: as many as torch has threads), since pybullet holds the interpreter while
+    it steps (:func:`forking.forked_map`)."""
+    hands = [(p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
+              hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
-        moved = forked_map(_dropped, hands, drop, processes)   # workers inherit the decomposed object
-    for grasp, moved_cm, (v, f) in zip(grasps, moved, hands):
-        try:
-            volume = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
-        except ValueError:
-            volume = 0.0
-        grasp.scores["sim_displacement_cm"] = float(moved_cm)
-        grasp.scores["penetration_volume_cm3"] = float(volume)
-    score_grasp_types(obj, grasps, posed, hand_for)
+        measured = forked_map(_measured, hands, (drop, obj), processes)   # workers inherit the decomposed object
+    for grasp, (moved_cm, volume, kind) in zip(grasps, measured):
+        grasp.scores.update(sim_displacement_cm=float(moved_cm), penetration_volume_cm3=float(volume),
+                            **_type_scores(kind))
     return weighed_hold(grasps)
+
+
+def _measured(shared: tuple[physics.DropTest, ObjectMesh],
+              hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float, metrics.GraspType]:
+    """(drop-test displacement in cm, penetration volume in cm³, grasp type) of one candidate
+    ``(vertices, faces, part labels, keypoints)`` on the ``(drop test, object)`` it is measured on."""
+    drop, obj = shared
+    vertices, faces, labels, keypoints = hand
+    moved = drop.displacement(vertices, faces, (35,), physics.GRAVITY)[0]
+    try:
+        volume = metrics.penetration_volume(vertices, faces, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
+    except ValueError:   # an open object mesh: no inside
+        volume = 0.0
+    return moved, volume, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces)
 
 
 def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM,
@@ -111,11 +120,6 @@ def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WE
     ``no_opposition`` (cm) where the thumb opposes no finger."""
     return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
                      + no_opposition * (1.0 - g.scores["thumb_opposition"]) for g in grasps])
-
-
-def _dropped(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
-    """Displacement (cm) of the object dropped into one ``(vertices, faces)`` hand."""
-    return drop.displacement(*hand, (35,), physics.GRAVITY)[0]
 
 
 def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:
@@ -227,12 +231,14 @@ def score_grasp_types(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose
     ``posed``: each grasp's skinned hand, as the selection made it."""
     for grasp, pose in zip(grasps, posed):
         hand = hand_for(grasp.side)
-        kind = metrics.grasp_type(pose.vertices[0].numpy(), hand.part_labels.numpy(), pose.keypoints[0].numpy(),
-                                  obj.vertices, obj.faces)
-        grasp.scores.update(thumb_opposition=float(kind.thumb_opposition),
-                            fingers_in_contact=float(kind.fingers_in_contact),
-                            palm_contact=float(kind.palm_contact), open_palm=float(kind.open_palm))
+        grasp.scores.update(_type_scores(metrics.grasp_type(pose.vertices[0].numpy(), hand.part_labels.numpy(),
+                                                            pose.keypoints[0].numpy(), obj.vertices, obj.faces)))
     return grasps
+
+
+def _type_scores(kind: metrics.GraspType) -> dict[str, float]:
+    return {"thumb_opposition": float(kind.thumb_opposition), "fingers_in_contact": float(kind.fingers_in_contact),
+            "palm_contact": float(kind.palm_contact), "open_palm": float(kind.open_palm)}
 
 
 def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], HandModel],
