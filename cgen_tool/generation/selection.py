@@ -58,7 +58,10 @@ RANKING_VOXEL_M = 0.003
 # kept), 0 keeps 80.6 % opposed, 20.0 % held in all six directions, 40.0 % in at least three,
 # 40.6 % along down, entropy 2.865; 3 keeps 95.0 % opposed, 20.0 %, 43.1 %, 43.1 %, entropy
 # 2.823 (the pooled entropy moves by 0.05 with the objects' order alone); 1 keeps 87.5 %
-# opposed, 10 all of them.
+# opposed, 10 all of them. On eleven objects it was not chosen on (pybullet's duck and one
+# other object of each of ten families, 20 grasps each, seed 0), 3 against none: 92.7 % opposed
+# against 75.0 %, held in all six directions 15.9 % against 13.2 %, along down 42.7 % against
+# 37.3 %, penetration 0.35 cm³ both, entropy 2.850 against 2.837, clusters 5.07 against 5.38 cm.
 NO_OPPOSITION_CM = 3.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
