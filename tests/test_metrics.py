@@ -333,6 +333,22 @@ def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downward
     assert all(resting.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
 
 
+def test_a_pinch_from_both_sides_holds_every_way_and_a_press_from_one_pushes_the_object_out():
+    """The static hand grips by interpenetration alone, and the engine sees contact about 2.3 mm
+    before the surfaces meet (docs/architecture.md): slabs 1 mm off two opposite faces of a
+    4 x 6 x 4 cm box hold it whichever way gravity pulls, while with no gravity at all one slab
+    pressed 1 mm into a face, or even 1 mm off it, pushes the box away; 3 mm off, it does not."""
+    held = box((0.04, 0.06, 0.04))
+    slab = lambda side, into_mm: box((0.01, 0.03, 0.03), (side * (0.025 - into_mm / 1000), 0.0, 0.0))  # noqa: E731
+    pinch = trimesh.util.concatenate([slab(-1, -1.0), slab(1, -1.0)])
+    with physics.DropTest(held.vertices, held.faces) as drop:
+        pinched = physics.hold_test(drop, pinch.vertices, pinch.faces)
+        pushed = {mm: drop.displacement(slab(1, mm).vertices, slab(1, mm).faces, (240,), (0.0, 0.0, 0.0))[0]
+                  for mm in (1.0, -1.0, -3.0)}
+    assert pinched.directions_held == 6, pinched.displacement_cm
+    assert pushed[1.0] > 1.0 and pushed[-1.0] > 1.0 and pushed[-3.0] < 0.1, pushed
+
+
 def test_a_run_stops_once_the_object_has_moved_too_far_and_one_hand_serves_every_direction():
     """Pulled off the plate, the object passes 2 cm by the first check and nothing more is
     simulated; dropping it along several directions into one hand gives what separate runs give."""
