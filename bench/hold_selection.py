@@ -11,14 +11,15 @@ Candidates and measurements are stored under ``--work``, so a rerun only re-choo
 
 Then ``--keep`` per object are chosen with the shipped greedy spread
 (:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop alone, the
--y drop with the shipped charge for a thumb that opposes no finger
-(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`), that less a bonus for the contact
-wrenches' quality (:func:`cgen_tool.measure.metrics.wrench_quality`, friction 1), the six
-drops' mean displacement, and the full test itself (an oracle: the best any ranking of these
-candidates could do). It prints, for each, the kept grasps' share held in all six
+-y drop with the charge for a thumb that opposes no finger
+(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`), that less the bonus for the contact
+wrenches' quality (:data:`~cgen_tool.generation.selection.WRENCH_BONUS_CM`: the shipped score),
+the six drops' mean displacement, and the full test itself (an oracle: the best any ranking of
+these candidates could do). It prints, for each, the kept grasps' share held in all six
 directions, in at least three and along down, with thumb opposition, their penetration and
-pooled entropy, and the area under the ROC curve of the score over all candidates; then the
-pool's own hold rate and the seconds each measure takes a candidate.
+pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
+with the objects' order alone), and the area under the ROC curve of the score over all
+candidates; then the pool's own hold rate and the seconds each measure takes a candidate.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from cgen_tool.synth import store as dataset
 ROOT = Path(__file__).resolve().parents[1]
 GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
-WRENCH_BONUS_CM = 10.0   # cm of hold score per unit of wrench quality in the row that tries it
+ENTROPY_SEEDS = 12
 
 
 def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tuple[np.ndarray, np.ndarray]:
@@ -94,8 +95,8 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
 
 
 def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None:
-    """Each candidate's thumb opposition and contact wrench quality (about its centroid, with the
-    object's half-diagonal as the torque scale) into its row: cheap, so measured on every run."""
+    """Each candidate's thumb opposition and contact wrench quality (as the selection measures
+    them) into its row: cheap, so measured on every run."""
     labels = hand.part_labels.numpy()
     centre = obj.vertices.mean(0)
     reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
@@ -147,8 +148,8 @@ def main() -> None:
 
     drops: dict[str, Callable[[dict], float]] = {
         "-y drop 35": drop_y,
-        "-y drop 35 + opposition (shipped)": opposing,
-        f"... - {WRENCH_BONUS_CM:g} x wrench quality": lambda r: opposing(r) - WRENCH_BONUS_CM * r["wrench"],
+        "-y drop 35 + opposition": opposing,
+        "... - wrench quality (shipped)": lambda r: opposing(r) - selection.WRENCH_BONUS_CM * r["wrench"],
         **{f"six drops {n}": six("runs", n) for n in STEPS},
         "six drops 35, decimated": six("runs_small", 35),
         "full test (oracle)": lambda r: -float(r["directions"]),
@@ -166,7 +167,8 @@ def main() -> None:
             kept += [rows[i] for i in chosen]
             kept_keypoints.append(keypoints[chosen])
         directions = np.array([r["directions"] for r in kept])
-        entropy, _ = metrics.diversity(np.concatenate(kept_keypoints))
+        pooled = np.concatenate(kept_keypoints)
+        entropy = np.mean([metrics.diversity(pooled, seed=k)[0] for k in range(ENTROPY_SEEDS)])
         area = auc(-np.array([score(r) for r in every]), held == 6)
         print(f"{name:<36} {area:>8.3f} {np.mean(directions == 6):>10.1%} {np.mean(directions >= 3):>6.1%} "
               f"{np.mean([r['down'] for r in kept]):>6.1%} {np.mean([r['opposed'] for r in kept]):>8.1%} "
