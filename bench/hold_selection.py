@@ -12,8 +12,8 @@ Candidates and measurements are stored under ``--work``, so a rerun only re-choo
 Then ``--keep`` per object are chosen with the shipped greedy spread
 (:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop alone, the
 -y drop with the charge for a thumb that opposes no finger
-(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`), that less the bonus for the contact
-wrenches' quality (:data:`~cgen_tool.generation.selection.WRENCH_BONUS_CM`: the shipped score),
+(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`: the shipped score), that less a
+bonus for the contact wrenches' quality (:func:`cgen_tool.measure.metrics.wrench_quality`),
 the six drops' mean displacement, and the full test itself (an oracle: the best any ranking of
 these candidates could do). It prints, for each, the kept grasps' share held in all six
 directions, in at least three and along down, with thumb opposition, their penetration and
@@ -50,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
 ENTROPY_SEEDS = 12
+WRENCH_BONUS_CM = 10.0   # cm of hold score per unit of wrench quality, in the row that tries it
 
 
 def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tuple[np.ndarray, np.ndarray]:
@@ -95,8 +96,8 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
 
 
 def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None:
-    """Each candidate's thumb opposition and contact wrench quality (as the selection measures
-    them) into its row: cheap, so measured on every run."""
+    """Each candidate's thumb opposition and contact wrench quality (about the object's vertex
+    centroid, its half-diagonal the torque scale) into its row: cheap, so measured on every run."""
     labels = hand.part_labels.numpy()
     centre = obj.vertices.mean(0)
     reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
@@ -148,8 +149,8 @@ def main() -> None:
 
     drops: dict[str, Callable[[dict], float]] = {
         "-y drop 35": drop_y,
-        "-y drop 35 + opposition": opposing,
-        "... - wrench quality (shipped)": lambda r: opposing(r) - selection.WRENCH_BONUS_CM * r["wrench"],
+        "-y drop 35 + opposition (shipped)": opposing,
+        f"... - {WRENCH_BONUS_CM:g} x wrench quality": lambda r: opposing(r) - WRENCH_BONUS_CM * r["wrench"],
         **{f"six drops {n}": six("runs", n) for n in STEPS},
         "six drops 35, decimated": six("runs_small", 35),
         "full test (oracle)": lambda r: -float(r["directions"]),

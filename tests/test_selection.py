@@ -57,7 +57,6 @@ def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
     np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [10, 1, 5, 2], atol=1e-4)
     assert [g.scores["penetration_volume_cm3"] for g in grasps] == [0.0] * 4   # far from the box
     assert [g.scores["thumb_opposition"] for g in grasps] == [0.0] * 4         # every candidate typed, none touches
-    assert [g.scores["wrench_quality"] for g in grasps] == [0.0] * 4           # no contact, no closure
     assert selection.keep_holding(box(), grasps, 5, hands.get) == grasps              # nothing to choose
 
 
@@ -66,8 +65,7 @@ def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypa
     grasps = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.10, 0.01, 0.05, 0.02, 0.03)]
     posed = [hands[g.side].skin_grasp(g) for g in grasps]
     serial = selection.hold_scores(box(), grasps, posed, hands.get, processes=1)
-    none_opposes = selection.NO_OPPOSITION_CM
-    np.testing.assert_allclose(serial, np.array([10, 1, 5, 2, 3]) + none_opposes, atol=1e-4)
+    np.testing.assert_allclose(serial, np.array([10, 1, 5, 2, 3]) + selection.NO_OPPOSITION_CM, atol=1e-4)  # none opposes
     np.testing.assert_array_equal(selection.hold_scores(box(), grasps, posed, hands.get, processes=2), serial)
 
 
@@ -81,27 +79,17 @@ def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
     assert kept == [beside]
 
 
-def measured(moved_cm: float, opposed: bool, wrench: float = 0.0) -> Grasp:
-    return Grasp("right", np.zeros(48), np.zeros(10), np.zeros(3), scores={
-        "sim_displacement_cm": moved_cm, "penetration_volume_cm3": 0.5, "thumb_opposition": float(opposed),
-        "wrench_quality": wrench})
-
-
 def test_a_hand_whose_thumb_opposes_no_finger_pays_for_it():
+    def measured(moved_cm: float, opposed: bool) -> Grasp:
+        return Grasp("right", np.zeros(48), np.zeros(10), np.zeros(3), scores={
+            "sim_displacement_cm": moved_cm, "penetration_volume_cm3": 0.5, "thumb_opposition": float(opposed)})
+
     palm_under, pinch = measured(1.0, opposed=False), measured(2.5, opposed=True)
     scores = selection.weighed_hold([palm_under, pinch])
     np.testing.assert_allclose(scores, [1.0 + 0.5 * selection.PENETRATION_WEIGHT_CM + selection.NO_OPPOSITION_CM,
                                         2.5 + 0.5 * selection.PENETRATION_WEIGHT_CM])
     assert scores[1] < scores[0]                                      # the pinch that drops further is kept first
     assert list(selection.weighed_hold([palm_under, pinch], no_opposition=0.0).argsort()) == [0, 1]
-
-
-def test_contacts_that_resist_every_push_earn_a_bonus():
-    one_sided, closing = measured(1.0, opposed=True), measured(1.5, opposed=True, wrench=0.1)
-    scores = selection.weighed_hold([one_sided, closing])
-    np.testing.assert_allclose(scores[0] - scores[1], 0.1 * selection.WRENCH_BONUS_CM - 0.5)
-    assert scores[1] < scores[0]
-    assert list(selection.weighed_hold([one_sided, closing], wrench_bonus=0.0).argsort()) == [0, 1]
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

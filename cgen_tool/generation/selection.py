@@ -16,15 +16,17 @@ under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in
 directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.79 against 2.87,
 and it costs ten times the simulation (0.99 s a candidate, measured with another job sharing
 the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
-limit the hold (``bench/hold_selection.py``).
+limit the hold (``bench/hold_selection.py``). A bonus for the quality of the contact wrenches
+(:func:`~cgen_tool.measure.metrics.wrench_quality`, 10 cm a unit, on top of the opposition
+charge below) keeps 26.2 % held in all six there against 20.0 %, at the same entropy (2.838
+against 2.842, twelve K-means seeds) and 0.46 cm³ of penetration against 0.42; but on eleven
+objects it was not chosen on only 17.7 % against 15.9 % (220 grasps: within the noise), and
+it made the selection of 60 candidates 2.6 s slower (7.7-8.3 s against 10.3-10.9 s, of 30 s
+in all): not taken.
 
-Two grasp measures refine the drop. A hand whose thumb does not oppose a finger
-(:class:`~cgen_tool.measure.metrics.GraspType`) is rarely what a person would do, even where
-the drop lets it pass (a palm under the object, a hand beside it), so it pays
-:data:`NO_OPPOSITION_CM`. And a hand whose contacts can resist pushes and twists every way
-(the contact wrenches' quality, :func:`~cgen_tool.measure.metrics.wrench_quality`) earns
-:data:`WRENCH_BONUS_CM` a unit: a static hand holds in every direction only what it pinches
-or cages from all sides (docs/architecture.md, the hold test), which a -y drop cannot tell.
+A hand whose thumb does not oppose a finger (:class:`~cgen_tool.measure.metrics.GraspType`) is
+rarely what a person would do, even where the drop lets it pass (a palm under the object, a
+hand beside it), so it pays :data:`NO_OPPOSITION_CM` on top of its drop.
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
@@ -62,14 +64,8 @@ RANKING_VOXEL_M = 0.003
 # eleven objects it was not chosen on (pybullet's duck and one other object of each of ten
 # families, 20 grasps each, seed 0), 3 against none: 92.7 % opposed against 75.0 %, held in all
 # six directions 15.9 % against 13.2 %, along down 42.7 % against 37.3 %, penetration 0.35 cm³
-# both, entropy 2.850 against 2.837 (one seed), clusters 5.07 against 5.38 cm.
+# both, entropy 2.874 against 2.872, clusters 5.08 against 5.35 cm.
 NO_OPPOSITION_CM = 3.0
-# cm of hold score a unit of contact wrench quality earns (friction 1, torques about the
-# object's vertex centroid over its half-diagonal). On the same 480 candidates, with the
-# opposition charge: 0 keeps 20.0 % held in all six directions, 43.1 % in at least three, 43.1 %
-# along down, 0.42 cm³, entropy 2.842; 10 keeps 26.2 %, 48.1 %, 46.2 %, 0.46 cm³, 2.838 (5:
-# 23.7 %, 46.3 %, 45.0 %, 0.43 cm³).
-WRENCH_BONUS_CM = 10.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
 # alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
@@ -95,25 +91,24 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
                 processes: int | None = None) -> np.ndarray:
     """``[K]`` hold score per grasp (:func:`weighed_hold`), given each one ``posed``
     (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
-    ``sim_displacement_cm``, ``penetration_volume_cm3``, ``wrench_quality`` and its grasp type
-    scores. An open mesh has no inside: the drop test alone ranks. Each candidate is measured
-    in one of ``processes`` forked workers (default: as many as torch has threads), since
-    pybullet holds the interpreter while it steps (:func:`forking.forked_map`)."""
+    ``sim_displacement_cm``, ``penetration_volume_cm3`` and its grasp type scores. An open mesh has no
+    inside: the drop test alone ranks. Each candidate is measured in one of ``processes`` forked
+    workers (default: as many as torch has threads), since pybullet holds the interpreter while
+    it steps (:func:`forking.forked_map`)."""
     hands = [(p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
               hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
         measured = forked_map(_measured, hands, (drop, obj), processes)   # workers inherit the decomposed object
-    for grasp, (moved_cm, volume, quality, kind) in zip(grasps, measured):
+    for grasp, (moved_cm, volume, kind) in zip(grasps, measured):
         grasp.scores.update(sim_displacement_cm=float(moved_cm), penetration_volume_cm3=float(volume),
-                            wrench_quality=float(quality), **_type_scores(kind))
+                            **_type_scores(kind))
     return weighed_hold(grasps)
 
 
-def _measured(shared: tuple[physics.DropTest, ObjectMesh], hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-              ) -> tuple[float, float, float, metrics.GraspType]:
-    """(drop-test displacement in cm, penetration volume in cm³, contact wrench quality, grasp
-    type) of one candidate ``(vertices, faces, part labels, keypoints)`` on the ``(drop test,
-    object)`` it is measured on."""
+def _measured(shared: tuple[physics.DropTest, ObjectMesh],
+              hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float, metrics.GraspType]:
+    """(drop-test displacement in cm, penetration volume in cm³, grasp type) of one candidate
+    ``(vertices, faces, part labels, keypoints)`` on the ``(drop test, object)`` it is measured on."""
     drop, obj = shared
     vertices, faces, labels, keypoints = hand
     moved = drop.displacement(vertices, faces, (35,), physics.GRAVITY)[0]
@@ -121,21 +116,16 @@ def _measured(shared: tuple[physics.DropTest, ObjectMesh], hand: tuple[np.ndarra
         volume = metrics.penetration_volume(vertices, faces, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
     except ValueError:   # an open object mesh: no inside
         volume = 0.0
-    contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
-    reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
-    quality = metrics.wrench_quality(contacts, obj.vertices.mean(0), reach)
-    return moved, volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces)
+    return moved, volume, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces)
 
 
 def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM,
-                 no_opposition: float = NO_OPPOSITION_CM, wrench_bonus: float = WRENCH_BONUS_CM) -> np.ndarray:
+                 no_opposition: float = NO_OPPOSITION_CM) -> np.ndarray:
     """``[K]`` hold score of grasps that :func:`hold_scores` has measured: drop-test
     displacement (cm), plus ``penetration_weight`` times the penetration volume (cm³), plus
-    ``no_opposition`` (cm) where the thumb opposes no finger, less ``wrench_bonus`` times the
-    contact wrench quality."""
+    ``no_opposition`` (cm) where the thumb opposes no finger."""
     return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
-                     + no_opposition * (1.0 - g.scores["thumb_opposition"])
-                     - wrench_bonus * g.scores["wrench_quality"] for g in grasps])
+                     + no_opposition * (1.0 - g.scores["thumb_opposition"]) for g in grasps])
 
 
 def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:
