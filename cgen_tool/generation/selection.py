@@ -13,9 +13,9 @@ one that pulls every way. On 480 candidates (60 on the first object of each of e
 validation families), the mean displacement of six 35-step drops, one along each direction
 of the hold test, tells the grasps held in all six directions from the rest better (area
 under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
-directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.79 against 2.87,
-and it costs ten times the simulation (0.99 s a candidate, measured with another job sharing
-the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
+directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.840 against
+2.858 (the mean of twelve K-means seeds), and it costs ten times the simulation (0.99 s a
+candidate, measured with another job sharing the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
 limit the hold (``bench/hold_selection.py``). A bonus for the quality of the contact wrenches
 (:func:`~cgen_tool.measure.metrics.wrench_quality`, 10 cm a unit, on top of the opposition
 charge below) keeps 26.2 % held in all six there against 20.0 %, at the same entropy (2.838
