@@ -15,14 +15,14 @@ of the hold test, tells the grasps held in all six directions from the rest bett
 under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
 directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.840 against
 2.858 (the mean of twelve K-means seeds), and it costs ten times the simulation (0.99 s a
-candidate, measured with another job sharing the cores). Even the full test as the score keeps only 34 %: the candidates, not the ranking,
-limit the hold (``bench/hold_selection.py``). A bonus for the quality of the contact wrenches
-(:func:`~cgen_tool.measure.metrics.wrench_quality`, 10 cm a unit, on top of the opposition
-charge below) keeps 26.2 % held in all six there against 20.0 %, at the same entropy (2.838
-against 2.842, twelve K-means seeds) and 0.46 cm³ of penetration against 0.42; but on eleven
-objects it was not chosen on only 17.7 % against 15.9 % (220 grasps: within the noise), and
-it made the selection of 60 candidates 2.6 s slower (7.7-8.3 s against 10.3-10.9 s, of 30 s
-in all): not taken.
+candidate, measured with another job sharing the cores). Even the full test as the score
+keeps only 34 %: the candidates, not the ranking, limit the hold (``bench/hold_selection.py``).
+A bonus for the quality of the contact wrenches (:func:`~cgen_tool.measure.metrics.wrench_quality`,
+10 cm a unit, on top of the opposition charge below) keeps 26.2 % held in all six there
+against 20.0 %, at the same entropy (2.838 against 2.842) and 0.46 cm³ of penetration against
+0.42; but on eleven objects it was not chosen on only 17.7 % against 15.9 % (220 grasps:
+within the noise), and it made the selection of 60 candidates 2.6 s slower (7.7-8.3 s against
+10.3-10.9 s, of 30 s in all): not taken.
 
 A hand whose thumb does not oppose a finger (:class:`~cgen_tool.measure.metrics.GraspType`) is
 rarely what a person would do, even where the drop lets it pass (a palm under the object, a
