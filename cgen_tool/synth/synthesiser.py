@@ -325,21 +325,14 @@ class Synthesiser:
         self.palm_centre = np.asarray(rest_v[0].detach().numpy()[pads[0]].mean(0), dtype=np.float64)
         self.closer = FingerCloser.for_hand(self.hand, self.shape, self.hand_sdf, self.config.sweep_steps,
                                             self.config.sweep_self_depth)
-        self._self_vertices = self.closer.watched      # every third finger vertex
-        # the parts each watched vertex may overlap, skipped in its lookups
-        self._self_allowed, self._self_cutoff = self.closer.allowed, self.closer.cutoff   # [S, 16]
         self._template_geometry = [self._geometry(t) for t in self.templates]
         self.trace: list | None = None   # set to a list to record the refinement's loss terms
 
     # -- set-up ------------------------------------------------------------------------
-    def _local(self, angles: torch.Tensor):
-        """Hands posed by finger angles only (palm fixed at the canonical frame)."""
-        return self.closer.local(angles)
-
     def _geometry(self, t: GraspTemplate) -> dict:
         """Grasp centre, approach and opposition directions of a template, canonical hand frame."""
         with torch.no_grad():
-            posed = self._local(torch.stack([t.closed_angles, t.open_angles])).vertices.numpy().astype(np.float64)
+            posed = self.closer.local(torch.stack([t.closed_angles, t.open_angles])).vertices.numpy().astype(np.float64)
         closed, opened = posed
         pads = {p: self.pad_groups[p].numpy() for p in t.touch}
         centre = np.concatenate([closed[pads[p]] for p in t.touch]).mean(0)
@@ -589,7 +582,7 @@ class Synthesiser:
         approach = hyp["approach"]                           # [B, 3] into the object
         b = rot.shape[0]
         with torch.no_grad():
-            open_local = self._local(hyp["open"]).vertices     # [B, V, 3]
+            open_local = self.closer.local(hyp["open"]).vertices     # [B, V, 3]
             # Come in along the approach line from 12 cm out; stop before the first contact,
             # at the latest `extra` past the planned place.
             base = self._world(open_local, rot, trans)
@@ -635,7 +628,7 @@ class Synthesiser:
         with torch.no_grad():
             pivot = self._world(torch.as_tensor(self.palm_centre, dtype=angles.dtype).expand(b, 1, 3), rot0, trans0)[:, 0]
         n_points = len(object_points)
-        hand_cutoff = torch.cat([torch.zeros(n_points, NUM_JOINTS, dtype=angles.dtype), self._self_cutoff])
+        hand_cutoff = torch.cat([torch.zeros(n_points, NUM_JOINTS, dtype=angles.dtype), self.closer.cutoff])
 
         def transform():
             r = axis_angle_to_matrix(delta_r) @ rot0
@@ -644,7 +637,7 @@ class Synthesiser:
 
         def terms(w_contact: float, w_pen: float, slack: float):
             r, t = transform()
-            posed = self._local(angles)
+            posed = self.closer.local(angles)
             world = self._world(posed.vertices, r, t)
             s = sdf(world)                                                    # [B, V]
             near = s[:, self.contact_index].amin(-1)                          # [B, 16] nearest usable vertex per part
@@ -652,9 +645,9 @@ class Synthesiser:
             penetration = torch.relu(-s - slack).sum(1) * 100.0
             # One hand-SDF lookup for the object points inside the hand (edges and corners poke
             # in between hand vertices) and the finger vertices inside other parts.
-            queries = torch.cat([(object_points[None] - t[:, None]) @ r, posed.vertices[:, self._self_vertices]], 1)
+            queries = torch.cat([(object_points[None] - t[:, None]) @ r, posed.vertices[:, self.closer.watched]], 1)
             d = self.hand_sdf.part_distances(queries, posed, cutoff=hand_cutoff)
-            inside, self_d = d[:, :n_points], d[:, n_points:].masked_fill(self._self_allowed, 1.0)
+            inside, self_d = d[:, :n_points], d[:, n_points:].masked_fill(self.closer.allowed, 1.0)
             penetration = penetration + torch.relu(-inside.amin(-1) - slack).sum(1) * 100.0
             prior = ((angles - closed) ** 2).sum((1, 2))
             wrist = cfg.w_rotation * (delta_r ** 2).sum(1) + cfg.w_translation * ((delta_t * 100.0) ** 2).sum(1)
@@ -700,7 +693,7 @@ class Synthesiser:
         b = angles.shape[0]
         dt = self.hand.dtype
         with torch.no_grad():
-            posed_local = self._local(angles)
+            posed_local = self.closer.local(angles)
             world = self._world(posed_local.vertices, rot, trans).numpy().astype(np.float64)
             keypoints = self._world(posed_local.keypoints, rot, trans).numpy().astype(np.float64)
             glob = matrix_to_axis_angle(rot)
