@@ -131,8 +131,8 @@ def main() -> None:
     combined = rankdata([r["drop -y 35"] for r in rows]) + rankdata([r["wrench mu 1"] for r in rows])
     for row, value in zip(rows, combined):
         row["drop + wrench 1"] = float(value)
-    for key in ("drop -y 35", "six 12", "six 24", "six 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3", "drop + wrench 1", "digits",
-                "opposition"):
+    for key in ("drop -y 35", "six 12", "six 24", "six 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3",
+                "drop + wrench 1", "digits", "opposition"):
         scores = np.array([r[key] for r in rows])
         timing = np.mean([r.get(f"t {key}", 0.0) for r in rows]) * 1000
         rho = spearmanr(scores, held).correlation
