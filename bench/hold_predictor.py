@@ -71,7 +71,7 @@ def measure_object(name: str, per_object: int, grasps_dir: str) -> list[dict[str
             verts, faces = posed.vertices[0].double().numpy(), hand.faces.numpy()
             row: dict[str, float] = {}
             start = time.perf_counter()
-            result = physics.hold_test(drop, verts, faces)
+            result = physics.hold_test(drop, verts, faces, hand.part_labels.numpy())
             row["held"], row["held down"] = result.directions_held, float(result.held_down)
             row["t hold"] = time.perf_counter() - start
             start = time.perf_counter()

@@ -59,14 +59,15 @@ def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tup
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
 
 
-def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> dict:
+def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict:
     """One candidate's full hold test and short drops, with the seconds each took."""
+    vertices, faces, parts = hand
     started = time.perf_counter()
-    held = physics.hold_test(drop, *hand)
+    held = physics.hold_test(drop, vertices, faces, parts)
     full = time.perf_counter()
-    runs = drop.displacements(*hand, GRAVITIES, STEPS)
+    runs = drop.displacements(vertices, faces, GRAVITIES, STEPS)
     short = time.perf_counter()
-    runs_small = drop.displacements(*decimated(*hand), GRAVITIES, STEPS)
+    runs_small = drop.displacements(*decimated(vertices, faces), GRAVITIES, STEPS)
     return {"directions": held.directions_held, "down": float(held.held_down), "runs": runs,
             "runs_small": runs_small, "t_full": full - started, "t_six": short - full,
             "t_small": time.perf_counter() - short}
@@ -82,14 +83,14 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
         dataset.write_grasp_arrays(path, grasps)
     else:
         grasps = stored[0]
-    measured = path.with_suffix(".json")
+    measured = path.with_suffix(".parts.json")   # measured with the hold test's hand of one body per part
     if measured.exists():
         return grasps, json.loads(measured.read_text())
-    hands = [(hand_for(g.side).skin_grasp(g).vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy())
-             for g in grasps]
+    hands = [(hand_for(g.side).skin_grasp(g).vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
+              hand_for(g.side).part_labels.numpy()) for g in grasps]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
         rows = forked_map(measure, hands, drop)
-    for row, (v, f) in zip(rows, hands):
+    for row, (v, f, _) in zip(rows, hands):
         row["penetration"] = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=selection.RANKING_VOXEL_M)
     measured.write_text(json.dumps(rows))
     return grasps, rows

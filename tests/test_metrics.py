@@ -320,32 +320,43 @@ def test_a_ball_between_thumb_and_index_tips_is_an_opposed_pinch(posed_hands):
 
 def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downwards():
     """A closed shell around the object holds it whichever way gravity pulls; a plate under it
-    holds it only against -y, and the other runs stop once it has moved 2 cm."""
+    holds it only against -y, one body or four, and the other runs stop once it has moved 2 cm."""
     held = cube(0.03)
     cage = cube(0.034)
     plate = box((0.1, 0.004, 0.1), (0.0, -0.017, 0.0))
+    quarters = [box((0.05, 0.004, 0.05), (x, -0.017, z)) for x in (-0.025, 0.025) for z in (-0.025, 0.025)]
+    parts = np.concatenate([np.full(len(q.vertices), k) for k, q in enumerate(quarters)])
+    quartered = trimesh.util.concatenate(quarters)
     with physics.DropTest(held.vertices, held.faces) as drop:
-        caged = physics.hold_test(drop, cage.vertices, cage.faces)
-        resting = physics.hold_test(drop, plate.vertices, plate.faces)
+        caged = physics.hold_test(drop, cage.vertices, cage.faces, None)
+        resting = physics.hold_test(drop, plate.vertices, plate.faces, None)
+        on_parts = physics.hold_test(drop, quartered.vertices, quartered.faces, parts)   # four static bodies
     assert caged.directions_held == 6 and all(caged.held.values())
     assert max(caged.displacement_cm.values()) < 0.5
-    assert resting.held_down and resting.directions_held == 1
-    assert all(resting.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
+    for rest in (resting, on_parts):
+        assert rest.held_down and rest.directions_held == 1, rest.displacement_cm
+        assert all(rest.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
 
 
 def test_a_pinch_from_both_sides_holds_every_way_and_a_press_from_one_pushes_the_object_out():
     """The static hand grips by interpenetration alone, and the engine sees contact about 2.3 mm
     before the surfaces meet (docs/architecture.md): slabs 1 mm off two opposite faces of a
-    4 x 6 x 4 cm box hold it whichever way gravity pulls, while with no gravity at all one slab
-    pressed 1 mm into a face, or even 1 mm off it, pushes the box away; 3 mm off, it does not."""
+    4 x 6 x 4 cm box, or 1 mm into them, hold it whichever way gravity pulls, as one body or as
+    two, while with no gravity at all one slab pressed 1 mm into a face, or even 1 mm off it,
+    pushes the box away; 3 mm off, it does not (the hold test's contact correction)."""
     held = box((0.04, 0.06, 0.04))
     slab = lambda side, into_mm: box((0.01, 0.03, 0.03), (side * (0.025 - into_mm / 1000), 0.0, 0.0))  # noqa: E731
-    pinch = trimesh.util.concatenate([slab(-1, -1.0), slab(1, -1.0)])
     with physics.DropTest(held.vertices, held.faces) as drop:
-        pinched = physics.hold_test(drop, pinch.vertices, pinch.faces)
-        pushed = {mm: drop.displacement(slab(1, mm).vertices, slab(1, mm).faces, (240,), (0.0, 0.0, 0.0))[0]
-                  for mm in (1.0, -1.0, -3.0)}
-    assert pinched.directions_held == 6, pinched.displacement_cm
+        pinched = {}
+        for into_mm in (-1.0, 1.0):
+            slabs = [slab(-1, into_mm), slab(1, into_mm)]
+            pinch = trimesh.util.concatenate(slabs)
+            parts = np.concatenate([np.full(len(s.vertices), k) for k, s in enumerate(slabs)])
+            for bodies, labels in ((1, None), (2, parts)):
+                pinched[into_mm, bodies] = physics.hold_test(drop, pinch.vertices, pinch.faces, labels).directions_held
+        pushed = {mm: drop.displacements(slab(1, mm).vertices, slab(1, mm).faces, [(0.0, 0.0, 0.0)], (240,),
+                                         contact_erp=physics.HOLD_CONTACT_ERP)[0][0] for mm in (1.0, -1.0, -3.0)}
+    assert set(pinched.values()) == {6}, pinched
     assert pushed[1.0] > 1.0 and pushed[-1.0] > 1.0 and pushed[-3.0] < 0.1, pushed
 
 
@@ -379,3 +390,36 @@ def test_wrench_quality_is_positive_only_for_force_closure():
     assert enclosing > 0.1 and one_side == 0.0 and frictionless == 0.0
     assert metrics.wrench_quality(pinch, centre, 0.03, friction=1.0) > 0.0     # friction closes a two-sided pinch
     assert metrics.wrench_quality({}, centre, 0.03) == 0.0
+
+
+def test_a_hand_of_one_body_touches_at_four_points_and_one_body_per_part_at_every_part():
+    """Bullet keeps one manifold of at most four contact points between two bodies: six plates
+    pressed 0.5 mm into the sides of a box touch it at four points as one static body, and each
+    at its own points as six (``physics.static_hand`` with a part per plate)."""
+    held = box((0.04, 0.06, 0.04))
+    plates, parts = [], []
+    for k, (side, y) in enumerate((s, y) for s in (-1, 1) for y in (-0.02, 0.0, 0.02)):
+        plate = box((0.004, 0.012, 0.02), (side * (0.02 + 0.002 - 0.0005), y, 0.0))
+        plates.append(plate)
+        parts.append(np.full(len(plate.vertices), k))
+    hand = trimesh.util.concatenate(plates)
+    pybullet = physics._pybullet()
+    touched = {}
+    with physics.DropTest(held.vertices, held.faces) as drop:
+        for name, labels in (("one", None), ("parts", np.concatenate(parts))):
+            client = pybullet.connect(pybullet.DIRECT)
+            try:
+                bodies = physics.static_hand(pybullet, client, hand.vertices, hand.faces, labels)
+                shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=drop.decomposed,
+                                                      meshScale=drop.scale.tolist(), physicsClientId=client)
+                body = pybullet.createMultiBody(baseMass=1.0, baseCollisionShapeIndex=shape,
+                                                basePosition=drop.com.tolist(), physicsClientId=client)
+                pybullet.performCollisionDetection(physicsClientId=client)
+                points = pybullet.getContactPoints(bodyA=body, physicsClientId=client)
+                plates_touched = {(p[6][0] > 0, round(p[6][1] / 0.02)) for p in points}   # (side, row)
+                touched[name] = (len(bodies), len(points), len({p[2] for p in points}), len(plates_touched))
+            finally:
+                pybullet.disconnect(physicsClientId=client)
+    assert touched["one"][:3] == (1, 4, 1) and touched["one"][3] <= 4, touched     # two plates or more untouched
+    assert touched["parts"][0] == 6 and touched["parts"][2] == 6 and touched["parts"][3] == 6, touched
+    assert touched["parts"][1] > 4, touched

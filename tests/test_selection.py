@@ -128,6 +128,7 @@ class PlateHand:
     def __init__(self):
         self.plate = trimesh.creation.box((0.1, 0.004, 0.1))
         self.faces = torch.as_tensor(np.asarray(self.plate.faces))
+        self.part_labels = torch.zeros(len(self.plate.vertices), dtype=torch.long)   # one part: one body
 
     def skin_grasp(self, grasp: Grasp) -> SimpleNamespace:
         return SimpleNamespace(vertices=torch.as_tensor(np.asarray(self.plate.vertices) + grasp.trans)[None])

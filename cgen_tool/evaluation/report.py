@@ -76,7 +76,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
             if hold:
-                _add_hold(out, physics.hold_test(drop, verts, faces))
+                _add_hold(out, physics.hold_test(drop, verts, faces, hand.part_labels.numpy()))
             keypoints.append(right_hand_keypoints(posed, grasp.side))
     result: dict[str, object] = dict(out)
     result["keypoints"] = np.stack(keypoints)
@@ -145,7 +145,8 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
             if simulate:
                 out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
             if hold:
-                _add_hold(out, physics.hold_test(drop, both, faces))
+                parts = physics.joined_parts([hand_for(side).part_labels.numpy() for side in ("right", "left")])
+                _add_hold(out, physics.hold_test(drop, both, faces, parts))
     result: dict[str, object] = dict(out)
     result["keypoints_right"], result["keypoints_left"] = (np.stack(keypoints[s]) for s in ("right", "left"))
     if len(pairs) > metrics.DIVERSITY_CLUSTERS:

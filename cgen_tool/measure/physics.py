@@ -3,7 +3,10 @@
 ObMan/GraspTTA's simulation protocol (docs/architecture.md links it to the metric
 definitions): the hand a static concave mesh, the object a convex decomposition falling
 into it. A simulation that fails counts as :data:`FAILED_SIMULATION_CM`, as in the
-papers, and says why: :attr:`DropTest.failure` and a :class:`CgenWarning`.
+papers, and says why: :attr:`DropTest.failure` and a :class:`CgenWarning`. The six-direction
+hold test (:func:`hold_test`) makes each hand part a static mesh of its own, so that every
+part touching the object keeps its contacts (:func:`static_hand`), and corrects penetration
+more gently (:data:`HOLD_CONTACT_ERP`).
 """
 
 from __future__ import annotations
@@ -121,9 +124,13 @@ class DropTest:
 
     def displacements(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
                       gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (35,),
-                      stop_above: float = float("inf")) -> list[list[float]]:
+                      stop_above: float = float("inf"), hand_parts: np.ndarray | None = None,
+                      contact_erp: float | None = None) -> list[list[float]]:
         """:meth:`displacement` under each of ``gravities`` in turn, the object dropped afresh
-        each time into the one hand: the hand's collision mesh is built once for all of them."""
+        each time into the one hand: the hand's collision mesh is built once for all of them.
+        With ``hand_parts`` (``[Vh]`` a part index per hand vertex) each part is a static body
+        of its own (:func:`static_hand`); without, the hand is one. ``contact_erp``: the share
+        of a contact's penetration the engine corrects each step (None: pybullet's default)."""
         if self.decomposed is None:
             self.failure = self.failure or "the object has no volume to simulate"
             return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
@@ -132,12 +139,9 @@ class DropTest:
         try:
             pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
                                                physicsClientId=client)
-            shape = pybullet.createCollisionShape(
-                pybullet.GEOM_MESH, vertices=np.asarray(hand_vertices, np.float64).tolist(),
-                indices=np.asarray(hand_faces, np.int64).reshape(-1).tolist(),
-                flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
-            hand = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
-            pybullet.changeDynamics(hand, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
+            if contact_erp is not None:
+                pybullet.setPhysicsEngineParameter(contactERP=contact_erp, physicsClientId=client)
+            static_hand(pybullet, client, hand_vertices, hand_faces, hand_parts)
             object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
                                                          meshScale=self.scale.tolist(), physicsClientId=client)
             return [self._drop(pybullet, client, object_shape, g, steps, stop_above) for g in gravities]
@@ -168,6 +172,43 @@ class DropTest:
             out.append(float(np.linalg.norm(end - start) * M_TO_CM))
         pybullet.removeBody(body, physicsClientId=client)
         return out
+
+
+def static_hand(pybullet: Any, client: int, vertices: np.ndarray, faces: np.ndarray,
+                parts: np.ndarray | None = None) -> list[int]:
+    """The hand as static concave meshes (mass 0, friction 3, restitution 0) in ``client``: one
+    body, or with ``parts`` (``[V]`` a part index per vertex) one body per part, each face in
+    the body of its first vertex. Returns the bodies.
+
+    Bullet keeps one contact manifold of at most four points between two bodies, so a hand
+    that is one body touches the object at four points however much of it touches: a hand
+    wrapped round a capsule with eleven parts on it gets four points as one body, 44 (on all
+    eleven) as sixteen. The papers' drop test uses one body; the hold test one per part."""
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    face_parts = np.zeros(len(faces), np.int64) if parts is None else np.asarray(parts)[faces[:, 0]]
+    bodies = []
+    for part in np.unique(face_parts):
+        own = faces[face_parts == part]
+        used, local = np.unique(own, return_inverse=True)
+        shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=vertices[used].tolist(),
+                                              indices=local.reshape(-1).tolist(),
+                                              flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
+        body = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
+        pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
+        bodies.append(body)
+    return bodies
+
+
+def joined_parts(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """``[V1 + V2 + ...]`` several hands' vertex part indices, each hand's numbered after the
+    previous one's, for hands joined into one mesh (:func:`~cgen_tool.core.geometry.joined_meshes`).
+
+    >>> joined_parts([np.array([0, 1, 1]), np.array([0, 1])]).tolist()
+    [0, 1, 1, 2, 3]
+    """
+    offsets = np.cumsum([0] + [int(np.max(p)) + 1 for p in parts[:-1]])
+    return np.concatenate([np.asarray(p) + o for p, o in zip(parts, offsets)])
 
 
 def simulation_displacement(
@@ -204,6 +245,14 @@ def simulation_displacement(
 # -- holding in every direction -----------------------------------------------------------
 
 HOLD_LIMIT_CM = 2.0          # held: the object moved less than this
+# The hold test's hand is one static body per part (every touching part keeps its contacts:
+# :func:`static_hand`), and the engine corrects this share of a contact's penetration a step
+# instead of its default. With the default, parts that squeeze from both sides shake the object
+# out: a 3 cm cube between two plates that touch it, held every way as one body, moved 2.7 cm
+# in 1 s with no gravity as two and was held in no direction; a box between two slabs 1 mm
+# into it, in three. At 0.05 both are held every way, and a slab pressing on one side only
+# still pushes the box away (3.9 cm in 1 s, against 6.2 at the default).
+HOLD_CONTACT_ERP = 0.05
 HOLD_STEPS = 240             # over 1 s
 _HOLD_CHECKS = tuple(range(24, HOLD_STEPS + 1, 24))   # every 0.1 s: a dropped object stops the run early
 # Gravity directions in the scene frame (Y-up): the object's own down first, then up, then sideways.
@@ -239,9 +288,11 @@ def _moved(readings: list[float]) -> float:
     return taken[-1]
 
 
-def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
+def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray, hand_parts: np.ndarray | None,
               directions: Sequence[str] = tuple(HOLD_DIRECTIONS)) -> HoldTest:
-    """The six-direction hold test (the drop test's protocol, 1 s per direction) of one hand."""
+    """The six-direction hold test (the drop test's protocol, 1 s per direction, but a static body
+    per part and :data:`HOLD_CONTACT_ERP`) of one hand, or of several joined: ``hand_parts``
+    ``[Vh]`` a part index per vertex (different hands' parts numbered apart), or None for one body."""
     runs = drop.displacements(hand_vertices, hand_faces, [HOLD_GRAVITIES[name] for name in directions], _HOLD_CHECKS,
-                              stop_above=HOLD_LIMIT_CM)
+                              stop_above=HOLD_LIMIT_CM, hand_parts=hand_parts, contact_erp=HOLD_CONTACT_ERP)
     return HoldTest({name: _moved(readings) for name, readings in zip(directions, runs)})
