@@ -72,7 +72,7 @@ def generate(object: str | os.PathLike | ObjectMesh, samples: int = 20, side: st
     model, the shipped one unless ``model`` names another), reproducible by ``seed``;
     ``up`` the file's up axis, ``region`` "grasp here" (``ball:X,Y,Z,R`` or
     ``box:X0,Y0,Z0,X1,Y1,Z1`` in the file's units and axes); ``hold_test`` scores each sample's
-    six-direction hold (``hold_directions``, 2-4 s a sample)."""
+    six-direction hold (``hold_directions``, 2-6 s a sample)."""
     from cgen_tool.app.operators.generate import GenerateParams
     from cgen_tool.app.registry import check
     from cgen_tool.generation.pipeline import Generator

@@ -15,7 +15,7 @@ the package's code and presets, the hand asset) and the measurements in the eval
 cache, so an interrupted run resumes, a changed model or code starts afresh, and the synthesised grasps already measured by ``dataset_report.py`` are not
 measured again. The contact sheet shows 16 generated grasps drawn at random, two views each.
 ``--hold`` adds the six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`, about
-2-4 s a grasp) to both columns.
+2-6 s a grasp) to both columns.
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=positive_int, default=2, help="objects generated and measured at once")
     parser.add_argument("--hold", action="store_true",
-                        help="also the six-direction hold test (1 s of gravity along each axis; 2-4 s a grasp)")
+                        help="also the six-direction hold test (1 s of gravity along each axis; 2-6 s a grasp)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 

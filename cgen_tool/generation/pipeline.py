@@ -68,7 +68,7 @@ class GenerateRequest:
     candidates: float = 3.0     # solve this many times ``samples``, keep those that hold best (1: all)
     region: str | None = None   # "grasp here": ball:X,Y,Z,R or box:X0,Y0,Z0,X1,Y1,Z1 in the asset's units and axes
     object_depth_m: float | None = None   # the solver preset's depth into the object, changed (skin on skin: less)
-    hold_test: bool = False     # run the six-direction hold test on the kept grasps (scores, 2-4 s each)
+    hold_test: bool = False     # run the six-direction hold test on the kept grasps (scores, 2-6 s each)
 
 
 def default_model_path(side: str = "right") -> Path:

@@ -254,7 +254,7 @@ def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], 
     """The six-direction hold test (:func:`physics.hold_test`, 1 s of gravity along each of
     ±x, ±y, ±z; -y is the object's down) of each sample, a pair's two hands together, into
     its grasps' scores: ``hold_directions`` (0 to 6 held) and ``held_down`` (0 or 1). About
-    2-4 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
+    2-6 s a sample on one core, so for the kept grasps only (``generate --hold-test``), never
     for ranking candidates."""
     def mesh(grasp: Grasp) -> tuple[np.ndarray, np.ndarray]:
         hand = hand_for(grasp.side)

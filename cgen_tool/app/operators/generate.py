@@ -106,7 +106,7 @@ class RequestParams:
                            choices=UP_AXES)
     hold_test: bool = param(False, "Also drop the object into each kept sample's static hands for 1 s with "
                                    "gravity along each of +-x, +-y, +-z and record the directions held in "
-                                   "grasps.json (hold_directions, held_down; 2-4 s a sample).", is_flag=True)
+                                   "grasps.json (hold_directions, held_down; 2-6 s a sample).", is_flag=True)
 
     def validate(self) -> None:
         if self.side == "both":
