@@ -119,6 +119,7 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
     if hold:
         out.update({k: [] for k in HOLD})
     keypoints: dict[str, list[np.ndarray]] = {"right": [], "left": []}
+    parts = physics.joined_parts([hand_for(side).part_labels.numpy() for side in ("right", "left")])
     with physics.DropTest(obj.vertices, obj.faces) if simulate or hold else contextlib.nullcontext() as drop:
         for index, pair in enumerate(pairs):
             meshes = {}
@@ -145,7 +146,6 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
             if simulate:
                 out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
             if hold:
-                parts = physics.joined_parts([hand_for(side).part_labels.numpy() for side in ("right", "left")])
                 _add_hold(out, physics.hold_test(drop, both, faces, parts))
     result: dict[str, object] = dict(out)
     result["keypoints_right"], result["keypoints_left"] = (np.stack(keypoints[s]) for s in ("right", "left"))

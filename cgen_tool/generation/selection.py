@@ -9,10 +9,10 @@ asked for and keeps those that best hold the object in the evaluation's drop tes
 the object sinks into (holding by penetrating is not holding).
 
 The -y drop stays the hold score although the issue of holding in every direction asked for
-one that pulls every way. (The figures of this paragraph and of the opposition charge below were
-measured with the hold test's hand as one static body, before it became one per part:
-:data:`~cgen_tool.measure.physics.HOLD_CONTACT_ERP`.) On 480 candidates (60 on the first object of each of eight
-validation families), the mean displacement of six 35-step drops, one along each direction
+one that pulls every way. (The figures of this paragraph and of the opposition charge below
+were measured with the hold test's hand as one static body, before it became one per part:
+:data:`~cgen_tool.measure.physics.HOLD_CONTACT_ERP`.) On 480 candidates (60 on the first
+object of each of eight validation families), the mean displacement of six 35-step drops, one along each direction
 of the hold test, tells the grasps held in all six directions from the rest better (area
 under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
 directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.840 against
@@ -262,7 +262,8 @@ def score_holds(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[str], 
 
     groups = sample_groups(grasps)
     bodies = [(*joined_meshes([mesh(grasps[i]) for i in group]),
-               physics.joined_parts([hand_for(grasps[i].side).part_labels.numpy() for i in group])) for group in groups]
+               physics.joined_parts([hand_for(grasps[i].side).part_labels.numpy() for i in group]))
+              for group in groups]
     with physics.DropTest(obj.vertices, obj.faces) as drop:
         tests = forked_map(_held, bodies, drop, processes)
     for group, test in zip(groups, tests):
