@@ -1,21 +1,26 @@
 """Benchmark: which hold score should the selection keep the candidates by?
 
-    python bench/hold_selection.py [--objects 8] [--candidates 60] [--keep 20] [--work data/hold_selection]
+    python bench/hold_selection.py [--objects 8 | --held-out] [--candidates 60] [--keep 20] [--work data/hold_selection]
 
-For the first object of each of the first ``--objects`` validation families, ``--candidates``
-grasps are sampled and solved as ``generate`` solves them (every one kept), then each is
-measured once: the full six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`),
-the object dropped afresh along each of the six directions for 12, 24 and 35 steps (also
-into the hand decimated to 1000 faces, a cheaper collision mesh), and the penetration volume.
-Candidates and measurements are stored under ``--work``, so a rerun only re-chooses.
+For the first object of each of the first ``--objects`` validation families (or, with
+``--held-out``, for :data:`HELD_OUT`: eleven objects no weight was chosen on),
+``--candidates`` grasps are sampled and solved as ``generate`` solves them (every one kept),
+then each is measured once: the full six-direction hold test
+(:func:`cgen_tool.measure.physics.hold_test`), the object dropped afresh along each of the six
+directions for 12, 24 and 35 steps into the hand as one body (the drop test's) and as the hold
+test's one body per part, and the penetration volume. Candidates and measurements are stored
+under ``--work``, so a rerun only re-chooses.
 
 Then ``--keep`` per object are chosen with the shipped greedy spread
 (:func:`cgen_tool.generation.selection.spread_choice`) by each score: the -y drop alone, the
 -y drop with the charge for a thumb that opposes no finger
-(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`: the shipped score), that less a
-bonus for the contact wrenches' quality (:func:`cgen_tool.measure.metrics.wrench_quality`),
-the six drops' mean displacement, and the full test itself (an oracle: the best any ranking of
-these candidates could do). It prints, for each, the kept grasps' share held in all six
+(:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`: the score before the two stages),
+that less a bonus for the contact wrenches' quality
+(:func:`cgen_tool.measure.metrics.wrench_quality`), the six drops' mean displacement, alone and
+with the same charge and bonus, the shipped two stages (that last score on the
+:data:`~cgen_tool.generation.selection.SHORTLIST_PER_KEPT` times ``--keep`` best by the one before
+it, as :func:`~cgen_tool.generation.selection.keep_holding` chooses), and the full test itself
+(an oracle: the best any ranking of these candidates could do). It prints, for each, the kept grasps' share held in all six
 directions, in at least three and along down, with thumb opposition, their penetration and
 pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
 with the objects' order alone), and the area under the ROC curve of the score over all
@@ -32,7 +37,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import torch
 
 from hold_predictor import auc
@@ -50,27 +54,29 @@ ROOT = Path(__file__).resolve().parents[1]
 GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
 ENTROPY_SEEDS = 12
-WRENCH_BONUS_CM = 10.0   # cm of hold score per unit of wrench quality, in the row that tries it
-
-
-def decimated(vertices: np.ndarray, faces: np.ndarray, count: int = 1000) -> tuple[np.ndarray, np.ndarray]:
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
-    mesh = mesh.simplify_quadric_decimation(count)
-    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+# Objects no weight of the selection was chosen on: pybullet's duck and one object of each of
+# ten families other than its first (the first ones are the default set).
+HELD_OUT = ("pybullet/duck", "box/100001", "cylinder/100001", "sphere/100001", "cone/100001", "capsule/100001",
+            "torus/100001", "bottle/100001", "revolved/100001", "mug/100002", "tool/100001")
 
 
 def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict:
-    """One candidate's full hold test and short drops, with the seconds each took."""
+    """One candidate's full hold test and short drops, with the seconds each took (the
+    per-part drops also once stopped at the hold limit, as a selection would run them)."""
     vertices, faces, parts = hand
     started = time.perf_counter()
     held = physics.hold_test(drop, vertices, faces, parts)
     full = time.perf_counter()
     runs = drop.displacements(vertices, faces, GRAVITIES, STEPS)
     short = time.perf_counter()
-    runs_small = drop.displacements(*decimated(vertices, faces), GRAVITIES, STEPS)
+    runs_parts = drop.displacements(vertices, faces, GRAVITIES, STEPS, hand_parts=parts,
+                                    contact_erp=physics.HOLD_CONTACT_ERP)
+    parts_done = time.perf_counter()
+    drop.displacements(vertices, faces, GRAVITIES, STEPS, stop_above=physics.HOLD_LIMIT_CM, hand_parts=parts,
+                       contact_erp=physics.HOLD_CONTACT_ERP)
     return {"directions": held.directions_held, "down": float(held.held_down), "runs": runs,
-            "runs_small": runs_small, "t_full": full - started, "t_six": short - full,
-            "t_small": time.perf_counter() - short}
+            "runs_parts": runs_parts, "t_full": full - started, "t_six": short - full,
+            "t_parts": parts_done - short, "t_parts_stopped": time.perf_counter() - parts_done}
 
 
 def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tuple[list, list[dict]]:
@@ -83,7 +89,7 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
         dataset.write_grasp_arrays(path, grasps)
     else:
         grasps = stored[0]
-    measured = path.with_suffix(".parts.json")   # measured with the hold test's hand of one body per part
+    measured = path.with_suffix(".holds.json")   # the hold test's hand one body per part
     if measured.exists():
         return grasps, json.loads(measured.read_text())
     hands = [(hand_for(g.side).skin_grasp(g).vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
@@ -104,8 +110,8 @@ def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None
     reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
     for row, pose in zip(rows, posed):
         vertices = pose.vertices[0].numpy()
-        kind = metrics.grasp_type(vertices, labels, pose.keypoints[0].numpy(), obj.vertices, obj.faces)
         contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
+        kind = metrics.grasp_type(vertices, labels, pose.keypoints[0].numpy(), obj.vertices, obj.faces, contacts)
         row["opposed"] = float(kind.thumb_opposition)
         row["wrench"] = metrics.wrench_quality(contacts, centre, reach)
 
@@ -113,6 +119,7 @@ def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", type=int, default=8, help="validation families, the first object of each")
+    parser.add_argument("--held-out", action="store_true", help="the eleven objects of HELD_OUT instead")
     parser.add_argument("--candidates", type=int, default=60, help="solved per object [60: as 20 grasps solve]")
     parser.add_argument("--keep", type=int, default=20)
     parser.add_argument("--work", type=Path, default=ROOT / "data" / "hold_selection")
@@ -124,6 +131,8 @@ def main() -> None:
     for spec in library("val"):
         firsts.setdefault(spec.name.split("/")[0], spec)
     specs = list(firsts.values())[:args.objects]
+    if args.held_out:
+        specs = [s for s in library("val") if s.name in HELD_OUT]
     hand = HandModel.builtin("right")
     hand_for = hands_by_side(hand)
     solver = ContactSolver(hand)
@@ -145,27 +154,37 @@ def main() -> None:
     def drop_y(r: dict) -> float:
         return r["runs"][0][STEPS.index(35)]
 
-    def opposing(r: dict) -> float:
-        return drop_y(r) + selection.NO_OPPOSITION_CM * (1.0 - r["opposed"])
+    def charged(drop: Callable[[dict], float], wrench: bool = True) -> Callable[[dict], float]:
+        bonus = selection.WRENCH_BONUS_CM if wrench else 0.0
+        return lambda r: drop(r) + selection.NO_OPPOSITION_CM * (1.0 - r["opposed"]) - bonus * r["wrench"]
 
-    drops: dict[str, Callable[[dict], float]] = {
-        "-y drop 35": drop_y,
-        "-y drop 35 + opposition (shipped)": opposing,
-        f"... - {WRENCH_BONUS_CM:g} x wrench quality": lambda r: opposing(r) - WRENCH_BONUS_CM * r["wrench"],
-        **{f"six drops {n}": six("runs", n) for n in STEPS},
-        "six drops 35, decimated": six("runs_small", 35),
-        "full test (oracle)": lambda r: -float(r["directions"]),
+    # Each row: the score, and the score that ranks the shortlist again (None: one stage).
+    drops: dict[str, tuple[Callable[[dict], float], Callable[[dict], float] | None]] = {
+        "-y drop 35": (drop_y, None),
+        "-y drop 35 + opposition (before)": (charged(drop_y, wrench=False), None),
+        f"... - {selection.WRENCH_BONUS_CM:g} x wrench quality": (charged(drop_y), None),
+        **{f"six drops {n}": (six("runs", n), None) for n in STEPS},
+        "six drops 35, per part": (six("runs_parts", 35), None),
+        "six drops 35 + opposition - wrench": (charged(six("runs", 35)), None),
+        f"two stages, shortlist {selection.SHORTLIST_PER_KEPT:g} (shipped)": (charged(drop_y),
+                                                                           charged(six("runs", 35))),
+        "full test (oracle)": (lambda r: -float(r["directions"]), None),
     }
     every = [r for rows, _, _ in objects for r in rows]
     held = np.array([r["directions"] for r in every])
     print(f"\n{'hold score':<36} {'AUC six':>8} {'kept: six':>10} {'>= 3':>6} {'down':>6} {'opposed':>8} "
           f"{'pen cm3':>8} {'entropy':>8}")
-    for name, drop in drops.items():
+    for name, (drop, again) in drops.items():
         score = lambda r: drop(r) + selection.PENETRATION_WEIGHT_CM * r["penetration"]  # noqa: E731
         kept, kept_keypoints = [], []
         for rows, features, keypoints in objects:
-            chosen = selection.spread_choice(np.array([score(r) for r in rows]), features, args.keep,
-                                             selection.SPREAD_WEIGHT_PER_CM)
+            order = np.argsort([score(r) for r in rows], kind="stable")
+            if again is not None:   # as keep_holding: the shortlist ranked again
+                order = order[:max(args.keep, round(selection.SHORTLIST_PER_KEPT * args.keep))]
+            final = again or drop
+            ranked = [final(rows[i]) + selection.PENETRATION_WEIGHT_CM * rows[i]["penetration"] for i in order]
+            chosen = order[selection.spread_choice(np.array(ranked), features[order], args.keep,
+                                                   selection.SPREAD_WEIGHT_PER_CM)]
             kept += [rows[i] for i in chosen]
             kept_keypoints.append(keypoints[chosen])
         directions = np.array([r["directions"] for r in kept])
@@ -177,7 +196,8 @@ def main() -> None:
               f"{np.mean([r['penetration'] for r in kept]):>8.2f} {entropy:>8.3f}")
     print(f"\n{len(every)} candidates: {np.mean(held == 6):.1%} held in all six; seconds a candidate: full test "
           f"{np.mean([r['t_full'] for r in every]):.2f}, six drops to 35 steps {np.mean([r['t_six'] for r in every]):.2f}, "
-          f"decimated {np.mean([r['t_small'] for r in every]):.2f}")
+          f"per part {np.mean([r['t_parts'] for r in every]):.2f}, "
+          f"stopped at {physics.HOLD_LIMIT_CM:g} cm {np.mean([r['t_parts_stopped'] for r in every]):.2f}")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import numpy as np
@@ -33,7 +34,9 @@ def hand_centred_at(hands, centre) -> Grasp:
 
 
 class FakeDrop:
-    """Displacement = |mean y of the hand| in cm: a stand-in with known answers."""
+    """Displacement along gravity = |mean coordinate of the hand along gravity's axis| in cm
+    (the -y drop: |mean y|), 0 along z, where the hands stand off out of the box's way: a
+    stand-in with known answers."""
 
     def __init__(self, vertices, faces):
         pass
@@ -45,7 +48,11 @@ class FakeDrop:
         pass
 
     def displacement(self, hand_vertices, hand_faces, steps, gravity):
-        return [abs(float(np.mean(hand_vertices[:, 1]))) * 100.0]
+        return self.displacements(hand_vertices, hand_faces, [gravity], steps)[0]
+
+    def displacements(self, hand_vertices, hand_faces, gravities, steps):
+        axes = [int(np.argmax(np.abs(g))) for g in gravities]
+        return [[0.0 if axis == 2 else abs(float(np.mean(hand_vertices[:, axis]))) * 100.0] for axis in axes]
 
 
 def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
@@ -79,10 +86,11 @@ def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
     assert kept == [beside]
 
 
-def test_a_hand_whose_thumb_opposes_no_finger_pays_for_it():
-    def measured(moved_cm: float, opposed: bool) -> Grasp:
+def test_a_hand_whose_thumb_opposes_no_finger_pays_and_contacts_that_resist_every_way_earn():
+    def measured(moved_cm: float, opposed: bool, quality: float = 0.0) -> Grasp:
         return Grasp("right", np.zeros(48), np.zeros(10), np.zeros(3), scores={
-            "sim_displacement_cm": moved_cm, "penetration_volume_cm3": 0.5, "thumb_opposition": float(opposed)})
+            "sim_displacement_cm": moved_cm, "penetration_volume_cm3": 0.5, "thumb_opposition": float(opposed),
+            "wrench_quality": quality})
 
     palm_under, pinch = measured(1.0, opposed=False), measured(2.5, opposed=True)
     scores = selection.weighed_hold([palm_under, pinch])
@@ -90,6 +98,26 @@ def test_a_hand_whose_thumb_opposes_no_finger_pays_for_it():
                                         2.5 + 0.5 * selection.PENETRATION_WEIGHT_CM])
     assert scores[1] < scores[0]                                      # the pinch that drops further is kept first
     assert list(selection.weighed_hold([palm_under, pinch], no_opposition=0.0).argsort()) == [0, 1]
+    # a pinch whose contacts close the wrench space beats one that drops less
+    closing = measured(2.0, opposed=True, quality=0.1)
+    scores = selection.weighed_hold([pinch, closing], drop_cm=[1.5, 2.0])   # drops given: the six-drop stage
+    np.testing.assert_allclose(scores[1] - scores[0], 0.5 - 0.1 * selection.WRENCH_BONUS_CM)
+    assert scores[1] < scores[0]
+
+
+def test_the_shortlist_is_ranked_again_by_drops_in_all_six_directions(monkeypatch, hands):
+    """The fake drop moves a hand by its mean coordinate along gravity's axis: ``down_only``
+    drops least along -y but 8 cm along x, so the six drops rank it last of the three."""
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
+    down_only = hand_centred_at(hands, [0.08, 0.01, 0.5])   # ±y 1 cm, ±x 8, ±z 0: mean of six 3.0
+    level = hand_centred_at(hands, [0.02, 0.02, 0.5])       # 2, 2, 0: 1.33
+    nearer = hand_centred_at(hands, [0.0, 0.03, 0.5])       # 3, 0, 0: 1.0
+    grasps = [down_only, level, nearer]
+    pick = functools.partial(selection.keep_holding, box(), grasps, 1, hands.get, spread_weight=0.0)
+    assert pick(shortlist=1.0) == [down_only]        # the first stage alone: the -y drop
+    assert pick(shortlist=2.0) == [level]            # the two best by -y, then all six
+    assert pick(shortlist=3.0) == [nearer]
+    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [1, 2, 3], atol=1e-4)
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

@@ -8,27 +8,18 @@ asked for and keeps those that best hold the object in the evaluation's drop tes
 (:class:`cgen_tool.measure.physics.DropTest`, gravity -y), weighed against how much of the hand
 the object sinks into (holding by penetrating is not holding).
 
-The -y drop stays the hold score although the issue of holding in every direction asked for
-one that pulls every way. (The figures of this paragraph and of the opposition charge below
-were measured with the hold test's hand as one static body, before it became one per part:
-:data:`~cgen_tool.measure.physics.HOLD_CONTACT_ERP`.) On 480 candidates (60 on the first
-object of each of eight validation families), the mean displacement of six 35-step drops, one along each direction
-of the hold test, tells the grasps held in all six directions from the rest better (area
-under the ROC curve 0.914 against 0.873), but the 20 per object it keeps hold in all six
-directions only 2.5 points more often (22.5 % against 20.0 %), with entropy 2.840 against
-2.858 (the mean of twelve K-means seeds), and it costs ten times the simulation (0.99 s a
-candidate, measured with another job sharing the cores). Even the full test as the score
-keeps only 34 %: the candidates, not the ranking, limit the hold (``bench/hold_selection.py``).
-A bonus for the quality of the contact wrenches (:func:`~cgen_tool.measure.metrics.wrench_quality`,
-10 cm a unit, on top of the opposition charge below) keeps 26.2 % held in all six there
-against 20.0 %, at the same entropy (2.838 against 2.842) and 0.46 cm³ of penetration against
-0.42; but on eleven objects it was not chosen on only 17.7 % against 15.9 % (220 grasps:
-within the noise), and it made the selection of 60 candidates 2.6 s slower (7.7-8.3 s against
-10.3-10.9 s, of 30 s in all): not taken.
-
-A hand whose thumb does not oppose a finger (:class:`~cgen_tool.measure.metrics.GraspType`) is
-rarely what a person would do, even where the drop lets it pass (a palm under the object, a
-hand beside it), so it pays :data:`NO_OPPOSITION_CM` on top of its drop.
+A -y drop cannot tell a hand that holds from every side from one the object rests in, so the
+score works in two stages. Every candidate is dropped along -y (the papers' test, reported as
+``sim_displacement_cm``) and charged for what its contacts say: :data:`NO_OPPOSITION_CM` where the
+thumb opposes no finger (:class:`~cgen_tool.measure.metrics.GraspType`; a palm under the object
+or a hand beside it is rarely what a person would do, even where the drop lets it pass), less
+:data:`WRENCH_BONUS_CM` a unit of the contact wrenches' quality
+(:func:`~cgen_tool.measure.metrics.wrench_quality`: how well the contacts resist pushes and twists
+every way). The :data:`SHORTLIST_PER_KEPT` times as many as are kept that score best are then
+dropped along the other five directions of the hold test as well, and their mean displacement
+over the six replaces the -y drop (:func:`six_drop_scores`): a static hand holds every way only
+what it pinches or cages from all sides (docs/architecture.md, the hold test). The figures are
+in the constants' comments (``bench/hold_selection.py``).
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
@@ -39,7 +30,8 @@ metric clusters (:func:`cgen_tool.measure.metrics.canonical_keypoints`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -58,7 +50,8 @@ from cgen_tool.hand.model import HandModel, HandPose
 PENETRATION_WEIGHT_CM = 0.3
 # The metric's 1 mm grid takes ~0.14 s a hand; 3 mm reads within ~0.3 cm³ of it in a quarter of that.
 RANKING_VOXEL_M = 0.003
-# cm of hold score a hand pays whose thumb opposes no finger. On the 480 candidates of
+# cm of hold score a hand pays whose thumb opposes no finger. Measured with the hold test's
+# hand as one body (before HOLD_CONTACT_ERP and a body per part): on the 480 candidates of
 # bench/hold_selection.py (60 on the first object of each of eight validation families, 20
 # kept; entropy the mean over twelve K-means seeds), 0 keeps 80.6 % opposed, 20.0 % held in all
 # six directions, 40.0 % in at least three, 40.6 % along down, entropy 2.858; 3 keeps 95.0 %
@@ -68,6 +61,22 @@ RANKING_VOXEL_M = 0.003
 # six directions 15.9 % against 13.2 %, along down 42.7 % against 37.3 %, penetration 0.35 cm³
 # both, entropy 2.874 against 2.872, clusters 5.08 against 5.35 cm.
 NO_OPPOSITION_CM = 3.0
+# cm of hold score a unit of contact wrench quality earns (friction 1, torques about the
+# object's vertex centroid over its half-diagonal), and how many times as many candidates as
+# are kept the six drops rank again (35 steps each, the drop test's protocol). Measured with
+# the hold test of a body per part (bench/hold_selection.py, 20 kept of 60 on the first object
+# of each of eight validation families | on its eleven HELD_OUT objects; entropy the mean of
+# twelve K-means seeds): the -y drop and the opposition charge alone keep 42.5 | 37.3 % held
+# in all six directions, 79.4 | 71.4 % in at least three, 68.8 | 64.1 % along down, entropy
+# 2.842 | 2.866; with the bonus 48.8 | 40.0 %, 81.2 | 72.7 %, 71.2 | 67.3 %, 2.838 | 2.857; the
+# two stages 53.8 | 43.2 %, 86.2 | 75.5 %, 73.1 | 67.7 %, 2.851 | 2.875, penetration 0.48 | 0.37
+# cm³ against 0.42 | 0.35. The full test as the score (an oracle) keeps 65.0 | 55.0 %. Ranking
+# every candidate by the six drops gains nothing more (53.8 | 41.4 %) at twice the simulation;
+# drops at 1/60 s steps cost a third but keep 52.5 | 40.5 %; per-part drops predict worse. The
+# five drops cost about 0.5 s a candidate, 0.77 s on pybullet's mug (its 20 grasps: the
+# selection 7.6-8.7 s -> 21.9-22.8 s, of 29-35 s -> 45-47 s end to end).
+WRENCH_BONUS_CM = 10.0
+SHORTLIST_PER_KEPT = 1.5
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
 # alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
@@ -90,27 +99,39 @@ NOT_TOUCHING_CM = 5.0
 
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
-                processes: int | None = None) -> np.ndarray:
-    """``[K]`` hold score per grasp (:func:`weighed_hold`), given each one ``posed``
+                processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
+    """``[K]`` first-stage hold score per grasp (:func:`weighed_hold`), given each one ``posed``
     (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
-    ``sim_displacement_cm``, ``penetration_volume_cm3`` and its grasp type scores. An open mesh has no
-    inside: the drop test alone ranks. Each candidate is measured in one of ``processes`` forked
-    workers (default: as many as torch has threads), since pybullet holds the interpreter while
-    it steps (:func:`forking.forked_map`)."""
-    hands = [(p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
-              hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
-    with physics.DropTest(obj.vertices, obj.faces) as drop:
-        measured = forked_map(_measured, hands, (drop, obj), processes)   # workers inherit the decomposed object
-    for grasp, (moved_cm, volume, kind) in zip(grasps, measured):
+    ``sim_displacement_cm``, ``penetration_volume_cm3``, ``wrench_quality`` and its grasp type
+    scores. An open mesh has no inside: the drop test and the contacts alone rank. Each candidate
+    is measured in one of ``processes`` forked workers (default: as many as torch has threads),
+    since pybullet holds the interpreter while it steps (:func:`forking.forked_map`). ``drop``:
+    the object's drop test, when the caller has it (else decomposed here)."""
+    with _drop_test(obj, drop) as test:   # workers inherit the decomposed object
+        measured = forked_map(_measured, _hand_arrays(grasps, posed, hand_for), (test, obj), processes)
+    for grasp, (moved_cm, volume, quality, kind) in zip(grasps, measured):
         grasp.scores.update(sim_displacement_cm=float(moved_cm), penetration_volume_cm3=float(volume),
-                            **_type_scores(kind))
+                            wrench_quality=float(quality), **_type_scores(kind))
     return weighed_hold(grasps)
 
 
-def _measured(shared: tuple[physics.DropTest, ObjectMesh],
-              hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float, metrics.GraspType]:
-    """(drop-test displacement in cm, penetration volume in cm³, grasp type) of one candidate
-    ``(vertices, faces, part labels, keypoints)`` on the ``(drop test, object)`` it is measured on."""
+def _drop_test(obj: ObjectMesh, drop: physics.DropTest | None) -> contextlib.AbstractContextManager:
+    """``drop`` as a context that leaves it open, or the object's own drop test, closed after."""
+    return contextlib.nullcontext(drop) if drop is not None else physics.DropTest(obj.vertices, obj.faces)
+
+
+def _hand_arrays(grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel]
+                 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Each posed candidate as ``(vertices, faces, part labels, keypoints)``, for the workers."""
+    return [(p.vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
+             hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
+
+
+def _measured(shared: tuple[physics.DropTest, ObjectMesh], hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+              ) -> tuple[float, float, float, metrics.GraspType]:
+    """(drop-test displacement in cm, penetration volume in cm³, contact wrench quality, grasp
+    type) of one candidate ``(vertices, faces, part labels, keypoints)`` on the ``(drop test,
+    object)`` it is measured on."""
     drop, obj = shared
     vertices, faces, labels, keypoints = hand
     moved = drop.displacement(vertices, faces, (35,), physics.GRAVITY)[0]
@@ -118,16 +139,44 @@ def _measured(shared: tuple[physics.DropTest, ObjectMesh],
         volume = metrics.penetration_volume(vertices, faces, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
     except ValueError:   # an open object mesh: no inside
         volume = 0.0
-    return moved, volume, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces)
+    contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
+    reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
+    quality = metrics.wrench_quality(contacts, obj.vertices.mean(0), reach)
+    return moved, volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces, contacts)
 
 
-def weighed_hold(grasps: list[Grasp], penetration_weight: float = PENETRATION_WEIGHT_CM,
-                 no_opposition: float = NO_OPPOSITION_CM) -> np.ndarray:
-    """``[K]`` hold score of grasps that :func:`hold_scores` has measured: drop-test
-    displacement (cm), plus ``penetration_weight`` times the penetration volume (cm³), plus
-    ``no_opposition`` (cm) where the thumb opposes no finger."""
-    return np.array([g.scores["sim_displacement_cm"] + penetration_weight * g.scores["penetration_volume_cm3"]
-                     + no_opposition * (1.0 - g.scores["thumb_opposition"]) for g in grasps])
+def six_drop_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                    processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
+    """``[K]`` second-stage hold score of grasps :func:`hold_scores` has measured: as
+    :func:`weighed_hold`, with the -y drop replaced by the mean displacement of drops along all
+    six directions of the hold test (:data:`~cgen_tool.measure.physics.HOLD_GRAVITIES`; the
+    drop test's 35 steps and hand of one body each), in forked workers as there."""
+    others = [g for name, g in physics.HOLD_GRAVITIES.items() if name != "-y"]
+    with _drop_test(obj, drop) as test:
+        runs = forked_map(_drops, [h[:2] for h in _hand_arrays(grasps, posed, hand_for)], (test, others), processes)
+    return weighed_hold(grasps, [(g.scores["sim_displacement_cm"] + sum(moved)) / (1 + len(moved))
+                                 for g, moved in zip(grasps, runs)])
+
+
+def _drops(shared: tuple[physics.DropTest, list[tuple[float, float, float]]],
+           hand: tuple[np.ndarray, np.ndarray]) -> list[float]:
+    """Displacements (cm) of the object dropped for 35 steps into one ``(vertices, faces)`` hand
+    along each of the ``(drop test, gravities)``."""
+    drop, gravities = shared
+    return [run[0] for run in drop.displacements(*hand, gravities, (35,))]
+
+
+def weighed_hold(grasps: list[Grasp], drop_cm: Sequence[float] | None = None,
+                 penetration_weight: float = PENETRATION_WEIGHT_CM, no_opposition: float = NO_OPPOSITION_CM,
+                 wrench_bonus: float = WRENCH_BONUS_CM) -> np.ndarray:
+    """``[K]`` hold score of grasps that :func:`hold_scores` has measured: the drop (cm; each
+    grasp's ``sim_displacement_cm`` unless ``drop_cm`` gives another), plus ``penetration_weight``
+    times the penetration volume (cm³), plus ``no_opposition`` (cm) where the thumb opposes no
+    finger, less ``wrench_bonus`` times the contact wrench quality."""
+    drops = [g.scores["sim_displacement_cm"] for g in grasps] if drop_cm is None else drop_cm
+    return np.array([moved + penetration_weight * g.scores["penetration_volume_cm3"]
+                     + no_opposition * (1.0 - g.scores["thumb_opposition"])
+                     - wrench_bonus * g.scores["wrench_quality"] for g, moved in zip(grasps, drops)])
 
 
 def pose_features(grasps: list[Grasp], posed: list[HandPose]) -> np.ndarray:
@@ -151,16 +200,22 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
 
 
 def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Callable[[str], HandModel],
-                 spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
-    """``keep`` grasps of ``grasps`` that hold ``obj`` well (:func:`hold_scores`) and differ
-    from each other (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone),
-    in their original order; all of them when there are no more than ``keep``."""
+                 spread_weight: float = SPREAD_WEIGHT_PER_CM, shortlist: float = SHORTLIST_PER_KEPT) -> list[Grasp]:
+    """``keep`` grasps of ``grasps`` that hold ``obj`` well and differ from each other
+    (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone), in their original
+    order; all of them when there are no more than ``keep``. The hold is scored in two stages:
+    every grasp by :func:`hold_scores`, then the ``shortlist`` times ``keep`` best by
+    :func:`six_drop_scores`, among which the choice is made."""
     posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
     if keep >= len(grasps):
         return score_grasp_types(obj, list(grasps), posed, hand_for)
-    chosen = np.sort(spread_choice(hold_scores(obj, grasps, posed, hand_for), pose_features(grasps, posed), keep,
-                                   spread_weight))
-    return [grasps[i] for i in chosen]
+    with physics.DropTest(obj.vertices, obj.faces) as drop:
+        first = hold_scores(obj, grasps, posed, hand_for, drop=drop)
+        short = np.argsort(first, kind="stable")[:max(keep, round(shortlist * keep))]
+        grasps_, posed_ = [grasps[i] for i in short], [posed[i] for i in short]
+        second = six_drop_scores(obj, grasps_, posed_, hand_for, drop=drop)
+    chosen = spread_choice(second, pose_features(grasps_, posed_), keep, spread_weight)
+    return [grasps[i] for i in np.sort(short[chosen])]
 
 
 def _pair_measures(drop: physics.DropTest,

@@ -320,12 +320,15 @@ def digit_contacts(hand_vertices: np.ndarray, part_labels: np.ndarray, object_ve
 
 def grasp_type(hand_vertices: np.ndarray, part_labels: np.ndarray, keypoints: np.ndarray,
                object_vertices: np.ndarray, object_faces: np.ndarray,
+               contacts: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
                tolerance: float = CONTACT_TOLERANCE_M) -> GraspType:
-    """Which digits and whether the palm touch the object (:func:`digit_contacts`), whether
-    the thumb opposes a finger (the mean object normal under the thumb's contacts and under
-    a finger's more than 90 degrees apart), and whether the fingers are straight.
-    ``hand_vertices [V, 3]``, ``part_labels [V]`` (0..15), ``keypoints [21, 3]`` (MANO order); metres."""
-    contacts = digit_contacts(hand_vertices, part_labels, object_vertices, object_faces, tolerance)
+    """Which digits and whether the palm touch the object (:func:`digit_contacts`, unless given
+    as ``contacts``), whether the thumb opposes a finger (the mean object normal under the
+    thumb's contacts and under a finger's more than 90 degrees apart), and whether the fingers
+    are straight. ``hand_vertices [V, 3]``, ``part_labels [V]`` (0..15), ``keypoints [21, 3]``
+    (MANO order); metres."""
+    if contacts is None:
+        contacts = digit_contacts(hand_vertices, part_labels, object_vertices, object_faces, tolerance)
     contact_normal = {}
     for digit, (_, normals) in contacts.items():
         mean = normals.mean(0)
