@@ -212,9 +212,9 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     with physics.DropTest(obj.vertices, obj.faces) as drop:
         first = hold_scores(obj, grasps, posed, hand_for, drop=drop)
         short = np.argsort(first, kind="stable")[:max(keep, round(shortlist * keep))]
-        grasps_, posed_ = [grasps[i] for i in short], [posed[i] for i in short]
-        second = six_drop_scores(obj, grasps_, posed_, hand_for, drop=drop)
-    chosen = spread_choice(second, pose_features(grasps_, posed_), keep, spread_weight)
+        listed, listed_posed = [grasps[i] for i in short], [posed[i] for i in short]
+        second = six_drop_scores(obj, listed, listed_posed, hand_for, drop=drop)
+    chosen = spread_choice(second, pose_features(listed, listed_posed), keep, spread_weight)
     return [grasps[i] for i in np.sort(short[chosen])]
 
 
