@@ -20,9 +20,9 @@ that less a bonus for the contact wrenches' quality
 with the same charge and bonus, the shipped two stages (that last score on the
 :data:`~cgen_tool.generation.selection.SHORTLIST_PER_KEPT` times ``--keep`` best by the one before
 it, as :func:`~cgen_tool.generation.selection.keep_holding` chooses), and the full test itself
-(an oracle: the best any ranking of these candidates could do). It prints, for each, the kept grasps' share held in all six
-directions, in at least three and along down, with thumb opposition, their penetration and
-pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
+(an oracle: the best any ranking of these candidates could do). It prints, for each, the kept
+grasps' share held in all six directions, in at least three and along down, with thumb
+opposition, their penetration and pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
 with the objects' order alone), and the area under the ROC curve of the score over all
 candidates; then the pool's own hold rate and the seconds each measure takes a candidate.
 """
@@ -103,11 +103,10 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
 
 
 def add_grasp_types(obj, rows: list[dict], posed: list, hand: HandModel) -> None:
-    """Each candidate's thumb opposition and contact wrench quality (about the object's vertex
-    centroid, its half-diagonal the torque scale) into its row: cheap, so measured on every run."""
+    """Each candidate's thumb opposition and contact wrench quality (in the selection's frame,
+    :func:`cgen_tool.measure.metrics.wrench_frame`) into its row: cheap, so measured on every run."""
     labels = hand.part_labels.numpy()
-    centre = obj.vertices.mean(0)
-    reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
+    centre, reach = metrics.wrench_frame(obj.vertices)
     for row, pose in zip(rows, posed):
         vertices = pose.vertices[0].numpy()
         contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
@@ -180,7 +179,7 @@ def main() -> None:
         for rows, features, keypoints in objects:
             order = np.argsort([score(r) for r in rows], kind="stable")
             if again is not None:   # as keep_holding: the shortlist ranked again
-                order = order[:max(args.keep, round(selection.SHORTLIST_PER_KEPT * args.keep))]
+                order = order[:selection.shortlist_length(args.keep)]
             final = again or drop
             ranked = [final(rows[i]) + selection.PENETRATION_WEIGHT_CM * rows[i]["penetration"] for i in order]
             chosen = order[selection.spread_choice(np.array(ranked), features[order], args.keep,

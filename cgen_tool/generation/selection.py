@@ -108,7 +108,8 @@ def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], han
     since pybullet holds the interpreter while it steps (:func:`forking.forked_map`). ``drop``:
     the object's drop test, when the caller has it (else decomposed here)."""
     with _drop_test(obj, drop) as test:   # workers inherit the decomposed object
-        measured = forked_map(_measured, _hand_arrays(grasps, posed, hand_for), (test, obj), processes)
+        measured = forked_map(_measured, _hand_arrays(grasps, posed, hand_for),
+                              (test, obj, metrics.wrench_frame(obj.vertices)), processes)
     for grasp, (moved_cm, volume, quality, kind) in zip(grasps, measured):
         grasp.scores.update(sim_displacement_cm=float(moved_cm), penetration_volume_cm3=float(volume),
                             wrench_quality=float(quality), **_type_scores(kind))
@@ -127,12 +128,12 @@ def _hand_arrays(grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[
              hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
 
 
-def _measured(shared: tuple[physics.DropTest, ObjectMesh], hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-              ) -> tuple[float, float, float, metrics.GraspType]:
+def _measured(shared: tuple[physics.DropTest, ObjectMesh, tuple[np.ndarray, float]],
+              hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float, float, metrics.GraspType]:
     """(drop-test displacement in cm, penetration volume in cm³, contact wrench quality, grasp
     type) of one candidate ``(vertices, faces, part labels, keypoints)`` on the ``(drop test,
-    object)`` it is measured on."""
-    drop, obj = shared
+    object, its wrench frame)`` it is measured on."""
+    drop, obj, (centre, reach) = shared
     vertices, faces, labels, keypoints = hand
     moved = drop.displacement(vertices, faces, (35,), physics.GRAVITY)[0]
     try:
@@ -140,8 +141,7 @@ def _measured(shared: tuple[physics.DropTest, ObjectMesh], hand: tuple[np.ndarra
     except ValueError:   # an open object mesh: no inside
         volume = 0.0
     contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
-    reach = float(np.linalg.norm(np.ptp(obj.vertices, axis=0))) / 2
-    quality = metrics.wrench_quality(contacts, obj.vertices.mean(0), reach)
+    quality = metrics.wrench_quality(contacts, centre, reach)
     return moved, volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces, contacts)
 
 
@@ -199,6 +199,16 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
     return np.array(chosen)
 
 
+def shortlist_length(keep: int, shortlist: float = SHORTLIST_PER_KEPT) -> int:
+    """How many candidates the six drops rank again when ``keep`` are kept: ``shortlist`` times
+    as many, never fewer than are kept.
+
+    >>> shortlist_length(20), shortlist_length(1)
+    (30, 2)
+    """
+    return max(keep, round(shortlist * keep))
+
+
 def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Callable[[str], HandModel],
                  spread_weight: float = SPREAD_WEIGHT_PER_CM, shortlist: float = SHORTLIST_PER_KEPT) -> list[Grasp]:
     """``keep`` grasps of ``grasps`` that hold ``obj`` well and differ from each other
@@ -211,7 +221,7 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
         return score_grasp_types(obj, list(grasps), posed, hand_for)
     with physics.DropTest(obj.vertices, obj.faces) as drop:
         first = hold_scores(obj, grasps, posed, hand_for, drop=drop)
-        short = np.argsort(first, kind="stable")[:max(keep, round(shortlist * keep))]
+        short = np.argsort(first, kind="stable")[:shortlist_length(keep, shortlist)]
         listed, listed_posed = [grasps[i] for i in short], [posed[i] for i in short]
         second = six_drop_scores(obj, listed, listed_posed, hand_for, drop=drop)
     chosen = spread_choice(second, pose_features(listed, listed_posed), keep, spread_weight)

@@ -347,6 +347,18 @@ WRENCH_CONE_EDGES = 6        # edges of each polyhedral friction cone
 WRENCH_MAX_CONTACTS = 16     # contact points kept per grasp (evenly by index), for a quick hull
 
 
+def wrench_frame(object_vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(centre [3], reach)`` in metres that :func:`wrench_quality` takes torques about and
+    scales them by: the object's vertex centroid and half its bounding box's diagonal.
+
+    >>> centre, reach = wrench_frame(np.array([[0.0, 0.0, 0.0], [0.06, 0.08, 0.0]]))
+    >>> centre.tolist(), round(reach, 3)
+    ([0.03, 0.04, 0.0], 0.05)
+    """
+    vertices = np.asarray(object_vertices, np.float64)
+    return vertices.mean(0), float(np.linalg.norm(np.ptp(vertices, axis=0))) / 2
+
+
 def wrench_quality(contacts: dict[str, tuple[np.ndarray, np.ndarray]], centre: np.ndarray, reach: float,
                    friction: float = WRENCH_FRICTION) -> float:
     """The grasp's Ferrari-Canny quality: the radius of the largest ball around the origin
