@@ -20,6 +20,7 @@ rows the object's grasps in the checkpoint's order.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ import numpy as np
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.executor import Failure, local_executor
+from cgen_tool.synth.checkpoint import read_checkpoint
 from cgen_tool.synth.store import build_mesh, row_grasps
 
 DROP_STEPS = 35      # the drop test's 0.146 s, as the selection's second stage
@@ -81,10 +83,6 @@ def label_checkpoint(checkpoint_dir: Path, labels_dir: Path, workers: int = 2, s
                      limit: int | None = None, on_object: Callable[[str], None] | None = None) -> int:
     """Label every done object of the checkpoint that ``labels_dir`` lacks (at most ``limit``),
     ``workers`` at a time, a shard written each ``save_every`` objects; returns how many."""
-    import functools
-
-    from cgen_tool.synth.checkpoint import read_checkpoint
-
     header, saved = read_checkpoint(checkpoint_dir)
     if header is None:
         raise CgenError(f"{checkpoint_dir}: no synthesis checkpoint shards (part-*.npz) here")
