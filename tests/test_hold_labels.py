@@ -10,7 +10,8 @@ import pytest
 
 from cgen_tool.core.errors import CgenError
 from cgen_tool.measure.physics import HOLD_LIMIT_CM
-from cgen_tool.synth.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from cgen_tool.core.lock import output_lock
+from cgen_tool.synth.checkpoint import read_checkpoint
 from cgen_tool.synth.hold_labels import label_checkpoint, read_labels
 
 TRAIN_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "synth-train"
@@ -34,8 +35,8 @@ def test_each_grasp_is_labelled_with_its_six_drops_and_a_second_run_resumes(tmp_
     sphere = next(o for o in saved if o["name"] == "sphere/0")
     far = sphere["params"][:1].copy()
     far[0, -3:] += (0.0, 0.5, 0.0)               # the first hand half a metre above the sphere
-    sphere = {**sphere, "params": np.concatenate([sphere["params"], far]),
-              "templates": sphere["templates"] + ["far"], "scores": np.concatenate([sphere["scores"], sphere["scores"][:1]])}
+    sphere = {**sphere, "params": np.concatenate([sphere["params"], far]), "templates": sphere["templates"] + ["far"],
+              "scores": np.concatenate([sphere["scores"], sphere["scores"][:1]])}
     cone = next(o for o in saved if o["name"].startswith("cone/") and 0 < len(o["params"]) <= 4)
     checkpoint = tmp_path / "synth"
     write_shard(checkpoint, header, [sphere, cone])
@@ -69,4 +70,12 @@ def test_labels_refuse_a_two_hand_checkpoint_and_a_folder_without_one(tmp_path):
         label_checkpoint(tmp_path / "two", tmp_path / "labels")
     with pytest.raises(CgenError, match="no synthesis checkpoint"):
         label_checkpoint(tmp_path / "empty", tmp_path / "labels")
-    assert header["format"] == CHECKPOINT_FORMAT
+
+
+def test_a_second_run_on_the_same_labels_is_refused_while_the_first_holds_them(tmp_path):
+    header, saved = read_checkpoint(TRAIN_CHECKPOINT)
+    write_shard(tmp_path / "synth", header, [next(o for o in saved if len(o["params"]))])
+    with output_lock(tmp_path / "labels", inside=True):
+        with pytest.raises(CgenError, match="in use"):
+            label_checkpoint(tmp_path / "synth", tmp_path / "labels")
+    assert read_labels(tmp_path / "labels") == {}

@@ -72,7 +72,7 @@ def evaluate_grasps(obj: ObjectMesh, grasps: list[Grasp], hand_for: Callable[[st
             out["palm_contact"].append(float(kind.palm_contact))
             out["open_palm"].append(float(kind.open_palm))
             if simulate:
-                short, long = drop.displacement(verts, faces, (35, 240), physics.GRAVITY)
+                short, long = drop.displacement(verts, faces, (physics.DROP_STEPS, 240), physics.GRAVITY)
                 out["simulation_displacement"].append(short)
                 out["simulation_displacement_1s"].append(long)
             if hold:
@@ -144,7 +144,8 @@ def evaluate_pairs(obj: ObjectMesh, pairs: list[tuple[Grasp, Grasp]], hand_for: 
             out["hand_hand_depth_2mm"].append(float(between.depth_mm <= 2.0))
             both, faces = joined_meshes([meshes["right"], meshes["left"]])
             if simulate:
-                out["simulation_displacement"].append(drop.displacement(both, faces, (35,), physics.GRAVITY)[0])
+                moved = drop.displacement(both, faces, (physics.DROP_STEPS,), physics.GRAVITY)[0]
+                out["simulation_displacement"].append(moved)
             if hold:
                 _add_hold(out, physics.hold_test(drop, both, faces, parts))
     result: dict[str, object] = dict(out)

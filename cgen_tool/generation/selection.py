@@ -135,7 +135,7 @@ def _measured(shared: tuple[physics.DropTest, ObjectMesh, tuple[np.ndarray, floa
     object, its wrench frame)`` it is measured on."""
     drop, obj, (centre, reach) = shared
     vertices, faces, labels, keypoints = hand
-    moved = drop.displacement(vertices, faces, (35,), physics.GRAVITY)[0]
+    moved = drop.displacement(vertices, faces, (physics.DROP_STEPS,), physics.GRAVITY)[0]
     try:
         volume = metrics.penetration_volume(vertices, faces, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
     except ValueError:   # an open object mesh: no inside
@@ -163,7 +163,7 @@ def _drops(shared: tuple[physics.DropTest, list[tuple[float, float, float]]],
     """Displacements (cm) of the object dropped for 35 steps into one ``(vertices, faces)`` hand
     along each of the ``(drop test, gravities)``."""
     drop, gravities = shared
-    return [run[0] for run in drop.displacements(*hand, gravities, (35,))]
+    return [run[0] for run in drop.displacements(*hand, gravities, (physics.DROP_STEPS,))]
 
 
 def weighed_hold(grasps: list[Grasp], drop_cm: Sequence[float] | None = None,
@@ -232,7 +232,7 @@ def _pair_measures(drop: physics.DropTest,
                    pair: tuple[tuple[np.ndarray, np.ndarray], ...]) -> tuple[float, float, float]:
     """(drop-test displacement in cm with both hands static, the hands' shared volume in cm³
     and deepest vertex in mm) of one pair of ``(vertices, faces)`` hands."""
-    moved = drop.displacement(*joined_meshes(list(pair)), (35,), physics.GRAVITY)[0]
+    moved = drop.displacement(*joined_meshes(list(pair)), (physics.DROP_STEPS,), physics.GRAVITY)[0]
     between = metrics.hand_hand_penetration(*pair[0], *pair[1], voxel=RANKING_VOXEL_M)
     return float(moved), between.volume_cm3, between.depth_mm
 

@@ -29,6 +29,7 @@ from cgen_tool.measure.metrics import M_TO_CM
 
 FAILED_SIMULATION_CM = 10.0
 GRAVITY = (0.0, -9.8, 0.0)   # m/s²: the scene frame is Y-up
+DROP_STEPS = 35              # the papers' horizon: 35 steps of 1/240 s, about 0.146 s
 # V-HACD as built into pybullet voxelises with at least 64 cells across the shortest side
 # of the bounding box, whatever its `resolution` (which can only raise the count): a 3 cm
 # thick torus took 10 s. The object is therefore decomposed with its bounding box
@@ -114,7 +115,7 @@ class DropTest:
     def close(self) -> None:
         self._dir.cleanup()
 
-    def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray, steps: Sequence[int] = (35,),
+    def displacement(self, hand_vertices: np.ndarray, hand_faces: np.ndarray, steps: Sequence[int] = (DROP_STEPS,),
                      gravity: tuple[float, float, float] = GRAVITY,
                      stop_above: float = float("inf")) -> list[float]:
         """Displacement (cm) of the centre of mass after each horizon in ``steps`` (ascending,
@@ -123,7 +124,7 @@ class DropTest:
         return self.displacements(hand_vertices, hand_faces, [gravity], steps, stop_above)[0]
 
     def displacements(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
-                      gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (35,),
+                      gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (DROP_STEPS,),
                       stop_above: float = float("inf"), hand_parts: np.ndarray | None = None,
                       contact_erp: float | None = None) -> list[list[float]]:
         """:meth:`displacement` under each of ``gravities`` in turn, the object dropped afresh
@@ -216,7 +217,7 @@ def simulation_displacement(
     hand_faces: np.ndarray,
     object_vertices: np.ndarray,
     object_faces: np.ndarray,
-    steps: int = 35,
+    steps: int = DROP_STEPS,
     gravity: tuple[float, float, float] = GRAVITY,
 ) -> float:
     """How far the object's centre of mass moves when dropped into the static hand, in cm.

@@ -30,10 +30,9 @@ import numpy as np
 from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.executor import Failure, local_executor
+from cgen_tool.core.lock import output_lock
 from cgen_tool.synth.checkpoint import read_checkpoint
 from cgen_tool.synth.store import build_mesh, row_grasps
-
-DROP_STEPS = 35      # the drop test's 0.146 s, as the selection's second stage
 
 
 def read_labels(labels_dir: Path) -> dict[str, np.ndarray]:
@@ -42,11 +41,10 @@ def read_labels(labels_dir: Path) -> dict[str, np.ndarray]:
     for path in sorted(Path(labels_dir).glob("part-*.npz")):
         try:
             with np.load(path, allow_pickle=False) as data:
-                ends = np.cumsum(data["counts"])
-                for name, end, count in zip(data["names"], ends, data["counts"]):
-                    labels[str(name)] = data["drops_cm"][end - count:end]
+                names, counts, drops = data["names"], data["counts"], data["drops_cm"]   # each read once
         except Exception as exc:
             raise CgenError(f"{path}: not a readable hold-label shard ({exc})") from exc
+        labels.update((str(name), rows) for name, rows in zip(names, np.split(drops, np.cumsum(counts)[:-1])))
     return labels
 
 
@@ -75,7 +73,7 @@ def object_drops(obj: dict[str, Any], shape_dim: int) -> np.ndarray:
     with physics.DropTest(mesh.vertices, mesh.faces) as drop:
         for row in obj["params"]:
             vertices = hand.skin_grasp(row_grasps(row, shape_dim)[0]).vertices[0].numpy().astype(np.float64)
-            drops.append([run[0] for run in drop.displacements(vertices, faces, gravities, (DROP_STEPS,))])
+            drops.append([run[0] for run in drop.displacements(vertices, faces, gravities, (physics.DROP_STEPS,))])
     return np.array(drops, np.float32).reshape(-1, 6)
 
 
@@ -88,22 +86,23 @@ def label_checkpoint(checkpoint_dir: Path, labels_dir: Path, workers: int = 2, s
         raise CgenError(f"{checkpoint_dir}: no synthesis checkpoint shards (part-*.npz) here")
     if header["settings"].get("side") == "two" or header["settings"].get("hand", "builtin") != "builtin":
         raise CgenError(f"{checkpoint_dir}: hold labels are for one-hand grasps of the built-in hand")
-    done = read_labels(labels_dir)
-    todo = [o for o in saved if o["record"]["status"] == "done" and len(o["params"]) and o["name"] not in done]
-    todo = todo[:limit]
-    pending: dict[str, np.ndarray] = {}
-    executor = local_executor(workers if len(todo) > 1 else 1, threads=1)
-    task = functools.partial(object_drops, shape_dim=int(header["settings"]["shape_dim"]))
-    for index, outcome in executor.map_unordered(task, todo):
-        name = todo[index]["name"]
-        if isinstance(outcome, Failure):
-            raise CgenError(f"{checkpoint_dir}: cannot label '{name}' ({outcome.error})")
-        pending[name] = outcome
-        if on_object is not None:
-            on_object(name)
-        if len(pending) >= save_every:
+    with output_lock(Path(labels_dir), inside=True):   # two runs would number their shards alike
+        done = read_labels(labels_dir)
+        todo = [o for o in saved if o["record"]["status"] == "done" and len(o["params"]) and o["name"] not in done]
+        todo = todo[:limit]
+        pending: dict[str, np.ndarray] = {}
+        executor = local_executor(workers if len(todo) > 1 else 1, threads=1)
+        task = functools.partial(object_drops, shape_dim=int(header["settings"]["shape_dim"]))
+        for index, outcome in executor.map_unordered(task, todo):
+            name = todo[index]["name"]
+            if isinstance(outcome, Failure):
+                raise CgenError(f"{checkpoint_dir}: cannot label '{name}' ({outcome.error})")
+            pending[name] = outcome
+            if on_object is not None:
+                on_object(name)
+            if len(pending) >= save_every:
+                write_labels(labels_dir, pending)
+                pending = {}
+        if pending:
             write_labels(labels_dir, pending)
-            pending = {}
-    if pending:
-        write_labels(labels_dir, pending)
     return len(todo)
