@@ -6,7 +6,7 @@
 Each grasp of each finished object of the synthesis checkpoint gets the six drops of
 :mod:`cgen_tool.synth.hold_labels` (35 steps along each hold direction, about 0.6 s a grasp on
 one core), written to ``--labels`` as shards every 25 objects: an interrupted run, or one
-stopped by ``--limit``, resumes where it stopped. The 23k training grasps take about 2 h on 2
+stopped by ``--limit``, resumes where it stopped. The 23k training grasps take about 2.6 h on 2
 cores. It prints, at the end, the share of labelled grasps that moved less than the hold
 limit in all six drops, by object family.
 """

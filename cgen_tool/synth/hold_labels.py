@@ -7,7 +7,7 @@ hold in every direction, each grasp of a synthesis checkpoint
 stage ranks by (:func:`cgen_tool.generation.selection.six_drop_scores`): the object dropped
 for 35 steps into the hand as one static body along each of the six directions of the hold
 test. That costs about 0.6 s a grasp, where the full test (1 s per direction, a body per
-part) costs about 5 s: 2 h instead of 15 h for the 23k training grasps on 2 cores; its
+part) costs about 5 s: 2.6 h instead of 15 h for the 23k training grasps on 2 cores; its
 mean ranks candidates for the full test with an area under the ROC curve of 0.87
 (``bench/hold_selection.py``). Labels are written as append-only shards, as checkpoints
 are, so a run of hours resumes and spans sessions::
