@@ -11,6 +11,8 @@ from cgen_tool.hand.model import HandModel
 from cgen_tool.learn.maps_build import build_maps_cache, validation_count
 from cgen_tool.hand.presets import load_pose
 from cgen_tool.learn.training import MapsCache
+from cgen_tool.measure.physics import HOLD_LIMIT_CM
+from cgen_tool.synth.hold_labels import write_labels
 
 
 def write_box_dataset(folder, hand: HandModel) -> None:
@@ -100,3 +102,38 @@ def test_bad_dataset_folders_fail_in_one_line(tmp_path, monkeypatch, capsys, cas
     code, _, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "maps.npz"))
     assert_one_line_error(code, err, needle)
     assert not (tmp_path / "maps.npz").exists()
+
+
+def test_hold_labels_keep_only_the_grasps_held_every_way(tmp_path, monkeypatch, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    write_box_dataset(data, HandModel.builtin("right"))     # each object: the resting hand, then the far one
+    held, fell = np.full(6, 0.1), np.full(6, 10.0)
+    one_way = np.array([0.1, 0.1, 0.1, 0.1, 0.1, HOLD_LIMIT_CM])   # moved the limit along one direction
+    labels = tmp_path / "labels"
+    write_labels(labels, {"obj0": np.stack([held, fell]), "obj1": np.stack([one_way, held])})
+    write_labels(labels, {"obj2": np.stack([fell, one_way])})        # obj3 has no labels
+    code, out, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "maps.npz"),
+                             "--val-fraction", "0.25", "--hold-labels", str(labels))
+    assert code == 0, err
+    assert "the filter keeps 2 of the 6 grasps it marks; 1 object without an entry left out" in out
+    assert "2 grasps on 2 objects" in out
+    cache = MapsCache.load(tmp_path / "maps.npz")
+    assert len(cache) == 2 and sorted(cache.object_id.tolist()) == [0, 1]
+    first, second = cache.contact[cache.object_id == 0][0], cache.contact[cache.object_id == 1][0]
+    assert first.max() > 0.9      # obj0 kept its resting hand
+    assert second.max() < 0.05    # obj1 kept its far hand, the only one it labels held every way
+
+    write_labels(labels, {"obj3": np.stack([held, held, held])})      # a third grasp the dataset lacks
+    code, _, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "bad.npz"),
+                           "--hold-labels", str(labels))
+    assert_one_line_error(code, err, "obj3: 2 grasps, but the filter has 3")
+    assert not (tmp_path / "bad.npz").exists()
+    (tmp_path / "no_labels").mkdir()
+    code, _, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "bad.npz"),
+                           "--hold-labels", str(tmp_path / "no_labels"))
+    assert_one_line_error(code, err, "no hold-label shards")
+    write_labels(labels, {name: np.stack([fell, fell]) for name in ("obj0", "obj1", "obj3")})  # later shards win
+    code, _, err = run_cli(monkeypatch, capsys, "maps", str(data), "--out", str(tmp_path / "bad.npz"),
+                           "--hold-labels", str(labels))
+    assert_one_line_error(code, err, "the filter keeps no grasp of this dataset")

@@ -6,13 +6,14 @@ recomputed here with the hand SDF, in batches, and written as one ``.npz``
 generation takes them about (:func:`~cgen_tool.core.geometry.bounding_box_centre`): the maps do
 not change when the whole scene moves, but the network's input does. Objects, not grasps,
 are split into train and validation, so the validation loss is measured on objects the
-model never saw.
+model never saw. ``keep`` trains on a chosen part of the grasps only: ``maps --hold-labels``
+keeps those that held in every direction (:mod:`cgen_tool.synth.hold_labels`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Callable, Iterator, Mapping
 
 import zipfile
 
@@ -81,9 +82,41 @@ def dataset_hand(folder: Path, mano_dir: Path | None = None) -> HandModel:
     return HandModel.builtin("right")
 
 
+def check_filter(folder: Path, keep: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
+    """``(kept, marked, unnamed)``: how many grasps ``keep`` (``{object name: [grasps] bool}``)
+    keeps of those it marks, and how many objects with grasps it has no entry for. Checked
+    before any map is computed, so labels of another dataset fail at once."""
+    kept = marked = unnamed = 0
+    for path in _object_files(folder):
+        data = _read_object_file(path, ("name", "params"))
+        name, count = str(data["name"]), len(data["params"])
+        if name not in keep:
+            unnamed += count > 0
+            continue
+        mask = np.asarray(keep[name], bool)
+        if mask.shape != (count,):
+            raise CgenError(f"{path}: {name}: {count} grasps, but the filter has {mask.size} "
+                            "(labels of another dataset?)")
+        marked += count
+        kept += int(mask.sum())
+    if not kept:
+        raise CgenError(f"{folder}: the filter keeps no grasp of this dataset")
+    return kept, marked, unnamed
+
+
 def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, seed: int = 0,
-                     batch: int = 16, mano_dir: Path | None = None, progress: bool = False) -> MapsCache:
+                     batch: int = 16, mano_dir: Path | None = None, progress: bool = False,
+                     keep: Mapping[str, np.ndarray] | None = None,
+                     log: Callable[[str], None] | None = None) -> MapsCache:
+    """Write the maps of every grasp in ``folder`` to ``out_path``; with ``keep``
+    (``{object name: [grasps] bool}``) of its marked grasps only, objects it has no entry for left
+    out, and ``log`` told how many (:func:`check_filter`)."""
     hand = dataset_hand(folder, mano_dir)
+    if keep is not None:
+        kept, marked, unnamed = check_filter(folder, keep)
+        if log is not None:
+            log(f"the filter keeps {kept} of the {marked} grasps it marks; "
+                f"{unnamed} {'object' if unnamed == 1 else 'objects'} without an entry left out")
     s = hand.shape_dim
     default = hand.default_shape()[0].numpy()
     sdfs: dict[bytes, PiecewiseHandSDF] = {}
@@ -106,6 +139,9 @@ def build_maps_cache(folder: Path, out_path: Path, val_fraction: float = 0.1, se
         from tqdm import tqdm
 
         objects = tqdm(objects, total=total, desc="maps", unit="object", dynamic_ncols=True)
+    if keep is not None:
+        objects = ((name, points, normals, params[np.asarray(keep[name], bool)])
+                   for name, points, normals, params in objects if name in keep and np.any(keep[name]))
     width = POSE_DIM + s + 3
     pairs = None        # a two-hand dataset: each row the right hand's values, then the left's
     for obj_id, (name, points, normals, params) in enumerate(objects):

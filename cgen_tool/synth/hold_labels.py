@@ -31,6 +31,7 @@ from cgen_tool.core.atomic import atomic_write, ensure_writable_dir
 from cgen_tool.core.errors import CgenError
 from cgen_tool.core.executor import Failure, local_executor
 from cgen_tool.core.lock import output_lock
+from cgen_tool.measure.physics import HOLD_LIMIT_CM
 from cgen_tool.synth.checkpoint import read_checkpoint
 from cgen_tool.synth.store import build_mesh, row_grasps
 
@@ -46,6 +47,12 @@ def read_labels(labels_dir: Path) -> dict[str, np.ndarray]:
             raise CgenError(f"{path}: not a readable hold-label shard ({exc})") from exc
         labels.update((str(name), rows) for name, rows in zip(names, np.split(drops, np.cumsum(counts)[:-1])))
     return labels
+
+
+def held_every_way(labels: dict[str, np.ndarray], limit_cm: float = HOLD_LIMIT_CM) -> dict[str, np.ndarray]:
+    """``{object name: [grasps] bool}``: which grasps moved the object less than ``limit_cm``
+    (the hold test's limit) in all six drops."""
+    return {name: (drops < limit_cm).all(1) for name, drops in labels.items()}
 
 
 def write_labels(labels_dir: Path, labels: dict[str, np.ndarray]) -> Path:

@@ -17,6 +17,9 @@ class MapsParams:
                                 minimum=0.0, maximum=0.5)
     seed: int = seed_param("Seed of the object split.")
     mano: Path | None = param(None, "Folder with MANO_RIGHT.pkl, for datasets from grab-import.", dir_only=True)
+    hold_labels: Path | None = param(None, "Hold labels of this dataset (scripts/label_holds.py): keep only the "
+                                     "grasps that held in all six drops; objects without labels are left out.",
+                                     dir_only=True)
 
 
 @operator("maps", MapsParams)
@@ -29,8 +32,17 @@ def maps(params: MapsParams, ctx: Context) -> Any:
     if not Path(params.dataset).is_dir():
         raise CgenError(f"{params.dataset}: dataset folder not found")
     ensure_writable_dir(Path(params.out).parent)
+    keep = None
+    if params.hold_labels is not None:
+        from cgen_tool.synth.hold_labels import held_every_way, read_labels
+
+        labels = read_labels(params.hold_labels)
+        if not labels:
+            raise CgenError(f"{params.hold_labels}: no hold-label shards (part-*.npz) here; "
+                            "run scripts/label_holds.py first")
+        keep = held_every_way(labels)
     cache = build_maps_cache(params.dataset, params.out, params.val_fraction, params.seed, mano_dir=params.mano,
-                             progress=True)
+                             progress=True, keep=keep, log=ctx.log)
     n_val = int((cache.split == "val").sum())
     ctx.log(f"{len(cache.split)} grasps on {int(cache.object_id.max()) + 1} objects "
             f"({n_val} of them on held-out objects) -> {params.out}")
