@@ -2,7 +2,7 @@
 
     python scripts/model_report.py VAL_DATASET [--model model/contactgen_cpu.pt] [--per-object 20] \
         [--preset balanced] [--work data/model_eval] [--sheet docs/generated_contact_sheet.png] \
-        [--report docs/model_report.md] [--workers 2] [--hold]
+        [--report docs/model_report.md] [--workers 2] [--hold] [--cache DIR]
 
 VAL_DATASET is a synthesis folder on validation objects (``cgen-tool synth --objects val``):
 its objects are the test set, and its synthesised grasps are the reference the issue
@@ -13,7 +13,9 @@ Objects are generated and measured ``--workers`` at a time. Generated grasps are
 under ``--work`` (in a subfolder named by what made them: the model file, the request,
 the package's code and presets, the hand asset) and the measurements in the evaluation
 cache, so an interrupted run resumes, a changed model or code starts afresh, and the synthesised grasps already measured by ``dataset_report.py`` are not
-measured again. The contact sheet shows 16 generated grasps drawn at random, two views each.
+measured again. A run with ``--hold`` takes hours on 2 cores, longer than a session: with
+``--work`` and ``--cache`` both under ``checkpoints/`` what it has done so far can be
+committed and a run on another machine goes on from there. The contact sheet shows 16 generated grasps drawn at random, two views each.
 ``--hold`` adds the six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`, about
 2-6 s a grasp) to both columns.
 """
@@ -117,6 +119,8 @@ def main() -> None:
     parser.add_argument("--workers", type=positive_int, default=2, help="objects generated and measured at once")
     parser.add_argument("--hold", action="store_true",
                         help="also the six-direction hold test (1 s of gravity along each axis; 2-6 s a grasp)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="where measurements are stored, one file per object and set [the evaluation cache]")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -127,7 +131,7 @@ def main() -> None:
     objects = [(name, mesh, grasps) for name, mesh, grasps, _, _ in results]
     references = [(name, mesh, reference) for name, mesh, _, _, reference in results]
     seconds = [spent for _, _, _, spent, _ in results]
-    cache = cache_dir() / "evaluation"
+    cache = args.cache or cache_dir() / "evaluation"
     ours = evaluation.evaluate_objects(objects, workers=args.workers, cache=cache,
                                        progress=progress_bar("evaluate generated"), hold=args.hold)
     theirs = evaluation.evaluate_objects(references, workers=args.workers, cache=cache,
