@@ -207,6 +207,21 @@ def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp
     assert generation_key(other, request) != key
 
 
+def test_the_model_reports_family_table_weighs_each_object_by_its_grasps(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    from model_report import family_table
+
+    ours = {"box/1": {"held_all_six": 0.5, "held_down": 1.0, "thumb_opposition": 1.0, "penetration_volume": 0.3},
+            "box/2": {"held_all_six": 0.0, "held_down": 0.5, "thumb_opposition": 0.5, "penetration_volume": 0.1},
+            "mug/1": {"held_all_six": 1.0, "held_down": 1.0, "thumb_opposition": 0.25, "penetration_volume": 0.2}}
+    theirs = {"box/1": {"held_all_six": 1.0, "held_down": 1.0}, "mug/1": {"held_all_six": 0.25, "held_down": 1.0}}
+    # box/2: the synthesiser found no grasp, so it has no synthesised figures and weighs nothing there
+    rows = family_table(ours, theirs, {"box/1": (20, 3), "box/2": (10, 0), "mug/1": (20, 4)})
+    assert rows[2].split(" | ")[:5] == ["| box", "2", "3", "0.33 / 1.00", "0.83 / 1.00"]  # (20 * 0.5 + 10 * 0) / 30
+    assert rows[2].split(" | ")[5:] == ["0.83", "0.23 |"]
+    assert rows[3] == "| mug | 1 | 4 | 1.00 / 0.25 | 1.00 / 1.00 | 0.25 | 0.20 |"
+
+
 def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
     from cgen_tool.generation import pipeline as generation
     from cgen_tool.contact.solver import ContactSolver
