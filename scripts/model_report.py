@@ -113,15 +113,27 @@ FAMILY_COLUMNS = (("held_all_six", "held in all six", True), ("held_down", "held
                   ("thumb_opposition", "thumb opposes", False), ("penetration_volume", "pen. cm³", False))
 
 
-def family_table(ours: dict, theirs: dict, counts: dict[str, tuple[int, int]]) -> list[str]:
-    """Markdown rows of the figures by object family (the name before ``/``), each the mean over
-    the family's grasps; ``counts[name]`` is ``(generated, synthesised)`` grasps of the object,
-    so that an object with few synthesised grasps weighs little in their column."""
-    families: dict[str, list[str]] = {}
-    for name in counts:
-        families.setdefault(name.split("/")[0], []).append(name)
+def object_groups(counts: dict[str, tuple[int, int]], per_object: int) -> dict[str, list[str]]:
+    """The rows of the family table: each family (the name before ``/``), then the objects the
+    synthesiser grasps (it found at least half of ``per_object`` grasps that hold along -y) and
+    the rest, then all. The split tells what the hold figures are on objects one static hand can
+    hold at all: the synthesiser's search finds few or none on large convex objects."""
+    groups: dict[str, list[str]] = {}
+    for name in sorted(counts):
+        groups.setdefault(name.split("/")[0], []).append(name)
+    half = (per_object + 1) // 2
+    groups[f"**synthesiser found ≥ {half} of {per_object}**"] = [n for n in sorted(counts) if counts[n][1] >= half]
+    groups[f"**synthesiser found < {half}**"] = [n for n in sorted(counts) if counts[n][1] < half]
+    groups["**all**"] = sorted(counts)
+    return groups
+
+
+def group_table(ours: dict, theirs: dict, counts: dict[str, tuple[int, int]], groups: dict[str, list[str]]) -> list[str]:
+    """Markdown rows of the figures by group of objects, each the mean over the group's grasps;
+    ``counts[name]`` is ``(generated, synthesised)`` grasps of the object, so that an object with
+    few synthesised grasps weighs little in their column."""
     heads = [f"{head} (gen. / synth.)" if both else head for _, head, both in FAMILY_COLUMNS]
-    lines = ["| family | objects | synthesised grasps | " + " | ".join(heads) + " |",
+    lines = ["| objects | how many | synthesised grasps | " + " | ".join(heads) + " |",
              "|---|---:|---:|" + "---:|" * len(heads)]
 
     def mean(summary: dict, names: list[str], key: str, which: int) -> str:
@@ -129,10 +141,10 @@ def family_table(ours: dict, theirs: dict, counts: dict[str, tuple[int, int]]) -
         total = sum(w for _, w in weights)
         return f"{sum(v * w for v, w in weights) / total:.2f}" if total else "-"
 
-    for family, names in sorted(families.items()):
+    for group, names in groups.items():
         cells = [mean(ours, names, key, 0) + (f" / {mean(theirs, names, key, 1)}" if both else "")
                  for key, _, both in FAMILY_COLUMNS]
-        lines.append(f"| {family} | {len(names)} | {sum(counts[n][1] for n in names)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {group} | {len(names)} | {sum(counts[n][1] for n in names)} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -197,9 +209,10 @@ def main() -> None:
         + "). The reference column is the same objects' synthesised grasps (the engine that made the training data).",
         "",
     ] + table[:per_object] + [
-        "", "By family (each figure the mean over the family's grasps; the synthesiser made up to "
-        f"{args.per_object} an object, and fewer where it found no grasp that held along -y):", "",
-    ] + family_table(ours, theirs, counts) + table[per_object:] + [
+        "", "By family, and over the objects the synthesiser grasps and the rest (each figure the mean "
+        f"over the group's grasps; the synthesiser made up to {args.per_object} an object, and fewer "
+        "where it found no grasp that held along -y):", "",
+    ] + group_table(ours, theirs, counts, object_groups(counts, args.per_object)) + table[per_object:] + [
         "", f"Contact sheet: `{sheet}` (16 generated grasps at random, two views each).",
     ]
     with atomic_write(args.report, "w") as handle:

@@ -207,19 +207,26 @@ def test_the_model_report_reuses_grasps_only_from_the_same_model_and_request(tmp
     assert generation_key(other, request) != key
 
 
-def test_the_model_reports_family_table_weighs_each_object_by_its_grasps(monkeypatch):
+def test_the_model_reports_group_table_weighs_each_object_by_its_grasps(monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
-    from model_report import family_table
+    from model_report import group_table, object_groups
 
     ours = {"box/1": {"held_all_six": 0.5, "held_down": 1.0, "thumb_opposition": 1.0, "penetration_volume": 0.3},
             "box/2": {"held_all_six": 0.0, "held_down": 0.5, "thumb_opposition": 0.5, "penetration_volume": 0.1},
             "mug/1": {"held_all_six": 1.0, "held_down": 1.0, "thumb_opposition": 0.25, "penetration_volume": 0.2}}
     theirs = {"box/1": {"held_all_six": 1.0, "held_down": 1.0}, "mug/1": {"held_all_six": 0.25, "held_down": 1.0}}
     # box/2: the synthesiser found no grasp, so it has no synthesised figures and weighs nothing there
-    rows = family_table(ours, theirs, {"box/1": (20, 3), "box/2": (10, 0), "mug/1": (20, 4)})
+    counts = {"box/1": (20, 3), "box/2": (10, 0), "mug/1": (20, 4)}
+    groups = object_groups(counts, per_object=6)       # grasped: at least 3 of 6 found
+    assert list(groups.values()) == [["box/1", "box/2"], ["mug/1"], ["box/1", "mug/1"], ["box/2"],
+                                     ["box/1", "box/2", "mug/1"]]
+    rows = group_table(ours, theirs, counts, groups)
     assert rows[2].split(" | ")[:5] == ["| box", "2", "3", "0.33 / 1.00", "0.83 / 1.00"]  # (20 * 0.5 + 10 * 0) / 30
     assert rows[2].split(" | ")[5:] == ["0.83", "0.23 |"]
     assert rows[3] == "| mug | 1 | 4 | 1.00 / 0.25 | 1.00 / 1.00 | 0.25 | 0.20 |"
+    assert rows[4].startswith("| **synthesiser found ≥ 3 of 6** | 2 | 7 | 0.75 / 0.57 |")  # (3 * 1 + 4 * 0.25) / 7
+    assert rows[5].startswith("| **synthesiser found < 3** | 1 | 0 | 0.00 / - |")
+    assert rows[6].startswith("| **all** | 3 | 7 | 0.60 / 0.57 |")                         # (10 + 0 + 20) / 50
 
 
 def test_solving_in_two_forked_processes_gives_the_grasps_of_one(monkeypatch):
