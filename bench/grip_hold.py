@@ -1,6 +1,6 @@
 """Pilot: does the hold test's verdict change when the hand grips instead of standing still?
 
-    python bench/grip_hold.py GRASPS_DIR [--validation data/synth_val] [--objects NAME ...]
+    python bench/grip_hold.py [GRASPS_DIR] [--validation data/synth_val] [--objects NAME ...]
         [--per-object 8] [--torque 0.3] [--close-deg 20] [--workers 2] [--out FILE.json]
 
 The issue's hold test (:func:`cgen_tool.measure.physics.hold_test`) drops the object into a
@@ -16,8 +16,8 @@ fitted pose, driven by a position motor towards ``--close-deg`` more flexion wit
 friction 3, restitution 0.5; 1 s of gravity along each of the six axis directions in turn, the
 hand afresh each time; held when the object's centre moved less than 2 cm.
 
-``GRASPS_DIR`` holds one ``store.write_grasp_arrays`` file per object: the model report's
-generated grasps (``checkpoints/model_eval/<key>``); with ``--synthesised`` the validation
+``GRASPS_DIR`` holds one ``store.write_grasp_arrays`` file per object: by default the model
+report's generated grasps of the shipped model and code (``checkpoints/model_eval/<key>``); with ``--synthesised`` the validation
 set's own grasps are measured instead. Prints, per object and overall, the share held in all six
 directions and along down: by the static test, by the articulated hand held rigid at its fitted
 pose (the control), and by the grip.
@@ -59,9 +59,13 @@ from scipy.spatial.transform import Rotation
 
 from hold_selection import HELD_OUT
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from model_report import generation_key  # noqa: E402
+
 from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS
 from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from cgen_tool.core.types import Grasp
+from cgen_tool.generation.pipeline import GenerateRequest, default_model_path
 from cgen_tool.hand.model import HandModel
 from cgen_tool.measure import physics
 from cgen_tool.synth import store as dataset
@@ -201,7 +205,8 @@ def rates(runs: list[dict[str, float]]) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("grasps", type=Path, help="folder of per-object grasp files (the model report's --work subfolder)")
+    parser.add_argument("grasps", type=Path, nargs="?", default=None,
+                        help="folder of per-object grasp files [the model report's, for this code]")
     parser.add_argument("--validation", type=Path, default=ROOT / "data" / "synth_val")
     parser.add_argument("--synthesised", action="store_true", help="measure the validation set's own grasps instead")
     parser.add_argument("--objects", nargs="*", default=list(HELD_OUT))
@@ -212,6 +217,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the per-grasp displacements here (JSON)")
     args = parser.parse_args()
 
+    if args.grasps is None:
+        request = GenerateRequest(samples=20, seed=0)
+        args.grasps = ROOT / "checkpoints" / "model_eval" / generation_key(default_model_path(), request)
+    if not args.grasps.is_dir() and not args.synthesised:
+        sys.exit(f"error: {args.grasps}: no generated grasps (scripts/model_report.py --work checkpoints/model_eval makes them)")
     tasks = []
     for name, mesh, synthesised in dataset.object_grasps(args.validation):
         if name not in args.objects:
