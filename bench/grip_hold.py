@@ -14,7 +14,9 @@ body: the palm fixed (a concave mesh, as the static test's palm), each finger se
 fitted pose, driven by a position motor towards ``--close-deg`` more flexion with at most
 ``--torque`` N·m. The rest is the hold test's protocol: the object at rest in the hand, 1 kg,
 friction 3, restitution 0.5; 1 s of gravity along each of the six axis directions in turn, the
-hand afresh each time; held when the object's centre moved less than 2 cm.
+hand afresh each time; held when the object's centre moved less than 2 cm. Gravity pulls the
+object alone (a force at its centre each step), so the links' weight does not load the motors;
+the links' mass keeps the engine's contacts stable (at 0.02 kg the rigid control shook objects out).
 
 ``GRASPS_DIR`` holds one ``store.write_grasp_arrays`` file per object: by default the model
 report's generated grasps of the shipped model and code (``checkpoints/model_eval/<key>``); with ``--synthesised`` the validation
@@ -143,6 +145,8 @@ def grip_test(drop: physics.DropTest, hand: HandModel, grasp: Grasp, torque_nm: 
               ) -> dict[str, float]:
     """Displacement (cm) of the object under each hold direction's gravity with the hand gripping;
     a run stops once the object has moved past the hold limit."""
+    if drop.decomposed is None:      # no volume to simulate: failed, as the hold test counts it
+        return {name: physics.FAILED_SIMULATION_CM for name in physics.HOLD_GRAVITIES}
     client = pybullet.connect(pybullet.DIRECT)
     try:
         pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
@@ -162,6 +166,7 @@ def grip_test(drop: physics.DropTest, hand: HandModel, grasp: Grasp, torque_nm: 
             moved = 0.0
             for step in range(1, physics.HOLD_STEPS + 1):
                 at = pybullet.getBasePositionAndOrientation(thing, physicsClientId=client)[0]
+                # the object's weight: 1 kg times the gravity vector, newtons
                 pybullet.applyExternalForce(thing, -1, gravity, at, pybullet.WORLD_FRAME, physicsClientId=client)
                 pybullet.stepSimulation(physicsClientId=client)
                 if step % 24 == 0:
