@@ -68,7 +68,7 @@ from cgen_tool.core.hand_layout import JOINT_PARENTS, NUM_JOINTS
 from cgen_tool.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from cgen_tool.core.types import Grasp
 from cgen_tool.generation.pipeline import GenerateRequest, default_model_path
-from cgen_tool.hand.model import HandModel
+from cgen_tool.hand.model import HandModel, HandPose
 from cgen_tool.measure import physics
 from cgen_tool.synth import store as dataset
 
@@ -80,7 +80,7 @@ LINK_MASS_KG = 0.2
 RIGID_TORQUE_NM = 50.0
 
 
-def closing_axes(hand: HandModel, grasp: Grasp) -> np.ndarray:
+def closing_axes(hand: HandModel, grasp: Grasp, posed: HandPose) -> np.ndarray:
     """``[16, 3]`` world unit axes about which each finger joint flexes (closes) at the grasp's
     pose (row 0, the wrist, unused): the local rotation's change under a small extra flexion,
     turned into the world by the parent joint's rotation."""
@@ -91,7 +91,7 @@ def closing_axes(hand: HandModel, grasp: Grasp) -> np.ndarray:
     closer = hand.pose_from_angles(pose[:, :3], flexed)
     local = axis_angle_to_matrix(pose.reshape(NUM_JOINTS, 3))
     change = matrix_to_axis_angle(axis_angle_to_matrix(closer.reshape(NUM_JOINTS, 3)) @ local.transpose(1, 2))
-    world_rotations = hand.skin_grasp(grasp).joint_rotations[0]
+    world_rotations = posed.joint_rotations[0]
     axes = np.zeros((NUM_JOINTS, 3))
     for j in range(1, NUM_JOINTS):
         axis = world_rotations[JOINT_PARENTS[j]] @ change[j]
@@ -99,16 +99,15 @@ def closing_axes(hand: HandModel, grasp: Grasp) -> np.ndarray:
     return axes
 
 
-def gripping_hand(client: int, hand: HandModel, grasp: Grasp) -> int:
-    """The grasp's hand as one articulated body (see the module docstring); joint ``j - 1`` is
+def gripping_hand(client: int, hand: HandModel, posed: HandPose, axes: np.ndarray) -> int:
+    """The skinned hand ``posed`` (its :func:`closing_axes` ``axes``) as one articulated body (see the
+    module docstring); joint ``j - 1`` is
     finger joint ``j`` of the layout, at angle 0 in the fitted pose."""
-    posed = hand.skin_grasp(grasp)
     vertices = posed.vertices[0].numpy().astype(np.float64)
     rotations = posed.joint_rotations[0].numpy().astype(np.float64)
     positions = posed.joint_positions[0].numpy().astype(np.float64)
     faces = hand.faces.numpy()
     face_parts = hand.part_labels.numpy()[faces[:, 0]]
-    axes = closing_axes(hand, grasp)
 
     palm = faces[face_parts == 0]
     used, local = np.unique(palm, return_inverse=True)
@@ -153,9 +152,11 @@ def grip_test(drop: physics.DropTest, hand: HandModel, grasp: Grasp, torque_nm: 
                                            contactERP=physics.HOLD_CONTACT_ERP, physicsClientId=client)
         shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=drop.decomposed,
                                               meshScale=drop.scale.tolist(), physicsClientId=client)
+        posed = hand.skin_grasp(grasp)        # once: each direction builds the hand afresh from it
+        axes = closing_axes(hand, grasp, posed)
         out = {}
         for name, gravity in physics.HOLD_GRAVITIES.items():
-            body = gripping_hand(client, hand, grasp)
+            body = gripping_hand(client, hand, posed, axes)
             joints = list(range(NUM_JOINTS - 1))
             pybullet.setJointMotorControlArray(body, joints, pybullet.POSITION_CONTROL,
                                                targetPositions=[close_rad] * len(joints),

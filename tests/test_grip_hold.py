@@ -36,7 +36,7 @@ def test_the_gripping_hand_starts_at_the_skinned_pose_and_its_joints_flex_the_fi
     posed = hand.skin_grasp(grasp)
     client = pybullet.connect(pybullet.DIRECT)
     try:
-        body = grip_hold.gripping_hand(client, hand, grasp)
+        body = grip_hold.gripping_hand(client, hand, posed, grip_hold.closing_axes(hand, grasp, posed))
         assert pybullet.getNumJoints(body, physicsClientId=client) == NUM_JOINTS - 1
         for j in range(1, NUM_JOINTS):
             frame = pybullet.getLinkState(body, j - 1, computeForwardKinematics=True, physicsClientId=client)
