@@ -338,6 +338,30 @@ def test_a_caged_box_is_held_in_every_direction_and_one_on_a_plate_only_downward
         assert all(rest.displacement_cm[d] > physics.HOLD_LIMIT_CM for d in ("+y", "-x", "+x", "-z", "+z"))
 
 
+def test_the_hold_tests_stand_in_of_part_hulls_gives_the_tests_verdicts_on_convex_parts():
+    """With ``hulls`` each part is its convex hull, the stand-in the selection ranks by. Where the
+    parts are convex already it must give the test's verdicts: a box walled in by six slabs 2 mm
+    off its faces (six parts) is held every way, one on four quarter plates only along down."""
+    held = cube(0.03)
+    walls = []
+    for axis in range(3):
+        for side in (-1.0, 1.0):
+            size, centre = [0.042] * 3, [0.0] * 3
+            size[axis], centre[axis] = 0.004, side * 0.019
+            walls.append(box(tuple(size), tuple(centre)))
+    quarters = [box((0.05, 0.004, 0.05), (x, -0.017, z)) for x in (-0.025, 0.025) for z in (-0.025, 0.025)]
+    verdicts = {}
+    with physics.DropTest(held.vertices, held.faces) as drop:
+        for name, pieces in (("walled", walls), ("on plates", quarters)):
+            parts = np.concatenate([np.full(len(q.vertices), k) for k, q in enumerate(pieces)])
+            hand = trimesh.util.concatenate(pieces)
+            verdicts[name] = {stand_in: physics.hold_test(drop, hand.vertices, hand.faces, parts, stand_in=stand_in)
+                              for stand_in in (False, True)}
+    assert all(test.directions_held == 6 for test in verdicts["walled"].values()), verdicts["walled"]
+    for test in verdicts["on plates"].values():
+        assert test.held_down and test.directions_held == 1, test.displacement_cm
+
+
 def test_a_pinch_from_both_sides_holds_every_way_and_a_press_from_one_pushes_the_object_out():
     """The static hand grips by interpenetration alone, and the engine sees contact about 2.3 mm
     before the surfaces meet (docs/architecture.md): slabs 1 mm off two opposite faces of a

@@ -50,7 +50,7 @@ class FakeDrop:
     def displacement(self, hand_vertices, hand_faces, steps, gravity):
         return self.displacements(hand_vertices, hand_faces, [gravity], steps)[0]
 
-    def displacements(self, hand_vertices, hand_faces, gravities, steps):
+    def displacements(self, hand_vertices, hand_faces, gravities, steps, **engine):
         axes = [int(np.argmax(np.abs(g))) for g in gravities]
         return [[0.0 if axis == 2 else abs(float(np.mean(hand_vertices[:, axis]))) * 100.0] for axis in axes]
 
@@ -105,19 +105,26 @@ def test_a_hand_whose_thumb_opposes_no_finger_pays_and_contacts_that_resist_ever
     assert scores[1] < scores[0]
 
 
-def test_the_shortlist_is_ranked_again_by_drops_in_all_six_directions(monkeypatch, hands):
-    """The fake drop moves a hand by its mean coordinate along gravity's axis: ``down_only``
-    drops least along -y but 8 cm along x, so the six drops rank it last of the three."""
+def test_the_shortlist_is_ranked_again_by_the_hold_tests_stand_in(monkeypatch, hands):
+    """The fake moves a hand by its mean coordinate along gravity's axis. The stand-in's score is
+    the mean over six directions, each capped at the 2 cm hold limit, plus DOWN_WEIGHT times the
+    capped -y: ``down_only`` drops least along -y (1 cm) but 8 cm sideways, which counts as 2, so
+    it scores 1.0 + 2 x 1.0 = 3.0; ``level`` (1.05 cm along y, 1 along x) scores 0.68 + 2.1 =
+    2.78 and wins once the shortlist holds both; ``falls`` (3 cm along y) is never chosen."""
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
-    down_only = hand_centred_at(hands, [0.08, 0.01, 0.5])   # ±y 1 cm, ±x 8, ±z 0: mean of six 3.0
-    level = hand_centred_at(hands, [0.02, 0.02, 0.5])       # 2, 2, 0: 1.33
-    nearer = hand_centred_at(hands, [0.0, 0.03, 0.5])       # 3, 0, 0: 1.0
-    grasps = [down_only, level, nearer]
+    monkeypatch.setattr(selection, "DOWN_WEIGHT", 2.0)
+    down_only = hand_centred_at(hands, [0.08, 0.01, 0.5])
+    level = hand_centred_at(hands, [0.01, 0.0105, 0.5])
+    falls = hand_centred_at(hands, [0.0, 0.03, 0.5])
+    grasps = [down_only, level, falls]
     pick = functools.partial(selection.keep_holding, box(), grasps, 1, hands.get, spread_weight=0.0)
-    assert pick(shortlist=1.0) == [down_only]        # the first stage alone: the -y drop
-    assert pick(shortlist=2.0) == [level]            # the two best by -y, then all six
-    assert pick(shortlist=3.0) == [nearer]
-    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [1, 2, 3], atol=1e-4)
+    assert pick(shortlist=1.0)[0] is down_only        # the first stage alone: the -y drop
+    assert pick(shortlist=2.0)[0] is level            # the two best by -y, then the stand-in
+    assert pick(shortlist=3.0)[0] is level
+    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [1, 1.05, 3], atol=1e-4)
+    posed = [hands[g.side].skin_grasp(g) for g in grasps]
+    np.testing.assert_allclose(selection.hull_hold_scores(box(), grasps, posed, hands.get, processes=1),
+                               np.array([3.0, 4.1 / 6 + 2.1, 4 / 6 + 4.0]) + selection.NO_OPPOSITION_CM, atol=1e-3)
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

@@ -17,7 +17,7 @@ from cgen_tool.hand.model import HandModel
 from cgen_tool.measure.metrics import epe_cm
 from cgen_tool.hand.presets import load_pose
 from cgen_tool.core.rotations import axis_angle_to_matrix
-from cgen_tool.contact.solver import OBJECT_DEPTH_ALLOWED, ContactSolver, _to_input, load_solver_preset
+from cgen_tool.contact.solver import OBJECT_DEPTH_ALLOWED, Adam, ContactSolver, _to_input, load_solver_preset
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,27 @@ def palm_box_scene(hand: HandModel, solver: ContactSolver, seed: int):
     points_w = (points @ rot.T + trans[0].numpy()).astype(np.float32)
     normals_w = (normals @ rot.T).astype(np.float32)
     return gt, maps_for_grasp(points_w, normals_w, gt, solver.sdf)
+
+
+def test_the_solvers_adam_steps_as_torch_optim_adam_to_the_last_bit():
+    """The solver's own Adam (which spares each process torch._dynamo's import) must leave every
+    solved grasp as torch.optim.Adam did: the same values, bit for bit, over 200 steps of a loss
+    that couples two groups with different learning rates (one tensor's gradient left out)."""
+    start = torch.randn(5, 3, generator=torch.Generator().manual_seed(0)), torch.tensor([0.3, -1.2, 2.0, 0.7])
+
+    def descend(make):
+        a, b, idle = (t.clone().requires_grad_(True) for t in (*start, start[1]))
+        opt = make(a, b, idle)
+        for _ in range(200):
+            opt.zero_grad()
+            ((a.sin() ** 2).sum() + (b ** 3).abs().sum() + (a.sum() * b.sum()) ** 2).backward()
+            opt.step()
+        return a.detach(), b.detach(), idle.detach()
+
+    ours = descend(lambda a, b, idle: Adam([([a], 0.05), ([b, idle], 0.005)]))
+    theirs = descend(lambda a, b, idle: torch.optim.Adam([{"params": [a]}, {"params": [b, idle], "lr": 0.005}], lr=0.05))
+    assert all(torch.equal(x, y) for x, y in zip(ours, theirs))
+    assert not torch.equal(ours[0], start[0]) and torch.equal(ours[2], start[1])   # it moved; the idle one did not
 
 
 def test_contact_definition():

@@ -381,7 +381,7 @@ class ContactSolver:
 
         def descend(rotations: list[torch.Tensor], steps: int, lr: float, fingers: bool) -> None:
             # Translations in metres move ten times slower than rotations in radians.
-            opt = torch.optim.Adam([{"params": rotations}, {"params": [trans], "lr": 0.1 * lr}], lr=lr)
+            opt = Adam([(rotations, lr), ([trans], 0.1 * lr)])
             for _ in range(steps):
                 opt.zero_grad()
                 total(loss_terms(fingers)).sum().backward()
@@ -421,6 +421,47 @@ class ContactSolver:
             allowed = torch.as_tensor(parts_that_may_overlap())[self.hand.part_labels[idx]]
             self._self_points[per_part] = (idx, pair_cutoffs(~allowed, dtype=self.hand.dtype)[None])
         return self._self_points[per_part]
+
+
+class Adam:
+    """Adam (Kingma and Ba, 2015) with torch.optim.Adam's defaults and its arithmetic, over
+    ``(tensors, learning rate)`` groups. The solver steps its own: torch.optim's first step in a
+    process imports torch._dynamo, some 2.3 s of CPU, and every forked solve worker (and every
+    fresh CLI) paid it again on tensors that need none of it.
+
+    >>> x = torch.tensor([1.0], requires_grad=True)
+    >>> opt = Adam([([x], 0.1)])
+    >>> (x ** 2).sum().backward(); opt.step()
+    >>> round(x.item(), 6)   # the first step moves each value by the learning rate
+    0.9
+    """
+
+    BETAS = (0.9, 0.999)
+    EPS = 1e-8
+
+    def __init__(self, groups: list[tuple[list[torch.Tensor], float]]):
+        self.groups = groups
+        self.steps = 0
+        self.moments = {id(p): (torch.zeros_like(p), torch.zeros_like(p)) for params, _ in groups for p in params}
+
+    def zero_grad(self) -> None:
+        for params, _ in self.groups:
+            for p in params:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.steps += 1
+        (b1, b2), t = self.BETAS, self.steps
+        root_correction = (1 - b2 ** t) ** 0.5
+        for params, lr in self.groups:
+            for p in params:
+                if p.grad is None:
+                    continue
+                mean, square = self.moments[id(p)]
+                mean.lerp_(p.grad, 1 - b1)
+                square.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+                p.addcdiv_(mean, (square.sqrt() / root_correction).add_(self.EPS), value=-lr / (1 - b1 ** t))
 
 
 @dataclass

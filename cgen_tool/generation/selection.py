@@ -15,11 +15,13 @@ thumb opposes no finger (:class:`~cgen_tool.measure.metrics.GraspType`; a palm u
 or a hand beside it is rarely what a person would do, even where the drop lets it pass), less
 :data:`WRENCH_BONUS_CM` a unit of the contact wrenches' quality
 (:func:`~cgen_tool.measure.metrics.wrench_quality`: how well the contacts resist pushes and twists
-every way). The :data:`SHORTLIST_PER_KEPT` times as many as are kept that score best are then
-dropped along the other five directions of the hold test as well, and their mean displacement
-over the six replaces the -y drop (:func:`six_drop_scores`): a static hand holds every way only
-what it pinches or cages from all sides (docs/architecture.md, the hold test). The figures are
-in the constants' comments (``bench/hold_selection.py``).
+every way). The :data:`SHORTLIST_PER_KEPT` times as many as are kept that score best then go
+through a stand-in for the hold test itself, the six-direction test with each hand part its
+convex hull, which Bullet steps some fifteen times faster than the test's triangle meshes; how
+far the object moved, capped at the hold limit, replaces the -y drop (:func:`hull_hold_scores`):
+a static hand holds every way only what it pinches or cages from all sides (docs/architecture.md,
+the hold test). The figures are in the constants' comments (``bench/hold_selection.py``,
+``bench/hold_predictor.py``).
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
@@ -77,6 +79,18 @@ NO_OPPOSITION_CM = 3.0
 # selection 7.6-8.7 s -> 21.9-22.8 s, of 29-35 s -> 45-47 s end to end).
 WRENCH_BONUS_CM = 10.0
 SHORTLIST_PER_KEPT = 1.5
+# How much more than each of the six directions the shortlist's stand-in weighs down (the
+# object's -y): along down is where a grasp is used. Measured on the grasps the model generated
+# for 26 validation objects (two of each family) and the full test's verdicts on them
+# (bench/hold_predictor.py; AUC: the area under the ROC curve, the mean within an object, then
+# pooled in brackets). On the first 8 of each object the stand-in was chosen among drops of 35
+# to 240 steps, with and without HOLD_CONTACT_ERP; on the next 12 (312 grasps) its capped mean
+# alone tells those held in all six directions from the others at 0.87 (0.85), where the six
+# 35-step drops of the one-body hand it replaces give 0.67 (0.83). With the charges and bonus
+# above in the score, along down: 0.81 (0.85) at this weight, 0.80 at 1, 0.75 at 0, against
+# 0.65 (0.82) for the six drops; all six 0.85 (0.86), 0.85, 0.83, against 0.68 (0.84). It costs
+# 0.6 s of CPU a candidate, the six drops 1.1 s, the test itself some 10 s.
+DOWN_WEIGHT = 2.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
 # alone) gives entropy 2.89, cluster size 4.78 cm and displacement 1.35 cm; 0.5 gives
@@ -145,25 +159,34 @@ def _measured(shared: tuple[physics.DropTest, ObjectMesh, tuple[np.ndarray, floa
     return moved, volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces, contacts)
 
 
-def six_drop_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
-                    processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
+def hull_hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                     processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
     """``[K]`` second-stage hold score of grasps :func:`hold_scores` has measured: as
-    :func:`weighed_hold`, with the -y drop replaced by the mean displacement of drops along all
-    six directions of the hold test (:data:`~cgen_tool.measure.physics.HOLD_GRAVITIES`; the
-    drop test's 35 steps and hand of one body each), in forked workers as there."""
-    others = [g for name, g in physics.HOLD_GRAVITIES.items() if name != "-y"]
+    :func:`weighed_hold`, with the -y drop replaced by the hold test's stand-in (the test with
+    each hand part its convex hull: :func:`~cgen_tool.measure.physics.hold_test`, ``stand_in``), the
+    mean over the six directions of how far the object moved, each capped at the hold limit, plus
+    :data:`DOWN_WEIGHT` times that along down (cm). In forked workers, as :func:`hold_scores`."""
+    hands = [(v, f, labels) for v, f, labels, _ in _hand_arrays(grasps, posed, hand_for)]
     with _drop_test(obj, drop) as test:
-        runs = forked_map(_drops, [h[:2] for h in _hand_arrays(grasps, posed, hand_for)], (test, others), processes)
-    return weighed_hold(grasps, [(g.scores["sim_displacement_cm"] + sum(moved)) / (1 + len(moved))
-                                 for g, moved in zip(grasps, runs)])
+        tests = forked_map(_hull_hold, hands, test, processes)
+    return weighed_hold(grasps, [hull_hold_cm(t) for t in tests])
 
 
-def _drops(shared: tuple[physics.DropTest, list[tuple[float, float, float]]],
-           hand: tuple[np.ndarray, np.ndarray]) -> list[float]:
-    """Displacements (cm) of the object dropped for 35 steps into one ``(vertices, faces)`` hand
-    along each of the ``(drop test, gravities)``."""
-    drop, gravities = shared
-    return [run[0] for run in drop.displacements(*hand, gravities, (physics.DROP_STEPS,))]
+def _hull_hold(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray]) -> physics.HoldTest:
+    return physics.hold_test(drop, *hand, stand_in=True)
+
+
+def hull_hold_cm(test: physics.HoldTest, down_weight: float | None = None) -> float:
+    """The stand-in's ranking figure (cm; 0: held still every way): the mean over the directions
+    of the displacement capped at :data:`~cgen_tool.measure.physics.HOLD_LIMIT_CM` (a run stops
+    there), plus ``down_weight`` (default :data:`DOWN_WEIGHT`) times the capped one along down.
+
+    >>> hull_hold_cm(physics.HoldTest({"-y": 3.0, "+y": 0.0, "-x": 0.5, "+x": 0.5, "-z": 0.0, "+z": 0.0}), 1.0)
+    2.5
+    """
+    down_weight = DOWN_WEIGHT if down_weight is None else down_weight
+    capped = {d: min(value, physics.HOLD_LIMIT_CM) for d, value in test.displacement_cm.items()}
+    return float(np.mean(list(capped.values())) + down_weight * capped["-y"])
 
 
 def weighed_hold(grasps: list[Grasp], drop_cm: Sequence[float] | None = None,
@@ -215,7 +238,7 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
     (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone), in their original
     order; all of them when there are no more than ``keep``. The hold is scored in two stages:
     every grasp by :func:`hold_scores`, then the ``shortlist`` times ``keep`` best by
-    :func:`six_drop_scores`, among which the choice is made."""
+    :func:`hull_hold_scores`, among which the choice is made."""
     posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
     if keep >= len(grasps):
         return score_grasp_types(obj, list(grasps), posed, hand_for)
@@ -223,7 +246,7 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
         first = hold_scores(obj, grasps, posed, hand_for, drop=drop)
         short = np.argsort(first, kind="stable")[:shortlist_length(keep, shortlist)]
         listed, listed_posed = [grasps[i] for i in short], [posed[i] for i in short]
-        second = six_drop_scores(obj, listed, listed_posed, hand_for, drop=drop)
+        second = hull_hold_scores(obj, listed, listed_posed, hand_for, drop=drop)
     chosen = spread_choice(second, pose_features(listed, listed_posed), keep, spread_weight)
     return [grasps[i] for i in np.sort(short[chosen])]
 

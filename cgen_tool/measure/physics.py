@@ -126,12 +126,13 @@ class DropTest:
     def displacements(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
                       gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (DROP_STEPS,),
                       stop_above: float = float("inf"), hand_parts: np.ndarray | None = None,
-                      contact_erp: float | None = None) -> list[list[float]]:
+                      contact_erp: float | None = None, hulls: bool = False) -> list[list[float]]:
         """:meth:`displacement` under each of ``gravities`` in turn, the object dropped afresh
         each time into the one hand: the hand's collision mesh is built once for all of them.
         With ``hand_parts`` (``[Vh]`` a part index per hand vertex) each part is a static body
-        of its own (:func:`static_hand`); without, the hand is one. ``contact_erp``: the share
-        of a contact's penetration the engine corrects each step (None: pybullet's default)."""
+        of its own (:func:`static_hand`; with ``hulls``, its convex hull); without, the hand is
+        one. ``contact_erp``: the share of a contact's penetration the engine corrects each step
+        (None: pybullet's default)."""
         if self.decomposed is None:
             self.failure = self.failure or "the object has no volume to simulate"
             return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
@@ -142,7 +143,7 @@ class DropTest:
                                                physicsClientId=client)
             if contact_erp is not None:
                 pybullet.setPhysicsEngineParameter(contactERP=contact_erp, physicsClientId=client)
-            static_hand(pybullet, client, hand_vertices, hand_faces, hand_parts)
+            static_hand(pybullet, client, hand_vertices, hand_faces, hand_parts, hulls)
             object_shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=self.decomposed,
                                                          meshScale=self.scale.tolist(), physicsClientId=client)
             return [self._drop(pybullet, client, object_shape, g, steps, stop_above) for g in gravities]
@@ -176,10 +177,13 @@ class DropTest:
 
 
 def static_hand(pybullet: Any, client: int, vertices: np.ndarray, faces: np.ndarray,
-                parts: np.ndarray | None = None) -> list[int]:
+                parts: np.ndarray | None = None, hulls: bool = False) -> list[int]:
     """The hand as static concave meshes (mass 0, friction 3, restitution 0) in ``client``: one
     body, or with ``parts`` (``[V]`` a part index per vertex) one body per part, each face in
-    the body of its first vertex. Returns the bodies.
+    the body of its first vertex. With ``hulls`` each part's body is instead the convex hull of
+    the vertices labelled with it: Bullet collides two convex shapes many times faster than a
+    convex shape and a triangle mesh (a hand of 16 parts: about fifteen times, :func:`hold_test`).
+    Returns the bodies.
 
     Bullet keeps one contact manifold of at most four points between two bodies, so a hand
     that is one body touches the object at four points however much of it touches: a hand
@@ -187,14 +191,18 @@ def static_hand(pybullet: Any, client: int, vertices: np.ndarray, faces: np.ndar
     eleven) as sixteen. The papers' drop test uses one body; the hold test one per part."""
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
-    face_parts = np.zeros(len(faces), np.int64) if parts is None else np.asarray(parts)[faces[:, 0]]
+    vertex_parts = np.zeros(len(vertices), np.int64) if parts is None else np.asarray(parts)
+    face_parts = vertex_parts[faces[:, 0]]
     bodies = []
     for part in np.unique(face_parts):
-        own = faces[face_parts == part]
-        used, local = np.unique(own, return_inverse=True)
-        shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=vertices[used].tolist(),
-                                              indices=local.reshape(-1).tolist(),
-                                              flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
+        if hulls:   # pybullet hulls the points of a mesh shape given without indices
+            shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=vertices[vertex_parts == part].tolist(),
+                                                  physicsClientId=client)
+        else:
+            used, local = np.unique(faces[face_parts == part], return_inverse=True)
+            shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=vertices[used].tolist(),
+                                                  indices=local.reshape(-1).tolist(),
+                                                  flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client)
         body = pybullet.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape, physicsClientId=client)
         pybullet.changeDynamics(body, -1, lateralFriction=3.0, restitution=0.0, physicsClientId=client)
         bodies.append(body)
@@ -290,10 +298,14 @@ def _moved(readings: list[float]) -> float:
 
 
 def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray, hand_parts: np.ndarray | None,
-              directions: Sequence[str] = tuple(HOLD_DIRECTIONS)) -> HoldTest:
+              directions: Sequence[str] = tuple(HOLD_DIRECTIONS), stand_in: bool = False) -> HoldTest:
     """The six-direction hold test (the drop test's protocol, 1 s per direction, but a static body
     per part and :data:`HOLD_CONTACT_ERP`) of one hand, or of several joined: ``hand_parts``
-    ``[Vh]`` a part index per vertex (different hands' parts numbered apart), or None for one body."""
+    ``[Vh]`` a part index per vertex (different hands' parts numbered apart), or None for one body.
+    With ``stand_in`` each part is the convex hull of its vertices (:func:`static_hand`'s
+    ``hulls``): not the test, but one that predicts it at a fifteenth of the cost, cheaply enough
+    to rank candidates (:data:`cgen_tool.generation.selection.DOWN_WEIGHT` gives how well)."""
     runs = drop.displacements(hand_vertices, hand_faces, [HOLD_GRAVITIES[name] for name in directions], _HOLD_CHECKS,
-                              stop_above=HOLD_LIMIT_CM, hand_parts=hand_parts, contact_erp=HOLD_CONTACT_ERP)
+                              stop_above=HOLD_LIMIT_CM, hand_parts=hand_parts, contact_erp=HOLD_CONTACT_ERP,
+                              hulls=stand_in)
     return HoldTest({name: _moved(readings) for name, readings in zip(directions, runs)})
