@@ -1,26 +1,30 @@
 """Benchmark: which cheap measure predicts the six-direction hold test?
 
-    python bench/hold_predictor.py [--objects 12] [--per-object 10] [--workers 2] \
-        [--grasps checkpoints/model_eval/f267926effd7d2f3]
+    python bench/hold_predictor.py [--objects 26] [--skip 8] [--per-object 12] [--workers 2] \
+        [--grasps checkpoints/model_eval/KEY] [--cache checkpoints/model_eval/measured]
 
-The six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`: 1 s of gravity
-along each of ±x, ±y, ±z) costs seconds a grasp, too much to rank the candidates inside
-``generate``. This measures, on grasps the shipped model generated for validation objects
-(the model report's stored grasps, one object of each family first), the test itself and
-the candidates for a stand-in, with the time each takes:
+The six-direction hold test (:func:`cgen_tool.measure.physics.hold_test`: 1 s of gravity along
+each of ±x, ±y, ±z, each hand part a static triangle mesh) costs some 10 s a grasp, too much to
+rank the candidates inside ``generate``. On grasps the shipped model generated for validation
+objects (a model report's stored grasps, ``--grasps``: by default the newest; the first object
+of each family, then the second, ...), after the first ``--skip`` of each object (those a
+stand-in was chosen on), this compares with the test's verdicts:
 
-- ``drop -y 35``: the drop-test displacement along -y alone (cm; lower is better);
-- ``six N``: the object dropped afresh along each of the six directions for N steps
-  (:meth:`~cgen_tool.measure.physics.DropTest.displacements`), the displacements added;
-- ``wrench mu``: :func:`cgen_tool.measure.metrics.wrench_quality` (the Ferrari-Canny epsilon
-  of the contact wrenches) for friction coefficients 0.5, 1 and 3 (higher is better);
-- ``digits``: how many of the five digits touch the object;
-- ``opposition``: the thumb opposes a finger (:func:`cgen_tool.measure.metrics.grasp_type`);
-- ``drop + wrench 1``: the drop test's and the wrench quality's ranks added.
+- ``six drops``: the object dropped afresh for 35 steps along each of the six directions into
+  the hand as one static body, the mean displacement (what the selection's second stage ranked
+  by before the stand-in), alone and with the selection's charges and bonus
+  (:func:`cgen_tool.generation.selection.weighed_hold`: penetration, no opposition, contact
+  wrench quality);
+- ``stand-in``: the hold test with each part its convex hull (``hold_test(..., stand_in=True)``),
+  the capped mean over the six (:func:`~cgen_tool.generation.selection.hull_hold_cm`), alone and
+  with the charges and bonus at several weights on down (the shipped one is
+  :data:`~cgen_tool.generation.selection.DOWN_WEIGHT`).
 
-For each it prints the area under the ROC curve for telling "held in all six directions"
-and "held in at least three" grasps from the others (0.5: no better than chance), and
-Spearman's rank correlation with the number of directions held.
+The verdicts are read from the model report's measurement cache (``--cache``) where it holds
+the object for this code, else the test is run here. For each measure it prints the area under
+the ROC curve (AUC; 0.5 is chance) for telling the grasps held in all six directions, and those
+held along down, from the others: the mean over objects (the selection ranks within an object)
+and pooled; then the CPU seconds a grasp of each simulation.
 """
 
 from __future__ import annotations
@@ -32,10 +36,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import rankdata, spearmanr
+from scipy.stats import rankdata
 
 ROOT = Path(__file__).resolve().parents[1]
-GRASPS = ROOT / "checkpoints" / "model_eval" / "f267926effd7d2f3"
+DOWN_WEIGHTS = (0.0, 1.0, 2.0, 3.0)
 
 
 def auc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -48,95 +52,112 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def measure_object(name: str, per_object: int, grasps_dir: str) -> list[dict[str, float]]:
+def newest_grasps() -> Path:
+    """The most recently written folder of a model report's generated grasps."""
+    folders = [p for p in (ROOT / "checkpoints" / "model_eval").iterdir() if p.is_dir() and p.name != "measured"]
+    return max(folders, key=lambda p: p.stat().st_mtime)
+
+
+def measure_object(name: str, grasps_dir: str, cache: str, skip: int, per_object: int) -> list[dict[str, float]]:
+    """Per grasp of ``name`` (after the first ``skip``, up to ``per_object``): the test's verdicts,
+    the six drops, the stand-in, the selection's terms, and the seconds each simulation took."""
     import torch
 
+    from cgen_tool.evaluation import report as evaluation
+    from cgen_tool.generation import selection
     from cgen_tool.hand.model import HandModel
     from cgen_tool.measure import metrics, physics
     from cgen_tool.objects.library import build_object, library
-    from cgen_tool.synth.store import file_name
+    from cgen_tool.synth.store import file_name, read_grasp_arrays
 
     torch.set_num_threads(1)
-    spec = next(s for s in library("val") if s.name == name)
-    obj = build_object(spec)
-    data = np.load(Path(grasps_dir) / file_name(name))
+    obj = build_object(next(s for s in library("val") if s.name == name))
+    grasps = read_grasp_arrays(Path(grasps_dir) / file_name(name))[0]
+    stored = Path(cache) / f"{evaluation._result_key(evaluation._measuring_digest(), obj, grasps, True, True)}.npz"
+    verdicts = dict(np.load(stored)) if stored.exists() else None
     hand = HandModel.builtin("right")
-    centre = obj.vertices.mean(0)
-    reach = float(np.linalg.norm(obj.vertices - centre, axis=1).max())
+    faces, labels = hand.faces.numpy(), hand.part_labels.numpy()
+    centre, reach = metrics.wrench_frame(obj.vertices)
+    gravities = list(physics.HOLD_GRAVITIES.values())   # -y first
     rows = []
     with physics.DropTest(obj.vertices, obj.faces) as drop:
-        for k in range(min(per_object, len(data["pose"]))):
-            t = lambda a: torch.as_tensor(a, dtype=hand.dtype)[None]  # noqa: E731
-            posed = hand.skin(t(data["pose"][k]), t(data["shape"][k]), t(data["trans"][k]))
-            verts, faces = posed.vertices[0].double().numpy(), hand.faces.numpy()
+        for k in range(skip, min(skip + per_object, len(grasps))):
+            posed = hand.skin_grasp(grasps[k])
+            verts = posed.vertices[0].numpy().astype(np.float64)
             row: dict[str, float] = {}
-            start = time.perf_counter()
-            result = physics.hold_test(drop, verts, faces, hand.part_labels.numpy())
-            row["held"], row["held down"] = result.directions_held, float(result.held_down)
-            row["t hold"] = time.perf_counter() - start
-            start = time.perf_counter()
-            row["drop -y 35"] = -drop.displacement(verts, faces, (35,))[0]      # negated: higher is better
-            row["t drop -y 35"] = time.perf_counter() - start
-            gravities = list(physics.HOLD_GRAVITIES.values())
-            for steps in (12, 24, 35):
-                start = time.perf_counter()
-                runs = drop.displacements(verts, faces, gravities, (steps,))
-                row[f"six {steps}"] = -float(sum(min(r[0], physics.HOLD_LIMIT_CM) for r in runs))
-                row[f"t six {steps}"] = time.perf_counter() - start
-            start = time.perf_counter()
-            contacts = metrics.digit_contacts(verts, hand.part_labels.numpy(), obj.vertices, obj.faces)
-            row["t contacts"] = time.perf_counter() - start
-            for mu in (0.5, 1.0, 3.0):
-                start = time.perf_counter()
-                row[f"wrench mu {mu:g}"] = metrics.wrench_quality(contacts, centre, reach, mu)
-                row[f"t wrench mu {mu:g}"] = time.perf_counter() - start + row["t contacts"]
-            row["digits"] = float(sum(d != "palm" for d in contacts))
-            kind = metrics.grasp_type(verts, hand.part_labels.numpy(), posed.keypoints[0].double().numpy(),
-                                      obj.vertices, obj.faces)
-            row["opposition"] = float(kind.thumb_opposition)
+            if verdicts is None:
+                test = physics.hold_test(drop, verts, faces, labels)
+                row["six"], row["down"] = float(test.directions_held == 6), float(test.held_down)
+            else:
+                row["six"], row["down"] = float(verdicts["held_all_six"][k]), float(verdicts["held_down"][k])
+            start = time.process_time()
+            row["six drops cm"] = float(np.mean([run[0] for run in drop.displacements(verts, faces, gravities)]))
+            row["t six drops"] = time.process_time() - start
+            start = time.process_time()
+            stand_in = physics.hold_test(drop, verts, faces, labels, stand_in=True)
+            row["t stand-in"] = time.process_time() - start
+            for weight in DOWN_WEIGHTS:
+                row[f"stand-in {weight:g}"] = selection.hull_hold_cm(stand_in, weight)
+            try:
+                volume = metrics.penetration_volume(verts, faces, obj.vertices, obj.faces, voxel=selection.RANKING_VOXEL_M)
+            except ValueError:
+                volume = 0.0
+            contacts = metrics.digit_contacts(verts, labels, obj.vertices, obj.faces)
+            kind = metrics.grasp_type(verts, labels, posed.keypoints[0].numpy(), obj.vertices, obj.faces, contacts)
+            row["terms cm"] = (selection.PENETRATION_WEIGHT_CM * volume
+                               + selection.NO_OPPOSITION_CM * (1.0 - float(kind.thumb_opposition))
+                               - selection.WRENCH_BONUS_CM * metrics.wrench_quality(contacts, centre, reach))
             rows.append(row)
     return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--objects", type=int, default=12)
-    parser.add_argument("--per-object", type=int, default=10)
+    parser.add_argument("--objects", type=int, default=26, help="validation objects, one of each family in turn")
+    parser.add_argument("--skip", type=int, default=8, help="grasps of each object left out first")
+    parser.add_argument("--per-object", type=int, default=12)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--grasps", type=Path, default=GRASPS)
+    parser.add_argument("--grasps", type=Path, default=None, help="a model report's grasps [the newest]")
+    parser.add_argument("--cache", type=Path, default=ROOT / "checkpoints" / "model_eval" / "measured")
     args = parser.parse_args()
 
     from cgen_tool.objects.library import library
 
-    specs = library("val")
     families: dict[str, list[str]] = {}
-    for spec in specs:
+    for spec in library("val"):
         families.setdefault(spec.name.split("/")[0], []).append(spec.name)
     order = [names[i] for i in range(max(map(len, families.values()))) for names in families.values() if i < len(names)]
     names = order[:args.objects]
-    rows: list[dict[str, float]] = []
+    grasps = args.grasps or newest_grasps()
     with cf.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(measure_object, n, args.per_object, str(args.grasps)) for n in names]
+        futures = [pool.submit(measure_object, n, str(grasps), str(args.cache), args.skip, args.per_object)
+                   for n in names]
+        objects = {}
         for name, future in zip(names, futures):
-            got = future.result()
-            rows += got
-            print(f"{name}: held in all six {np.mean([r['held'] == 6 for r in got]):.0%}", flush=True)
-    held = np.array([r["held"] for r in rows])
-    print(f"\n{len(rows)} grasps on {len(names)} objects: held in all six {np.mean(held == 6):.0%}, "
-          f"in >= 3 {np.mean(held >= 3):.0%}, along -y {np.mean([r['held down'] for r in rows]):.0%} "
-          f"(six-direction test {np.mean([r['t hold'] for r in rows]):.2f} s a grasp)")
-    print(f"{'measure':<16} {'AUC all six':>12} {'AUC >= 3':>10} {'Spearman':>9} {'ms a grasp':>11}")
-    for row in rows:   # the two best alone, combined by rank: does the wrench add to the drop test?
-        row["t drop + wrench 1"] = row["t drop -y 35"] + row["t wrench mu 1"]
-    combined = rankdata([r["drop -y 35"] for r in rows]) + rankdata([r["wrench mu 1"] for r in rows])
-    for row, value in zip(rows, combined):
-        row["drop + wrench 1"] = float(value)
-    for key in ("drop -y 35", "six 12", "six 24", "six 35", "wrench mu 0.5", "wrench mu 1", "wrench mu 3",
-                "drop + wrench 1", "digits", "opposition"):
-        scores = np.array([r[key] for r in rows])
-        timing = np.mean([r.get(f"t {key}", 0.0) for r in rows]) * 1000
-        rho = spearmanr(scores, held).correlation
-        print(f"{key:<16} {auc(scores, held == 6):>12.3f} {auc(scores, held >= 3):>10.3f} {rho:>9.3f} {timing:>11.1f}")
+            objects[name] = future.result()
+            print(f"{name}: {len(objects[name])} grasps", flush=True)
+
+    measures = {"six drops": lambda r: r["six drops cm"], "six drops + terms": lambda r: r["six drops cm"] + r["terms cm"]}
+    measures["stand-in"] = lambda r: r["stand-in 0"]
+    for weight in DOWN_WEIGHTS:
+        measures[f"stand-in, down x{weight:g} + terms"] = lambda r, w=weight: r[f"stand-in {w:g}"] + r["terms cm"]
+    every = [r for rows in objects.values() for r in rows]
+    print(f"\n{len(every)} grasps of {grasps.name} on {len(objects)} objects: held in all six "
+          f"{np.mean([r['six'] for r in every]):.0%}, along down {np.mean([r['down'] for r in every]):.0%}")
+    print(f"{'measure (cm, lower holds better)':<34} {'AUC all six: objects':>21} {'pooled':>7} "
+          f"{'AUC down: objects':>18} {'pooled':>7}")
+    for label, measure in measures.items():
+        cells = []
+        for verdict in ("six", "down"):
+            within = [auc(-np.array([measure(r) for r in rows]), np.array([r[verdict] for r in rows]))
+                      for rows in objects.values()]
+            pooled = auc(-np.array([measure(r) for r in every]), np.array([r[verdict] for r in every]))
+            within = [a for a in within if not np.isnan(a)]   # objects with grasps both held and not
+            mean = float(np.mean(within)) if within else float("nan")
+            cells.append(f"{mean:>{21 if verdict == 'six' else 18}.3f} {pooled:>7.3f}")
+        print(f"{label:<34} " + " ".join(cells))
+    print(f"CPU a grasp: six drops {np.mean([r['t six drops'] for r in every]):.2f} s, "
+          f"stand-in {np.mean([r['t stand-in'] for r in every]):.2f} s")
 
 
 if __name__ == "__main__":

@@ -17,9 +17,11 @@ Then ``--keep`` per object are chosen with the shipped greedy spread
 (:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`: the score before the two stages),
 that less a bonus for the contact wrenches' quality
 (:func:`cgen_tool.measure.metrics.wrench_quality`), the six drops' mean displacement, alone and
-with the same charge and bonus, the shipped two stages (that last score on the
+with the same charge and bonus, two stages (a second score on the
 :data:`~cgen_tool.generation.selection.SHORTLIST_PER_KEPT` times ``--keep`` best by the one before
-it, as :func:`~cgen_tool.generation.selection.keep_holding` chooses), and the full test itself
+it, as :func:`~cgen_tool.generation.selection.keep_holding` chooses): the six drops as before, and
+the shipped stand-in (the hold test with each part its convex hull,
+:func:`~cgen_tool.generation.selection.hull_hold_cm`), and the full test itself
 (an oracle: the best any ranking of these candidates could do). It prints, for each, the kept
 grasps' share held in all six directions, in at least three and along down, with thumb
 opposition, their penetration and pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
@@ -74,9 +76,20 @@ def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarr
     parts_done = time.perf_counter()
     drop.displacements(vertices, faces, GRAVITIES, STEPS, stop_above=physics.HOLD_LIMIT_CM, hand_parts=parts,
                        contact_erp=physics.HOLD_CONTACT_ERP)
+    stopped = time.perf_counter()
     return {"directions": held.directions_held, "down": float(held.held_down), "runs": runs,
             "runs_parts": runs_parts, "t_full": full - started, "t_six": short - full,
-            "t_parts": parts_done - short, "t_parts_stopped": time.perf_counter() - parts_done}
+            "t_parts": parts_done - short, "t_parts_stopped": stopped - parts_done,
+            **measure_stand_in(drop, hand, stopped)}
+
+
+def measure_stand_in(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray],
+                     started: float | None = None) -> dict:
+    """The selection's stand-in for the hold test (each part its convex hull): how far the
+    object moved along each direction (cm), and the seconds it took."""
+    started = time.perf_counter() if started is None else started
+    test = physics.hold_test(drop, *hand, stand_in=True)
+    return {"stand_in": test.displacement_cm, "t_stand_in": time.perf_counter() - started}
 
 
 def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tuple[list, list[dict]]:
@@ -90,14 +103,21 @@ def candidates_of(spec, work: Path, model, solver, count: int, hand_for) -> tupl
     else:
         grasps = stored[0]
     measured = path.with_suffix(".holds.json")   # the hold test's hand one body per part
-    if measured.exists():
-        return grasps, json.loads(measured.read_text())
     hands = [(hand_for(g.side).skin_grasp(g).vertices[0].numpy().astype(np.float64), hand_for(g.side).faces.numpy(),
               hand_for(g.side).part_labels.numpy()) for g in grasps]
-    with physics.DropTest(obj.vertices, obj.faces) as drop:
-        rows = forked_map(measure, hands, drop)
-    for row, (v, f, _) in zip(rows, hands):
-        row["penetration"] = metrics.penetration_volume(v, f, obj.vertices, obj.faces, voxel=selection.RANKING_VOXEL_M)
+    if measured.exists():
+        rows = json.loads(measured.read_text())
+        if all("stand_in" in row for row in rows):
+            return grasps, rows
+        with physics.DropTest(obj.vertices, obj.faces) as drop:   # stored before the stand-in
+            for row, added in zip(rows, forked_map(measure_stand_in, hands, drop)):
+                row.update(added)
+    else:
+        with physics.DropTest(obj.vertices, obj.faces) as drop:
+            rows = forked_map(measure, hands, drop)
+        for row, (v, f, _) in zip(rows, hands):
+            row["penetration"] = metrics.penetration_volume(v, f, obj.vertices, obj.faces,
+                                                            voxel=selection.RANKING_VOXEL_M)
     measured.write_text(json.dumps(rows))
     return grasps, rows
 
@@ -150,6 +170,9 @@ def main() -> None:
     def six(key: str, step: int) -> Callable[[dict], float]:
         return lambda r: float(np.mean([run[STEPS.index(step)] for run in r[key]]))
 
+    def stand_in(r: dict) -> float:
+        return selection.hull_hold_cm(physics.HoldTest(r["stand_in"]))
+
     def drop_y(r: dict) -> float:
         return r["runs"][0][STEPS.index(35)]
 
@@ -165,8 +188,8 @@ def main() -> None:
         **{f"six drops {n}": (six("runs", n), None) for n in STEPS},
         "six drops 35, per part": (six("runs_parts", 35), None),
         "six drops 35 + opposition - wrench": (charged(six("runs", 35)), None),
-        f"two stages, shortlist {selection.SHORTLIST_PER_KEPT:g} (shipped)": (charged(drop_y),
-                                                                           charged(six("runs", 35))),
+        "two stages, six drops 35 (before)": (charged(drop_y), charged(six("runs", 35))),
+        "two stages, stand-in (shipped)": (charged(drop_y), charged(stand_in)),
         "full test (oracle)": (lambda r: -float(r["directions"]), None),
     }
     every = [r for rows, _, _ in objects for r in rows]
@@ -196,7 +219,8 @@ def main() -> None:
     print(f"\n{len(every)} candidates: {np.mean(held == 6):.1%} held in all six; seconds a candidate: full test "
           f"{np.mean([r['t_full'] for r in every]):.2f}, six drops to 35 steps {np.mean([r['t_six'] for r in every]):.2f}, "
           f"per part {np.mean([r['t_parts'] for r in every]):.2f}, "
-          f"stopped at {physics.HOLD_LIMIT_CM:g} cm {np.mean([r['t_parts_stopped'] for r in every]):.2f}")
+          f"stopped at {physics.HOLD_LIMIT_CM:g} cm {np.mean([r['t_parts_stopped'] for r in every]):.2f}, "
+          f"the stand-in {np.mean([r['t_stand_in'] for r in every]):.2f}")
 
 
 if __name__ == "__main__":
