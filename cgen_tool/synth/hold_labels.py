@@ -6,11 +6,12 @@ hold in every direction, each grasp of a synthesis checkpoint
 (:mod:`cgen_tool.synth.checkpoint`) is labelled with six drops, what the selection's second
 stage ranked by before its stand-in of part hulls
 (:func:`cgen_tool.generation.selection.hull_hold_scores`): the object dropped for 35 steps into
-the hand as one static body along each of the six directions of the hold test. That costs about 0.6 s a grasp, where the full test (1 s per direction, a body per
-part) costs about 5 s: 2.6 h instead of 15 h for the 23k training grasps on 2 cores; its
-mean ranks candidates for the full test with an area under the ROC curve of 0.87
-(``bench/hold_selection.py``). Labels are written as append-only shards, as checkpoints
-are, so a run of hours resumes and spans sessions::
+the hand as one static body along each of the six directions of the hold test. That costs
+about 0.6 s a grasp, where the full test (1 s per direction, a body per part) costs about 5 s:
+2.6 h instead of 15 h for the 23k training grasps on 2 cores; its mean ranks candidates for
+the full test with an area under the ROC curve of 0.87 (``bench/hold_selection.py``). Labels
+are written as append-only shards, as checkpoints are, so a run of hours resumes and spans
+sessions::
 
     LABELS/part-0000.npz   names [n] str, counts [n] int64, drops_cm [sum(counts), 6] float32
 
