@@ -78,7 +78,11 @@ NO_OPPOSITION_CM = 3.0
 # five drops cost about 0.5 s a candidate, 0.77 s on pybullet's mug (its 20 grasps: the
 # selection 7.6-8.7 s -> 21.9-22.8 s, of 29-35 s -> 45-47 s end to end).
 WRENCH_BONUS_CM = 10.0
-SHORTLIST_PER_KEPT = 1.5
+# The hold test's stand-in ranks every candidate of the default request (3 solved a grasp kept):
+# with the shortlist of 1.5 it chose only which 10 of 30 to leave out, and on the eleven HELD_OUT
+# objects kept 44.1 % held in all six directions and 69.5 % along down, where the six drops had
+# kept 43.2 % and 67.7 %. At its 50 solver iterations all 60 cost what 30 did at 150.
+SHORTLIST_PER_KEPT = 3.0
 # How much more than each of the six directions the shortlist's stand-in weighs down (the
 # object's -y): along down is where a grasp is used. Measured on the grasps the model generated
 # for 26 validation objects (two of each family) and the full test's verdicts on them
@@ -223,11 +227,11 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
 
 
 def shortlist_length(keep: int, shortlist: float = SHORTLIST_PER_KEPT) -> int:
-    """How many candidates the six drops rank again when ``keep`` are kept: ``shortlist`` times
+    """How many candidates the stand-in ranks again when ``keep`` are kept: ``shortlist`` times
     as many, never fewer than are kept.
 
-    >>> shortlist_length(20), shortlist_length(1)
-    (30, 2)
+    >>> shortlist_length(20, 1.5), shortlist_length(1, 1.5), shortlist_length(20, 3.0)
+    (30, 2, 60)
     """
     return max(keep, round(shortlist * keep))
 

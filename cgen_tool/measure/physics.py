@@ -30,6 +30,7 @@ from cgen_tool.measure.metrics import M_TO_CM
 FAILED_SIMULATION_CM = 10.0
 GRAVITY = (0.0, -9.8, 0.0)   # m/s²: the scene frame is Y-up
 DROP_STEPS = 35              # the papers' horizon: 35 steps of 1/240 s, about 0.146 s
+SOLVER_ITERATIONS = 150      # the papers' constraint solver iterations a step
 # V-HACD as built into pybullet voxelises with at least 64 cells across the shortest side
 # of the bounding box, whatever its `resolution` (which can only raise the count): a 3 cm
 # thick torus took 10 s. The object is therefore decomposed with its bounding box
@@ -126,20 +127,21 @@ class DropTest:
     def displacements(self, hand_vertices: np.ndarray, hand_faces: np.ndarray,
                       gravities: Sequence[tuple[float, float, float]], steps: Sequence[int] = (DROP_STEPS,),
                       stop_above: float = float("inf"), hand_parts: np.ndarray | None = None,
-                      contact_erp: float | None = None, hulls: bool = False) -> list[list[float]]:
+                      contact_erp: float | None = None, hulls: bool = False,
+                      solver_iterations: int = SOLVER_ITERATIONS) -> list[list[float]]:
         """:meth:`displacement` under each of ``gravities`` in turn, the object dropped afresh
         each time into the one hand: the hand's collision mesh is built once for all of them.
         With ``hand_parts`` (``[Vh]`` a part index per hand vertex) each part is a static body
         of its own (:func:`static_hand`; with ``hulls``, its convex hull); without, the hand is
         one. ``contact_erp``: the share of a contact's penetration the engine corrects each step
-        (None: pybullet's default)."""
+        (None: pybullet's default); ``solver_iterations``: the engine's constraint solver's per step."""
         if self.decomposed is None:
             self.failure = self.failure or "the object has no volume to simulate"
             return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
         pybullet = _pybullet()
         client = pybullet.connect(pybullet.DIRECT)
         try:
-            pybullet.setPhysicsEngineParameter(numSolverIterations=150, fixedTimeStep=1.0 / 240.0,
+            pybullet.setPhysicsEngineParameter(numSolverIterations=solver_iterations, fixedTimeStep=1.0 / 240.0,
                                                physicsClientId=client)
             if contact_erp is not None:
                 pybullet.setPhysicsEngineParameter(contactERP=contact_erp, physicsClientId=client)
@@ -263,6 +265,12 @@ HOLD_LIMIT_CM = 2.0          # held: the object moved less than this
 # still pushes the box away (3.9 cm in 1 s, against 6.2 at the default).
 HOLD_CONTACT_ERP = 0.05
 HOLD_STEPS = 240             # over 1 s
+# The hold test's stand-in (``hold_test(..., stand_in=True)``) runs the constraint solver this
+# many iterations a step: on 312 generated grasps of 26 validation objects (bench/hold_predictor.py,
+# the selection's score with DOWN_WEIGHT 2) 50 tell those held in all six directions from the
+# others with a mean AUC within an object of 0.86 and those held along down 0.78, as 150 do
+# (0.84, 0.79), at 0.37 s of CPU a grasp against 0.65; 20 give 0.83 and 0.81 at 0.28 s.
+STAND_IN_SOLVER_ITERATIONS = 50
 _HOLD_CHECKS = tuple(range(24, HOLD_STEPS + 1, 24))   # every 0.1 s: a dropped object stops the run early
 # Gravity directions in the scene frame (Y-up): the object's own down first, then up, then sideways.
 HOLD_DIRECTIONS = {"-y": (0.0, -1.0, 0.0), "+y": (0.0, 1.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+x": (1.0, 0.0, 0.0),
@@ -303,9 +311,11 @@ def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
     per part and :data:`HOLD_CONTACT_ERP`) of one hand, or of several joined: ``hand_parts``
     ``[Vh]`` a part index per vertex (different hands' parts numbered apart), or None for one body.
     With ``stand_in`` each part is the convex hull of its vertices (:func:`static_hand`'s
-    ``hulls``): not the test, but one that predicts it at a fifteenth of the cost, cheaply enough
-    to rank candidates (:data:`cgen_tool.generation.selection.DOWN_WEIGHT` gives how well)."""
+    ``hulls``) and the engine iterates less (:data:`STAND_IN_SOLVER_ITERATIONS`): not the test,
+    but one that predicts it at a twenty-fifth of the cost, cheaply enough to rank candidates
+    (:data:`cgen_tool.generation.selection.DOWN_WEIGHT` gives how well)."""
     runs = drop.displacements(hand_vertices, hand_faces, [HOLD_GRAVITIES[name] for name in directions], _HOLD_CHECKS,
                               stop_above=HOLD_LIMIT_CM, hand_parts=hand_parts, contact_erp=HOLD_CONTACT_ERP,
-                              hulls=stand_in)
+                              hulls=stand_in,
+                              solver_iterations=STAND_IN_SOLVER_ITERATIONS if stand_in else SOLVER_ITERATIONS)
     return HoldTest({name: _moved(readings) for name, readings in zip(directions, runs)})
