@@ -76,18 +76,16 @@ def measure(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarr
     parts_done = time.perf_counter()
     drop.displacements(vertices, faces, GRAVITIES, STEPS, stop_above=physics.HOLD_LIMIT_CM, hand_parts=parts,
                        contact_erp=physics.HOLD_CONTACT_ERP)
-    stopped = time.perf_counter()
     return {"directions": held.directions_held, "down": float(held.held_down), "runs": runs,
             "runs_parts": runs_parts, "t_full": full - started, "t_six": short - full,
-            "t_parts": parts_done - short, "t_parts_stopped": stopped - parts_done,
-            **measure_stand_in(drop, hand, stopped)}
+            "t_parts": parts_done - short, "t_parts_stopped": time.perf_counter() - parts_done,
+            **measure_stand_in(drop, hand)}
 
 
-def measure_stand_in(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray],
-                     started: float | None = None) -> dict:
+def measure_stand_in(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict:
     """The selection's stand-in for the hold test (each part its convex hull): how far the
     object moved along each direction (cm), and the seconds it took."""
-    started = time.perf_counter() if started is None else started
+    started = time.perf_counter()
     test = physics.hold_test(drop, *hand, stand_in=True)
     return {"stand_in": test.displacement_cm, "t_stand_in": time.perf_counter() - started}
 
