@@ -4,8 +4,10 @@
 
 Runs what ``cgen-tool generate mug.obj -n 20 --preset balanced`` runs, through the
 library: load (object file, shipped model, hand and solver), sample maps (surface
-points and CVAE), solve (contact solver, every candidate), select (drop test and
-penetration of each candidate, :mod:`cgen_tool.generation.selection`), write (USD stage, meshes,
+points and CVAE), solve (contact solver, every candidate), select (the hold test's stand-in and
+the contact terms of each candidate, the -y drop of the kept ones,
+:mod:`cgen_tool.generation.selection`; a second round of candidates, where one is needed, adds to
+the solve and select), write (USD stage, meshes,
 parameters, previews). The object is the bundled mug the demo generates on, written once as an
 OBJ so that loading goes through the same reader as a user's asset. The first run is
 cold, like a fresh CLI process; a 1-grasp run after it is the reference. Prints wall
@@ -30,6 +32,7 @@ import torch
 import trimesh
 
 from cgen_tool.generation import pipeline as generation
+from cgen_tool.generation import selection
 from cgen_tool.objects.loading import load_object
 from cgen_tool.generation.pipeline import GenerateRequest, Generator
 from cgen_tool.objects.library import build_object, library
@@ -38,6 +41,8 @@ from cgen_tool.results.folder import ExportOptions, write_object_results
 
 TARGET_S = 30.0
 STAGES = ("load", "sample maps", "solve", "select", "write")
+# What the selection measures, round by round (CandidatePool) and of the kept grasps: its time.
+SELECTION_MEASURES = ("contact_scores", "stand_in_tests", "drop_scores", "score_grasp_types")
 
 
 def peak_rss_mib() -> float:
@@ -66,6 +71,7 @@ class Run:
     wall: dict[str, float] = field(default_factory=dict)
     cpu: dict[str, float] = field(default_factory=dict)
     peak_mib: dict[str, float] = field(default_factory=dict)
+    solved: list[int] = field(default_factory=list)   # candidates solved, per round
 
     def add(self, stage: str, start: tuple[float, float], end: tuple[float, float]) -> None:
         self.wall[stage] = self.wall.get(stage, 0.0) + end[0] - start[0]
@@ -82,8 +88,8 @@ class Run:
 
 
 def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: float) -> Run:
-    """One `generate` run, timed per stage; the solve and the selection are wrapped so that
-    sampling, solving and selecting, all inside one :class:`Generator` call, are told apart
+    """One `generate` run, timed per stage; the solve and the selection's measures are wrapped so
+    that sampling, solving and selecting, all inside one :class:`Generator` call, are told apart
     without copying it."""
     run = Run()
     t = clock()
@@ -92,31 +98,39 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
     loaded_at = clock()
     run.add("load", t, loaded_at)
 
-    solve_split, keep_holding = generation.solve_split, generation.keep_holding
+    solve_split = generation.solve_split
+    measures = {name: getattr(selection, name) for name in SELECTION_MEASURES}
 
     def timed_solve(*args, **kwargs):
         """Everything before the first solve is sampling; solves of left and right add up."""
         begin = clock()
         if "sample maps" not in run.wall:
             run.add("sample maps", loaded_at, begin)
+        run.solved.append(len(args[1]))   # (solver, maps, ...)
         try:
             return solve_split(*args, **kwargs)
         finally:
             run.add("solve", begin, clock())
 
-    def timed_select(*args, **kwargs):
-        begin = clock()
-        try:
-            return keep_holding(*args, **kwargs)
-        finally:
-            run.add("select", begin, clock())
+    def timed(measure):
+        def select(*args, **kwargs):
+            begin = clock()
+            try:
+                return measure(*args, **kwargs)
+            finally:
+                run.add("select", begin, clock())
+        return select
 
-    generation.solve_split, generation.keep_holding = timed_solve, timed_select
+    generation.solve_split = timed_solve
+    for name, measure in measures.items():
+        setattr(selection, name, timed(measure))
     request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
     try:
         grasps = generate(loaded.mesh, request)
     finally:
-        generation.solve_split, generation.keep_holding = solve_split, keep_holding
+        generation.solve_split = solve_split
+        for name, measure in measures.items():
+            setattr(selection, name, measure)
     t = clock()
     write_object_results(out_dir, asset.stem, loaded.mesh, grasps, generate.hand_for, ExportOptions())
     run.add("write", t, clock())
@@ -158,6 +172,8 @@ def main() -> None:
         print(f"{stage:<12} {big.wall[stage]:16.2f} s {big.cpu[stage]:7.2f} s {one.wall[stage]:14.2f} s "
               f"{one.cpu[stage]:7.2f} s {big.peak_mib[stage]:6.0f} MiB")
     print(f"{'total':<12} {big.total:16.2f} s {big.total_cpu:7.2f} s {one.total:14.2f} s {one.total_cpu:7.2f} s")
+    print(f"candidates solved: {' + '.join(map(str, big.solved))} for {args.samples} grasps "
+          f"({len(big.solved)} round{'s' if len(big.solved) > 1 else ''})")
     print(f"{args.samples} grasps / {TARGET_S:.0f} s target = {big.total / TARGET_S:.2f} "
           f"(with imports {(big.total + imports) / TARGET_S:.2f})")
     print(f"per grasp {big.total / args.samples:.2f} s = {big.total / args.samples / one.total:.2f} x one grasp "

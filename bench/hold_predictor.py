@@ -66,7 +66,7 @@ def measure_object(name: str, grasps_dir: str, cache: str, skip: int, per_object
     from cgen_tool.evaluation import report as evaluation
     from cgen_tool.generation import selection
     from cgen_tool.hand.model import HandModel
-    from cgen_tool.measure import metrics, physics
+    from cgen_tool.measure import physics
     from cgen_tool.objects.library import build_object, library
     from cgen_tool.synth.store import file_name, read_grasp_arrays
 
@@ -76,8 +76,8 @@ def measure_object(name: str, grasps_dir: str, cache: str, skip: int, per_object
     stored = Path(cache) / f"{evaluation._result_key(evaluation._measuring_digest(), obj, grasps, True, True)}.npz"
     verdicts = dict(np.load(stored)) if stored.exists() else None
     hand = HandModel.builtin("right")
+    hand_for = {"right": hand}.get
     faces, labels = hand.faces.numpy(), hand.part_labels.numpy()
-    centre, reach = metrics.wrench_frame(obj.vertices)
     gravities = list(physics.HOLD_GRAVITIES.values())   # -y first
     rows = []
     with physics.DropTest(obj.vertices, obj.faces) as drop:
@@ -98,15 +98,8 @@ def measure_object(name: str, grasps_dir: str, cache: str, skip: int, per_object
             row["t stand-in"] = time.process_time() - start
             for weight in DOWN_WEIGHTS:
                 row[f"stand-in {weight:g}"] = selection.hull_hold_cm(stand_in, weight)
-            try:
-                volume = metrics.penetration_volume(verts, faces, obj.vertices, obj.faces, voxel=selection.RANKING_VOXEL_M)
-            except ValueError:
-                volume = 0.0
-            contacts = metrics.digit_contacts(verts, labels, obj.vertices, obj.faces)
-            kind = metrics.grasp_type(verts, labels, posed.keypoints[0].numpy(), obj.vertices, obj.faces, contacts)
-            row["terms cm"] = (selection.PENETRATION_WEIGHT_CM * volume
-                               + selection.NO_OPPOSITION_CM * (1.0 - float(kind.thumb_opposition))
-                               - selection.WRENCH_BONUS_CM * metrics.wrench_quality(contacts, centre, reach))
+            selection.contact_scores(obj, [grasps[k]], [posed], hand_for, processes=1)
+            row["terms cm"] = float(selection.weighed_hold([grasps[k]], drop_cm=[0.0])[0])
             rows.append(row)
     return rows
 

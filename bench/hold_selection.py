@@ -17,11 +17,11 @@ Then ``--keep`` per object are chosen with the shipped greedy spread
 (:data:`~cgen_tool.generation.selection.NO_OPPOSITION_CM`: the score before the two stages),
 that less a bonus for the contact wrenches' quality
 (:func:`cgen_tool.measure.metrics.wrench_quality`), the six drops' mean displacement, alone and
-with the same charge and bonus, two stages (a second score on the
-:data:`~cgen_tool.generation.selection.SHORTLIST_PER_KEPT` times ``--keep`` best by the one before
-it, as :func:`~cgen_tool.generation.selection.keep_holding` chooses): the six drops as before, and
-the shipped stand-in (the hold test with each part its convex hull,
-:func:`~cgen_tool.generation.selection.hull_hold_cm`), and the full test itself
+with the same charge and bonus, two stages (the six drops on the :data:`SHORTLIST_PER_KEPT` times
+``--keep`` best by the -y drop: the selection before the stand-in), the shipped stand-in on every
+candidate (the hold test with each part its convex hull,
+:func:`~cgen_tool.generation.selection.hull_hold_cm`, as
+:func:`~cgen_tool.generation.selection.keep_holding` chooses), and the full test itself
 (an oracle: the best any ranking of these candidates could do). It prints, for each, the kept
 grasps' share held in all six directions, in at least three and along down, with thumb
 opposition, their penetration and pooled entropy (the mean over :data:`ENTROPY_SEEDS` K-means seeds: one seed's moves by 0.05
@@ -55,6 +55,9 @@ from cgen_tool.synth import store as dataset
 ROOT = Path(__file__).resolve().parents[1]
 GRAVITIES = list(physics.HOLD_GRAVITIES.values())   # -y first
 STEPS = (12, 24, 35)
+# The two-stage selection before the stand-in: the best 1.5 times as many as were kept by the -y
+# drop ranked again by the six drops.
+SHORTLIST_PER_KEPT = 1.5
 ENTROPY_SEEDS = 12
 # Objects no weight of the selection was chosen on: pybullet's duck and one object of each of
 # ten families other than its first (the first ones are the default set).
@@ -187,7 +190,7 @@ def main() -> None:
         "six drops 35, per part": (six("runs_parts", 35), None),
         "six drops 35 + opposition - wrench": (charged(six("runs", 35)), None),
         "two stages, six drops 35 (before)": (charged(drop_y), charged(six("runs", 35))),
-        "two stages, stand-in (shipped)": (charged(drop_y), charged(stand_in)),
+        "stand-in, every candidate (shipped)": (charged(stand_in), None),
         "full test (oracle)": (lambda r: -float(r["directions"]), None),
     }
     every = [r for rows, _, _ in objects for r in rows]
@@ -200,7 +203,7 @@ def main() -> None:
         for rows, features, keypoints in objects:
             order = np.argsort([score(r) for r in rows], kind="stable")
             if again is not None:   # as keep_holding: the shortlist ranked again
-                order = order[:selection.shortlist_length(args.keep)]
+                order = order[:round(SHORTLIST_PER_KEPT * args.keep)]
             final = again or drop
             ranked = [final(rows[i]) + selection.PENETRATION_WEIGHT_CM * rows[i]["penetration"] for i in order]
             chosen = order[selection.spread_choice(np.array(ranked), features[order], args.keep,

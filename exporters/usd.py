@@ -105,10 +105,8 @@ def _matrices4(rotations: np.ndarray, translations: np.ndarray) -> Vt.Matrix4dAr
     return Vt.Matrix4dArray.FromNumpy(matrices)
 
 
-def _quatf(rotations: np.ndarray) -> Vt.QuatfArray:
-    """Column-vector rotations ``[N, 3, 3]`` as quaternions, what SkelAnimation holds, to
-    ``ROTATION_DECIMALS`` (a micro-radian)."""
-    quats = np.round(quaternions(rotations), ROTATION_DECIMALS)
+def _quatf(quats: np.ndarray) -> Vt.QuatfArray:
+    """Unit quaternions ``[N, 4]`` (w, x, y, z) as what SkelAnimation holds."""
     return Vt.QuatfArray([Gf.Quatf(float(q[0]), Gf.Vec3f(*map(float, q[1:]))) for q in quats])
 
 
@@ -306,11 +304,12 @@ def _author_motion(prims: HandPrims, hand: HandModel, sample: HandSample, settin
     translations = np.repeat(sample.rig.offsets[None, :NUM_JOINTS] / settings.meters_per_unit, len(sample.frames), 0)
     translations[:, 0] = settings.positions(sample.roots)
     translations = settings.rounded(translations)
+    quats = np.round(quaternions(rotations), ROTATION_DECIMALS)   # every frame at once; to a micro-radian
     translations_attr = prims.animation.CreateTranslationsAttr()
     rotations_attr = prims.animation.CreateRotationsAttr()
     for k, frame in enumerate(sample.frames):
         translations_attr.Set(_vec3f(translations[k]), float(frame))
-        rotations_attr.Set(_quatf(rotations[k]), float(frame))
+        rotations_attr.Set(_quatf(quats[k]), float(frame))
     prims.root.CreateExtentAttr(_extent(settings.positions(sample_vertices(sample, hand).reshape(-1, 3))))
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from types import SimpleNamespace
 
 import numpy as np
@@ -36,7 +35,9 @@ def hand_centred_at(hands, centre) -> Grasp:
 class FakeDrop:
     """Displacement along gravity = |mean coordinate of the hand along gravity's axis| in cm
     (the -y drop: |mean y|), 0 along z, where the hands stand off out of the box's way: a
-    stand-in with known answers."""
+    stand-in with known answers. The hold test's stand-in reads it through the six directions:
+    a hand at (0, y, z) moves the object y cm along ±y, none along ±x and ±z, so its score
+    (:func:`selection.hull_hold_cm`) is 2 y / 6 + DOWN_WEIGHT y below the 2 cm cap."""
 
     def __init__(self, vertices, faces):
         pass
@@ -58,12 +59,14 @@ class FakeDrop:
 def test_the_best_holding_grasps_are_kept_in_their_order(monkeypatch, hands):
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     far = 0.5   # metres along z: no overlap with the box
-    grasps = [hand_centred_at(hands, [0.0, y, far]) for y in (0.10, 0.01, 0.05, 0.02)]   # 10, 1, 5, 2 cm
+    grasps = [hand_centred_at(hands, [0.0, y, far]) for y in (0.019, 0.001, 0.010, 0.005)]   # 1.9, 0.1, 1, 0.5 cm
     kept = selection.keep_holding(box(), grasps, 2, hands.get, spread_weight=0.0)
     assert kept == [grasps[1], grasps[3]]
-    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [10, 1, 5, 2], atol=1e-4)
+    # only the kept are dropped as the papers drop them; every candidate is measured and typed
+    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in kept], [0.1, 0.5], atol=1e-4)
+    assert ["sim_displacement_cm" in g.scores for g in grasps] == [False, True, False, True]
     assert [g.scores["penetration_volume_cm3"] for g in grasps] == [0.0] * 4   # far from the box
-    assert [g.scores["thumb_opposition"] for g in grasps] == [0.0] * 4         # every candidate typed, none touches
+    assert [g.scores["thumb_opposition"] for g in grasps] == [0.0] * 4         # none touches
     assert selection.keep_holding(box(), grasps, 5, hands.get) == grasps              # nothing to choose
 
 
@@ -79,10 +82,11 @@ def test_the_drop_tests_in_forked_workers_give_each_hand_its_own_answer(monkeypa
 def test_holding_by_penetrating_loses_to_holding_less(monkeypatch, hands):
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     through = hand_centred_at(hands, [0.0, 0.0, 0.0])       # "holds" perfectly, through the box
-    beside = hand_centred_at(hands, [0.0, 0.01, 0.5])       # moves 1 cm, touches nothing
+    beside = hand_centred_at(hands, [0.0, 0.005, 0.5])      # moves 0.5 cm, touches nothing
     kept = selection.keep_holding(box(), [through, beside], 1, hands.get, spread_weight=0.0)
     volume = through.scores["penetration_volume_cm3"]
-    assert 1.0 / selection.PENETRATION_WEIGHT_CM < volume < 64.0     # more than 1 cm's worth, less than the box
+    beside_cm = 2 * 0.5 / 6 + selection.DOWN_WEIGHT * 0.5
+    assert beside_cm / selection.PENETRATION_WEIGHT_CM < volume < 64.0   # worth more than the drop, less than the box
     assert kept == [beside]
 
 
@@ -105,26 +109,43 @@ def test_a_hand_whose_thumb_opposes_no_finger_pays_and_contacts_that_resist_ever
     assert scores[1] < scores[0]
 
 
-def test_the_shortlist_is_ranked_again_by_the_hold_tests_stand_in(monkeypatch, hands):
+def test_candidates_are_ranked_by_the_hold_tests_stand_in_over_six_directions(monkeypatch, hands):
     """The fake moves a hand by its mean coordinate along gravity's axis. The stand-in's score is
     the mean over six directions, each capped at the 2 cm hold limit, plus DOWN_WEIGHT times the
     capped -y: ``down_only`` drops least along -y (1 cm) but 8 cm sideways, which counts as 2, so
     it scores 1.0 + 2 x 1.0 = 3.0; ``level`` (1.05 cm along y, 1 along x) scores 0.68 + 2.1 =
-    2.78 and wins once the shortlist holds both; ``falls`` (3 cm along y) is never chosen."""
+    2.78 and is kept; ``falls`` (3 cm along y) scores 0.67 + 4."""
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
     monkeypatch.setattr(selection, "DOWN_WEIGHT", 2.0)
     down_only = hand_centred_at(hands, [0.08, 0.01, 0.5])
     level = hand_centred_at(hands, [0.01, 0.0105, 0.5])
     falls = hand_centred_at(hands, [0.0, 0.03, 0.5])
     grasps = [down_only, level, falls]
-    pick = functools.partial(selection.keep_holding, box(), grasps, 1, hands.get, spread_weight=0.0)
-    assert pick(shortlist=1.0)[0] is down_only        # the first stage alone: the -y drop
-    assert pick(shortlist=2.0)[0] is level            # the two best by -y, then the stand-in
-    assert pick(shortlist=3.0)[0] is level
-    np.testing.assert_allclose([g.scores["sim_displacement_cm"] for g in grasps], [1, 1.05, 3], atol=1e-4)
+    assert selection.keep_holding(box(), grasps, 1, hands.get, spread_weight=0.0) == [level]
+    np.testing.assert_allclose(level.scores["sim_displacement_cm"], 1.05, atol=1e-4)   # the -y drop, reported
     posed = [hands[g.side].skin_grasp(g) for g in grasps]
     np.testing.assert_allclose(selection.hull_hold_scores(box(), grasps, posed, hands.get, processes=1),
                                np.array([3.0, 4.1 / 6 + 2.1, 4 / 6 + 4.0]) + selection.NO_OPPOSITION_CM, atol=1e-3)
+
+
+def test_a_pool_grows_by_rounds_and_measures_each_candidate_once(monkeypatch, hands):
+    """Rounds add candidates; the stand-in runs on each once; the choice is over all of them."""
+    monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
+    tested, real = [], selection.stand_in_tests
+
+    def counted(obj, grasps, *args, **kwargs):
+        tested.append(len(grasps))
+        return real(obj, grasps, *args, **kwargs)
+
+    monkeypatch.setattr(selection, "stand_in_tests", counted)
+    pool = selection.CandidatePool(box(), hands.get, processes=1)
+    first = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.03, 0.005)]      # falls (3 cm), holds
+    pool.add(first)
+    assert pool.holding_down() == 1
+    later = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.001, 0.025)]     # holds best, falls
+    pool.add(later)
+    assert pool.holding_down() == 2 and tested == [2, 2]
+    assert pool.keep(2, spread_weight=0.0) == [first[1], later[0]] and tested == [2, 2]
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

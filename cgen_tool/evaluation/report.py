@@ -415,9 +415,9 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
     for label, key in rows:
         if key not in o:
             continue
-        cells = [f"{o[key]:.2f}"]
-        if reference:
-            cells.append(f"{reference['overall'].get(key, float('nan')):.2f}")
+        cells = [_cell(o[key])]
+        if reference:   # a figure the reference was not measured for reads "-"
+            cells.append(_cell(reference["overall"].get(key, float("nan"))))
         cells.append(f"{PAPER[key]:.2f}" if key in PAPER else "-")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     short = {"penetration_volume": "pen. cm³", "contact": "contact", "contact_2mm": "contact 2 mm",
@@ -427,5 +427,10 @@ def markdown_table(summary: dict[str, dict[str, float]], reference: dict[str, di
     lines += ["", "| object | " + " | ".join(short[k] for k in keys) + " |", "|---|" + "---:|" * len(keys)]
     for name, row in summary.items():
         if name != "overall":
-            lines.append(f"| {name} | " + " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in keys) + " |")
+            lines.append(f"| {name} | " + " | ".join(_cell(row.get(k, float("nan"))) for k in keys) + " |")
     return lines
+
+
+def _cell(value: float) -> str:
+    """A table figure to two decimals; one not measured (NaN) reads "-"."""
+    return "-" if np.isnan(value) else f"{value:.2f}"

@@ -33,7 +33,7 @@ from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
-from cgen_tool.generation.selection import holds_region, keep_holding, rescore, score_holds, spread_choice
+from cgen_tool.generation.selection import CandidatePool, holds_region, rescore, score_holds, spread_choice
 from cgen_tool.measure.metrics import M_TO_CM
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
@@ -53,7 +53,15 @@ PAIR_OVERSAMPLE = 3
 # a cm apart. On the 14 held-out objects of bench/two_hands.py, three candidate sets, it raised the
 # kept pairs' cluster size by 1.2, 2.0 and 1.0 cm; their entropy moved by +0.006, -0.005 and -0.028.
 MAP_SPREAD_WEIGHT_PER_CM = 0.02
-REGION_ROUNDS = 3          # rounds of fresh samples at most, until enough grasps hold the region
+# Rounds of fresh candidates at most: while fewer than are kept hold the object along down (by the
+# hold test's stand-in) or, with a region, hold it by the region, ``generate`` samples and solves
+# as many again. On the eleven HELD_OUT objects of bench/hold_selection.py (20 grasps, 60
+# candidates a round), three rounds against one: held in all six directions 51.8 % against 45.0 %,
+# along down 80.5 % against 70.9 %, in at least three 85.0 % against 75.9 %, penetration 0.39
+# against 0.35 cm³, pooled entropy 2.85 against 2.87. Four objects needed three rounds (a box, a
+# ball and a puck about 10 cm across: along down 30-40 % -> 55 %), two needed two (a cone:
+# 60 % -> 90 %), five one; 139 s of CPU an object against about 75.
+ROUNDS = 3
 # Below this largest side two hands do not fit on an object side by side (two palms are 17 cm).
 MIN_TWO_HAND_SIZE_M = 0.15
 
@@ -144,8 +152,9 @@ def solve_split(solver: ContactSolver, maps: list[ContactMaps], side: str, prese
 
 
 def generation_steps(request: GenerateRequest) -> int:
-    """How many times :func:`generate_grasps` calls its ``on_step`` without a region: sampling,
-    then solving and choosing for each side (a region may add rounds of sampling and solving)."""
+    """How many times :func:`generate_grasps` calls its ``on_step`` in one round: sampling, then
+    solving and choosing for each side (candidates that hold too seldom, or a region, may add
+    rounds of sampling and solving: :data:`ROUNDS`)."""
     return 1 + 2 * (2 if request.side == "either" else 1) + request.hold_test   # (two: sampling, solving, choosing)
 
 
@@ -187,17 +196,17 @@ def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSol
     solver_preset = load_solver_preset(request.preset)
     if request.object_depth_m is not None:
         solver_preset = dataclasses.replace(solver_preset, object_depth_m=request.object_depth_m)
-    solved: dict[str, list[Grasp]] = {side: [] for side in set(sides)}
-    # Without a region, one round. With one, rounds of fresh samples until every side has as
-    # many grasps holding the region as it keeps, at most REGION_ROUNDS.
-    for attempt in range(1 if region is None else REGION_ROUNDS):
+    pools = {side: CandidatePool(obj, hand_for) for side in sorted(set(sides))}
+    # One round when every candidate is kept; otherwise rounds of fresh samples until every side
+    # has as many candidates holding along down (and the region) as it keeps, at most ROUNDS.
+    for attempt in range(1 if n == request.samples else ROUNDS):
         seed = request.seed + attempt
         on_step("sampling contact maps")
         if region is None:
             maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, seed, request.lock)
         else:
             maps = maps_in_region(model, obj, local, normals, points, region, n, request, seed)
-        for side in solved:
+        for side, pool in pools.items():
             chosen = [m for m, s in zip(maps, sides) if s == side]
             on_step(f"solving {len(chosen)} {side} hands")
             fresh = solve_split(solver, chosen, side, solver_preset, seed, object_sdf)
@@ -206,17 +215,17 @@ def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSol
                 g.maps.points = g.maps.points + centre
             if region is not None:
                 fresh = [g for g in fresh if holds_region(obj, g, hand_for(side), region)]
-            solved[side] += fresh
-        if all(len(solved[side]) >= wanted.count(side) for side in solved):
+            pool.add(fresh)
+        if n == request.samples or all(pool.holding_down() >= wanted.count(side) for side, pool in pools.items()):
             break
     kept: dict[str, Iterator[Grasp]] = {}
-    for side, candidates in solved.items():
-        if not candidates and region is not None:
+    for side, pool in pools.items():
+        if not pool.grasps and region is not None:
             raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
                             f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
                             f"raise --candidates")
         on_step(f"choosing the {side} grasps that hold best")
-        kept[side] = iter(keep_holding(obj, candidates, wanted.count(side), hand_for))
+        kept[side] = iter(pool.keep(wanted.count(side)))
     in_order = (next(kept[side], None) for side in wanted)   # 'either': right and left alternate again
     return [g for g in in_order if g is not None]
 

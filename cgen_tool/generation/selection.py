@@ -8,20 +8,19 @@ asked for and keeps those that best hold the object in the evaluation's drop tes
 (:class:`cgen_tool.measure.physics.DropTest`, gravity -y), weighed against how much of the hand
 the object sinks into (holding by penetrating is not holding).
 
-A -y drop cannot tell a hand that holds from every side from one the object rests in, so the
-score works in two stages. Every candidate is dropped along -y (the papers' test, reported as
-``sim_displacement_cm``) and charged for what its contacts say: :data:`NO_OPPOSITION_CM` where the
+A -y drop cannot tell a hand that holds from every side from one the object rests in, so every
+candidate goes through a stand-in for the hold test itself: the six-direction test with each
+hand part its convex hull, which Bullet steps some twenty-five times faster than the test's
+triangle meshes. How far the object moved, capped at the hold limit and weighed more along down
+(:func:`hull_hold_cm`), is charged for what the contacts say: :data:`NO_OPPOSITION_CM` where the
 thumb opposes no finger (:class:`~cgen_tool.measure.metrics.GraspType`; a palm under the object
-or a hand beside it is rarely what a person would do, even where the drop lets it pass), less
-:data:`WRENCH_BONUS_CM` a unit of the contact wrenches' quality
-(:func:`~cgen_tool.measure.metrics.wrench_quality`: how well the contacts resist pushes and twists
-every way). The :data:`SHORTLIST_PER_KEPT` times as many as are kept that score best then go
-through a stand-in for the hold test itself, the six-direction test with each hand part its
-convex hull, which Bullet steps some fifteen times faster than the test's triangle meshes; how
-far the object moved, capped at the hold limit, replaces the -y drop (:func:`hull_hold_scores`):
-a static hand holds every way only what it pinches or cages from all sides (docs/architecture.md,
-the hold test). The figures are in the constants' comments (``bench/hold_selection.py``,
-``bench/hold_predictor.py``).
+or a hand beside it is rarely what a person would do), less :data:`WRENCH_BONUS_CM` a unit of the
+contact wrenches' quality (:func:`~cgen_tool.measure.metrics.wrench_quality`: how well the
+contacts resist pushes and twists every way). A static hand holds every way only what it pinches
+or cages from all sides (docs/architecture.md, the hold test). The candidates come in rounds, in
+a :class:`CandidatePool`: ``generate`` solves more while too few hold along down. Only the kept
+grasps are dropped along -y as the papers drop them (reported as ``sim_displacement_cm``). The
+figures are in the constants' comments (``bench/hold_selection.py``, ``bench/hold_predictor.py``).
 
 Ranking by hold alone keeps the hands that hold alike: many candidates are near copies
 of one safe grasp. So the choice is greedy instead (maximal marginal relevance): the
@@ -34,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -78,12 +78,7 @@ NO_OPPOSITION_CM = 3.0
 # five drops cost about 0.5 s a candidate, 0.77 s on pybullet's mug (its 20 grasps: the
 # selection 7.6-8.7 s -> 21.9-22.8 s, of 29-35 s -> 45-47 s end to end).
 WRENCH_BONUS_CM = 10.0
-# The hold test's stand-in ranks every candidate of the default request (3 solved a grasp kept):
-# with the shortlist of 1.5 it chose only which 10 of 30 to leave out, and on the eleven HELD_OUT
-# objects kept 44.1 % held in all six directions and 69.5 % along down, where the six drops had
-# kept 43.2 % and 67.7 %. At its 50 solver iterations all 60 cost what 30 did at 150.
-SHORTLIST_PER_KEPT = 3.0
-# How much more than each of the six directions the shortlist's stand-in weighs down (the
+# How much more than each of the six directions the stand-in weighs down (the
 # object's -y): along down is where a grasp is used. Measured on the grasps the model generated
 # for 26 validation objects (two of each family) and the full test's verdicts on them
 # (bench/hold_predictor.py; AUC: the area under the ROC curve, the mean within an object, then
@@ -93,7 +88,8 @@ SHORTLIST_PER_KEPT = 3.0
 # 35-step drops of the one-body hand it replaces give 0.67 (0.83). With the charges and bonus
 # above in the score, along down: 0.81 (0.85) at this weight, 0.80 at 1, 0.75 at 0, against
 # 0.65 (0.82) for the six drops; all six 0.85 (0.86), 0.85, 0.83, against 0.68 (0.84). It costs
-# 0.6 s of CPU a candidate, the six drops 1.1 s, the test itself some 10 s.
+# 0.6 s of CPU a candidate at 50 solver iterations (0.4 s at 20: physics.STAND_IN_SOLVER_ITERATIONS),
+# the six drops 1.1 s, the test itself some 10 s.
 DOWN_WEIGHT = 2.0
 # cm of hold score one cm of spread is worth (distance to the nearest kept hand, 63-d
 # canonical keypoints). On one object of each validation family, 20 kept of 60: 0 (hold
@@ -118,20 +114,36 @@ NOT_TOUCHING_CM = 5.0
 
 def hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                 processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
-    """``[K]`` first-stage hold score per grasp (:func:`weighed_hold`), given each one ``posed``
-    (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
-    ``sim_displacement_cm``, ``penetration_volume_cm3``, ``wrench_quality`` and its grasp type
-    scores. An open mesh has no inside: the drop test and the contacts alone rank. Each candidate
-    is measured in one of ``processes`` forked workers (default: as many as torch has threads),
-    since pybullet holds the interpreter while it steps (:func:`forking.forked_map`). ``drop``:
-    the object's drop test, when the caller has it (else decomposed here)."""
-    with _drop_test(obj, drop) as test:   # workers inherit the decomposed object
-        measured = forked_map(_measured, _hand_arrays(grasps, posed, hand_for),
-                              (test, obj, metrics.wrench_frame(obj.vertices)), processes)
-    for grasp, (moved_cm, volume, quality, kind) in zip(grasps, measured):
-        grasp.scores.update(sim_displacement_cm=float(moved_cm), penetration_volume_cm3=float(volume),
-                            wrench_quality=float(quality), **_type_scores(kind))
+    """``[K]`` hold score per grasp by the papers' -y drop (:func:`weighed_hold`), given each one
+    ``posed`` (:meth:`~cgen_tool.hand.model.HandModel.skin_grasp`), lower is better; each grasp gets
+    ``sim_displacement_cm`` and the scores of :func:`contact_scores`. ``drop``: the object's drop
+    test, when the caller has it (else decomposed here)."""
+    contact_scores(obj, grasps, posed, hand_for, processes)
+    drop_scores(obj, grasps, posed, hand_for, processes, drop)
     return weighed_hold(grasps)
+
+
+def contact_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                   processes: int | None = None) -> None:
+    """Each grasp's ``penetration_volume_cm3``, ``wrench_quality`` and grasp type scores, the terms
+    :func:`weighed_hold` adds to a drop. An open mesh has no inside: its penetration reads 0.
+    Each candidate is measured in one of ``processes`` forked workers (default: as many as torch
+    has threads), since pybullet holds the interpreter while it steps (:func:`forking.forked_map`)."""
+    measured = forked_map(_contact_measures, _hand_arrays(grasps, posed, hand_for),
+                          (obj, metrics.wrench_frame(obj.vertices)), processes)
+    for grasp, (volume, quality, kind) in zip(grasps, measured):
+        grasp.scores.update(penetration_volume_cm3=float(volume), wrench_quality=float(quality), **_type_scores(kind))
+
+
+def drop_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                processes: int | None = None, drop: physics.DropTest | None = None) -> None:
+    """Each grasp's ``sim_displacement_cm``: the papers' drop test (-y, 35 steps, the hand one
+    static body), in forked workers as :func:`contact_scores`."""
+    hands = [(v, f) for v, f, _, _ in _hand_arrays(grasps, posed, hand_for)]
+    with _drop_test(obj, drop) as test:   # workers inherit the decomposed object
+        moved = forked_map(_dropped, hands, test, processes)
+    for grasp, cm in zip(grasps, moved):
+        grasp.scores["sim_displacement_cm"] = float(cm)
 
 
 def _drop_test(obj: ObjectMesh, drop: physics.DropTest | None) -> contextlib.AbstractContextManager:
@@ -146,33 +158,43 @@ def _hand_arrays(grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[
              hand_for(g.side).part_labels.numpy(), p.keypoints[0].numpy()) for g, p in zip(grasps, posed)]
 
 
-def _measured(shared: tuple[physics.DropTest, ObjectMesh, tuple[np.ndarray, float]],
-              hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float, float, metrics.GraspType]:
-    """(drop-test displacement in cm, penetration volume in cm³, contact wrench quality, grasp
-    type) of one candidate ``(vertices, faces, part labels, keypoints)`` on the ``(drop test,
-    object, its wrench frame)`` it is measured on."""
-    drop, obj, (centre, reach) = shared
+def _contact_measures(shared: tuple[ObjectMesh, tuple[np.ndarray, float]],
+                      hand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+                      ) -> tuple[float, float, metrics.GraspType]:
+    """(penetration volume in cm³, contact wrench quality, grasp type) of one candidate
+    ``(vertices, faces, part labels, keypoints)`` on the ``(object, its wrench frame)``."""
+    obj, (centre, reach) = shared
     vertices, faces, labels, keypoints = hand
-    moved = drop.displacement(vertices, faces, (physics.DROP_STEPS,), physics.GRAVITY)[0]
     try:
         volume = metrics.penetration_volume(vertices, faces, obj.vertices, obj.faces, voxel=RANKING_VOXEL_M)
     except ValueError:   # an open object mesh: no inside
         volume = 0.0
     contacts = metrics.digit_contacts(vertices, labels, obj.vertices, obj.faces)
     quality = metrics.wrench_quality(contacts, centre, reach)
-    return moved, volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces, contacts)
+    return volume, quality, metrics.grasp_type(vertices, labels, keypoints, obj.vertices, obj.faces, contacts)
+
+
+def _dropped(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray]) -> float:
+    return drop.displacement(*hand, (physics.DROP_STEPS,), physics.GRAVITY)[0]
+
+
+def stand_in_tests(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
+                   processes: int | None = None, drop: physics.DropTest | None = None) -> list[physics.HoldTest]:
+    """The hold test's stand-in (each hand part its convex hull:
+    :func:`~cgen_tool.measure.physics.hold_test`, ``stand_in``) of each grasp, in forked workers
+    as :func:`contact_scores`."""
+    hands = [(v, f, labels) for v, f, labels, _ in _hand_arrays(grasps, posed, hand_for)]
+    with _drop_test(obj, drop) as test:
+        return forked_map(_hull_hold, hands, test, processes)
 
 
 def hull_hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
                      processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
-    """``[K]`` second-stage hold score of grasps :func:`hold_scores` has measured: as
-    :func:`weighed_hold`, with the -y drop replaced by the hold test's stand-in (the test with
-    each hand part its convex hull: :func:`~cgen_tool.measure.physics.hold_test`, ``stand_in``), the
-    mean over the six directions of how far the object moved, each capped at the hold limit, plus
-    :data:`DOWN_WEIGHT` times that along down (cm). In forked workers, as :func:`hold_scores`."""
-    hands = [(v, f, labels) for v, f, labels, _ in _hand_arrays(grasps, posed, hand_for)]
-    with _drop_test(obj, drop) as test:
-        tests = forked_map(_hull_hold, hands, test, processes)
+    """``[K]`` hold score of grasps :func:`contact_scores` has measured: as :func:`weighed_hold`,
+    with the -y drop replaced by the hold test's stand-in (:func:`stand_in_tests`) read as
+    :func:`hull_hold_cm`: the mean over the six directions of how far the object moved, each
+    capped at the hold limit, plus :data:`DOWN_WEIGHT` times that along down (cm)."""
+    tests = stand_in_tests(obj, grasps, posed, hand_for, processes, drop)
     return weighed_hold(grasps, [hull_hold_cm(t) for t in tests])
 
 
@@ -196,7 +218,7 @@ def hull_hold_cm(test: physics.HoldTest, down_weight: float | None = None) -> fl
 def weighed_hold(grasps: list[Grasp], drop_cm: Sequence[float] | None = None,
                  penetration_weight: float = PENETRATION_WEIGHT_CM, no_opposition: float = NO_OPPOSITION_CM,
                  wrench_bonus: float = WRENCH_BONUS_CM) -> np.ndarray:
-    """``[K]`` hold score of grasps that :func:`hold_scores` has measured: the drop (cm; each
+    """``[K]`` hold score of grasps that :func:`contact_scores` has measured: the drop (cm; each
     grasp's ``sim_displacement_cm`` unless ``drop_cm`` gives another), plus ``penetration_weight``
     times the penetration volume (cm³), plus ``no_opposition`` (cm) where the thumb opposes no
     finger, less ``wrench_bonus`` times the contact wrench quality."""
@@ -226,33 +248,59 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
     return np.array(chosen)
 
 
-def shortlist_length(keep: int, shortlist: float = SHORTLIST_PER_KEPT) -> int:
-    """How many candidates the stand-in ranks again when ``keep`` are kept: ``shortlist`` times
-    as many, never fewer than are kept.
+@dataclass
+class CandidatePool:
+    """The solved candidates of one side for one object, and what the selection measured of
+    each: its contact terms (:func:`contact_scores`) and the hold test's stand-in
+    (:func:`stand_in_tests`), measured once, when first asked for. Candidates come in rounds
+    (``generate`` solves more while too few hold along down: :meth:`holding_down`), and
+    :meth:`keep` chooses among all of them."""
 
-    >>> shortlist_length(20, 1.5), shortlist_length(1, 1.5), shortlist_length(20, 3.0)
-    (30, 2, 60)
-    """
-    return max(keep, round(shortlist * keep))
+    obj: ObjectMesh
+    hand_for: Callable[[str], HandModel]
+    processes: int | None = None
+    grasps: list[Grasp] = field(default_factory=list)
+    posed: list[HandPose] = field(default_factory=list)
+    tests: list[physics.HoldTest] = field(default_factory=list)   # the stand-in's, of the first len(tests)
+
+    def add(self, grasps: list[Grasp]) -> None:
+        self.grasps += grasps
+        self.posed += [self.hand_for(g.side).skin_grasp(g) for g in grasps]
+
+    def measured(self) -> list[physics.HoldTest]:
+        """The stand-in's test of every candidate, measuring those added since the last call."""
+        new = slice(len(self.tests), len(self.grasps))
+        if self.grasps[new]:
+            contact_scores(self.obj, self.grasps[new], self.posed[new], self.hand_for, self.processes)
+            self.tests += stand_in_tests(self.obj, self.grasps[new], self.posed[new], self.hand_for, self.processes)
+        return self.tests
+
+    def holding_down(self) -> int:
+        """How many candidates the stand-in holds along down (the object's -y)."""
+        return sum(t.held_down for t in self.measured())
+
+    def keep(self, keep: int, spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
+        """``keep`` candidates that hold the object well and differ from each other
+        (:func:`spread_choice` over :func:`hull_hold_scores`' score; ``spread_weight`` 0: the
+        best holding alone), in the order they were added, each with its contact terms and the
+        papers' -y drop (``sim_displacement_cm``) in its scores; all of them, typed only
+        (:func:`score_grasp_types`), when there are no more than ``keep``."""
+        if keep >= len(self.grasps):
+            return score_grasp_types(self.obj, list(self.grasps), self.posed, self.hand_for)
+        scores = weighed_hold(self.grasps, [hull_hold_cm(t) for t in self.measured()])
+        chosen = np.sort(spread_choice(scores, pose_features(self.grasps, self.posed), keep, spread_weight))
+        kept = [self.grasps[i] for i in chosen]
+        drop_scores(self.obj, kept, [self.posed[i] for i in chosen], self.hand_for, self.processes)
+        return kept
 
 
 def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Callable[[str], HandModel],
-                 spread_weight: float = SPREAD_WEIGHT_PER_CM, shortlist: float = SHORTLIST_PER_KEPT) -> list[Grasp]:
-    """``keep`` grasps of ``grasps`` that hold ``obj`` well and differ from each other
-    (:func:`spread_choice`; ``spread_weight`` 0: the best holding alone), in their original
-    order; all of them when there are no more than ``keep``. The hold is scored in two stages:
-    every grasp by :func:`hold_scores`, then the ``shortlist`` times ``keep`` best by
-    :func:`hull_hold_scores`, among which the choice is made."""
-    posed = [hand_for(g.side).skin_grasp(g) for g in grasps]
-    if keep >= len(grasps):
-        return score_grasp_types(obj, list(grasps), posed, hand_for)
-    with physics.DropTest(obj.vertices, obj.faces) as drop:
-        first = hold_scores(obj, grasps, posed, hand_for, drop=drop)
-        short = np.argsort(first, kind="stable")[:shortlist_length(keep, shortlist)]
-        listed, listed_posed = [grasps[i] for i in short], [posed[i] for i in short]
-        second = hull_hold_scores(obj, listed, listed_posed, hand_for, drop=drop)
-    chosen = spread_choice(second, pose_features(listed, listed_posed), keep, spread_weight)
-    return [grasps[i] for i in np.sort(short[chosen])]
+                 spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
+    """``keep`` grasps of ``grasps`` that hold ``obj`` well and differ from each other, in their
+    original order: :meth:`CandidatePool.keep` of one round."""
+    pool = CandidatePool(obj, hand_for)
+    pool.add(grasps)
+    return pool.keep(keep, spread_weight)
 
 
 def _pair_measures(drop: physics.DropTest,

@@ -134,7 +134,8 @@ class DropTest:
         With ``hand_parts`` (``[Vh]`` a part index per hand vertex) each part is a static body
         of its own (:func:`static_hand`; with ``hulls``, its convex hull); without, the hand is
         one. ``contact_erp``: the share of a contact's penetration the engine corrects each step
-        (None: pybullet's default); ``solver_iterations``: the engine's constraint solver's per step."""
+        (None: pybullet's default); ``solver_iterations``: how many times a step the engine's
+        constraint solver iterates."""
         if self.decomposed is None:
             self.failure = self.failure or "the object has no volume to simulate"
             return [[FAILED_SIMULATION_CM] * len(steps) for _ in gravities]
@@ -184,7 +185,7 @@ def static_hand(pybullet: Any, client: int, vertices: np.ndarray, faces: np.ndar
     body, or with ``parts`` (``[V]`` a part index per vertex) one body per part, each face in
     the body of its first vertex. With ``hulls`` each part's body is instead the convex hull of
     the vertices labelled with it: Bullet collides two convex shapes many times faster than a
-    convex shape and a triangle mesh (a hand of 16 parts: about fifteen times, :func:`hold_test`).
+    convex shape and a triangle mesh (a hand of 16 parts: the stand-in of :func:`hold_test`).
     Returns the bodies.
 
     Bullet keeps one contact manifold of at most four points between two bodies, so a hand
@@ -266,11 +267,13 @@ HOLD_LIMIT_CM = 2.0          # held: the object moved less than this
 HOLD_CONTACT_ERP = 0.05
 HOLD_STEPS = 240             # over 1 s
 # The hold test's stand-in (``hold_test(..., stand_in=True)``) runs the constraint solver this
-# many iterations a step: on 312 generated grasps of 26 validation objects (bench/hold_predictor.py,
-# the selection's score with DOWN_WEIGHT 2) 50 tell those held in all six directions from the
-# others with a mean AUC within an object of 0.86 and those held along down 0.78, as 150 do
-# (0.84, 0.79), at 0.37 s of CPU a grasp against 0.65; 20 give 0.83 and 0.81 at 0.28 s.
-STAND_IN_SOLVER_ITERATIONS = 50
+# many iterations a step. On 312 grasps the model generated for 26 validation objects (two of each
+# family; grasps 9-20 of each, scored as the selection scores them with DOWN_WEIGHT 2), telling
+# those the test holds in all six directions from the others, the mean AUC within an object is
+# 0.84 at 20 iterations, 0.85 at 50 and 0.82 at 10 (along down: 0.82, 0.81, 0.80), at 0.39 s of
+# CPU a grasp against 0.51 and, over half the horizon, 0.21. Halving the horizon at 20 or 50 costs
+# about 0.04 of either AUC.
+STAND_IN_SOLVER_ITERATIONS = 20
 _HOLD_CHECKS = tuple(range(24, HOLD_STEPS + 1, 24))   # every 0.1 s: a dropped object stops the run early
 # Gravity directions in the scene frame (Y-up): the object's own down first, then up, then sideways.
 HOLD_DIRECTIONS = {"-y": (0.0, -1.0, 0.0), "+y": (0.0, 1.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+x": (1.0, 0.0, 0.0),
@@ -312,8 +315,8 @@ def hold_test(drop: DropTest, hand_vertices: np.ndarray, hand_faces: np.ndarray,
     ``[Vh]`` a part index per vertex (different hands' parts numbered apart), or None for one body.
     With ``stand_in`` each part is the convex hull of its vertices (:func:`static_hand`'s
     ``hulls``) and the engine iterates less (:data:`STAND_IN_SOLVER_ITERATIONS`): not the test,
-    but one that predicts it at a twenty-fifth of the cost, cheaply enough to rank candidates
-    (:data:`cgen_tool.generation.selection.DOWN_WEIGHT` gives how well)."""
+    but one that predicts it at about a twenty-fifth of the cost (0.4 s of CPU a grasp against
+    10), cheaply enough to rank candidates (:data:`STAND_IN_SOLVER_ITERATIONS` says how well)."""
     runs = drop.displacements(hand_vertices, hand_faces, [HOLD_GRAVITIES[name] for name in directions], _HOLD_CHECKS,
                               stop_above=HOLD_LIMIT_CM, hand_parts=hand_parts, contact_erp=HOLD_CONTACT_ERP,
                               hulls=stand_in,

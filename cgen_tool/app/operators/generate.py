@@ -93,8 +93,9 @@ class RequestParams:
                              choices=("contact", "contact+part"))
     preset: str = param("balanced", "Solver quality.", choices=lambda: preset_names("solver"))
     candidates: float = param(3.0, "Solve this many times the samples and keep the grasps that hold the object "
-                                   "best in drop tests: along -y, then along all six axis directions for the "
-                                   "best half (1: keep every solved sample).", minimum=1.0,
+                                   "best in a quick hold test along all six axis directions; while too few "
+                                   "hold along down, solve as many again, up to three rounds (1: keep every "
+                                   "solved sample).", minimum=1.0,
                               maximum=20.0)
     model: Path | None = param(None, "A trained model file [default: the shipped model].")
     region: str | None = param(None, "Grasp here: keep only grasps whose thumb and two fingers touch the object "
