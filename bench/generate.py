@@ -89,8 +89,8 @@ class Run:
 
 def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: float) -> Run:
     """One `generate` run, timed per stage; the solve and the selection's measures are wrapped so
-    that sampling, solving and selecting, all inside one :class:`Generator` call, are told apart
-    without copying it."""
+    that solving and selecting, all inside one :class:`Generator` call, are told apart without
+    copying it, and the rest of the call counts as sampling."""
     run = Run()
     t = clock()
     loaded = load_object(asset)
@@ -101,29 +101,22 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
     solve_split = generation.solve_split
     measures = {name: getattr(selection, name) for name in SELECTION_MEASURES}
 
-    def timed_solve(*args, **kwargs):
-        """Everything before the first solve is sampling; solves of left and right add up."""
-        begin = clock()
-        if "sample maps" not in run.wall:
-            run.add("sample maps", loaded_at, begin)
-        run.solved.append(len(args[1]))   # (solver, maps, ...)
-        try:
-            return solve_split(*args, **kwargs)
-        finally:
-            run.add("solve", begin, clock())
-
-    def timed(measure):
-        def select(*args, **kwargs):
+    def timed(function, stage):
+        def call(*args, **kwargs):
             begin = clock()
             try:
-                return measure(*args, **kwargs)
+                return function(*args, **kwargs)
             finally:
-                run.add("select", begin, clock())
-        return select
+                run.add(stage, begin, clock())
+        return call
 
-    generation.solve_split = timed_solve
+    def counted_solve(solver, maps, *args, **kwargs):
+        run.solved.append(len(maps))
+        return solve_split(solver, maps, *args, **kwargs)
+
+    generation.solve_split = timed(counted_solve, "solve")
     for name, measure in measures.items():
-        setattr(selection, name, timed(measure))
+        setattr(selection, name, timed(measure, "select"))
     request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
     try:
         grasps = generate(loaded.mesh, request)
@@ -131,6 +124,11 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
         generation.solve_split = solve_split
         for name, measure in measures.items():
             setattr(selection, name, measure)
+    # The rest of the call, every round's: surface points, the object's SDF, the CVAE's maps.
+    generated = clock()
+    run.wall["sample maps"] = generated[0] - loaded_at[0] - run.wall["solve"] - run.wall.get("select", 0.0)
+    run.cpu["sample maps"] = generated[1] - loaded_at[1] - run.cpu["solve"] - run.cpu.get("select", 0.0)
+    run.peak_mib["sample maps"] = peak_rss_mib()
     t = clock()
     write_object_results(out_dir, asset.stem, loaded.mesh, grasps, generate.hand_for, ExportOptions())
     run.add("write", t, clock())

@@ -124,7 +124,8 @@ def test_candidates_are_ranked_by_the_hold_tests_stand_in_over_six_directions(mo
     assert selection.keep_holding(box(), grasps, 1, hands.get, spread_weight=0.0) == [level]
     np.testing.assert_allclose(level.scores["sim_displacement_cm"], 1.05, atol=1e-4)   # the -y drop, reported
     posed = [hands[g.side].skin_grasp(g) for g in grasps]
-    np.testing.assert_allclose(selection.hull_hold_scores(box(), grasps, posed, hands.get, processes=1),
+    tests = selection.stand_in_tests(box(), grasps, posed, hands.get, processes=1)
+    np.testing.assert_allclose(selection.weighed_hold(grasps, [selection.hull_hold_cm(t) for t in tests]),
                                np.array([3.0, 4.1 / 6 + 2.1, 4 / 6 + 4.0]) + selection.NO_OPPOSITION_CM, atol=1e-3)
 
 

@@ -199,7 +199,8 @@ def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSol
     pools = {side: CandidatePool(obj, hand_for) for side in sorted(set(sides))}
     # One round when every candidate is kept; otherwise rounds of fresh samples until every side
     # has as many candidates holding along down (and the region) as it keeps, at most ROUNDS.
-    for attempt in range(1 if n == request.samples else ROUNDS):
+    rounds = 1 if n == request.samples else ROUNDS
+    for attempt in range(rounds):
         seed = request.seed + attempt
         on_step("sampling contact maps")
         if region is None:
@@ -216,7 +217,7 @@ def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSol
             if region is not None:
                 fresh = [g for g in fresh if holds_region(obj, g, hand_for(side), region)]
             pool.add(fresh)
-        if n == request.samples or all(pool.holding_down() >= wanted.count(side) for side, pool in pools.items()):
+        if attempt + 1 == rounds or all(pool.holding_down() >= wanted.count(side) for side, pool in pools.items()):
             break
     kept: dict[str, Iterator[Grasp]] = {}
     for side, pool in pools.items():

@@ -4,9 +4,9 @@ A sampled contact map can be plausible point by point and still give a hand that
 object slips out of: contacts all on one side, or touching without pressing. The
 synthesiser that made the training data rejects such hands with a drop test; generation
 does the same at the end, as a grasp planner would. It solves more candidates than were
-asked for and keeps those that best hold the object in the evaluation's drop test
-(:class:`cgen_tool.measure.physics.DropTest`, gravity -y), weighed against how much of the hand
-the object sinks into (holding by penetrating is not holding).
+asked for and keeps those that best hold the object in simulation (pybullet,
+:mod:`cgen_tool.measure.physics`), weighed against how much of the hand the object sinks into
+(holding by penetrating is not holding).
 
 A -y drop cannot tell a hand that holds from every side from one the object rests in, so every
 candidate goes through a stand-in for the hold test itself: the six-direction test with each
@@ -188,16 +188,6 @@ def stand_in_tests(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], 
         return forked_map(_hull_hold, hands, test, processes)
 
 
-def hull_hold_scores(obj: ObjectMesh, grasps: list[Grasp], posed: list[HandPose], hand_for: Callable[[str], HandModel],
-                     processes: int | None = None, drop: physics.DropTest | None = None) -> np.ndarray:
-    """``[K]`` hold score of grasps :func:`contact_scores` has measured: as :func:`weighed_hold`,
-    with the -y drop replaced by the hold test's stand-in (:func:`stand_in_tests`) read as
-    :func:`hull_hold_cm`: the mean over the six directions of how far the object moved, each
-    capped at the hold limit, plus :data:`DOWN_WEIGHT` times that along down (cm)."""
-    tests = stand_in_tests(obj, grasps, posed, hand_for, processes, drop)
-    return weighed_hold(grasps, [hull_hold_cm(t) for t in tests])
-
-
 def _hull_hold(drop: physics.DropTest, hand: tuple[np.ndarray, np.ndarray, np.ndarray]) -> physics.HoldTest:
     return physics.hold_test(drop, *hand, stand_in=True)
 
@@ -281,8 +271,8 @@ class CandidatePool:
 
     def keep(self, keep: int, spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
         """``keep`` candidates that hold the object well and differ from each other
-        (:func:`spread_choice` over :func:`hull_hold_scores`' score; ``spread_weight`` 0: the
-        best holding alone), in the order they were added, each with its contact terms and the
+        (:func:`spread_choice` over :func:`weighed_hold` with the stand-in's :func:`hull_hold_cm`
+        for the drop; ``spread_weight`` 0: the best holding alone), in the order they were added, each with its contact terms and the
         papers' -y drop (``sim_displacement_cm``) in its scores; all of them, typed only
         (:func:`score_grasp_types`), when there are no more than ``keep``."""
         if keep >= len(self.grasps):

@@ -3,9 +3,9 @@
 The synthesiser keeps a grasp when the object stays in its hand under a -y drop, which an
 object resting on an upturned palm passes. To filter or weigh the training data by the
 hold in every direction, each grasp of a synthesis checkpoint
-(:mod:`cgen_tool.synth.checkpoint`) is labelled with six drops, what the selection's second
-stage ranked by before its stand-in of part hulls
-(:func:`cgen_tool.generation.selection.hull_hold_scores`): the object dropped for 35 steps into
+(:mod:`cgen_tool.synth.checkpoint`) is labelled with six drops, what the selection ranked
+candidates by before the hold test's stand-in of part hulls
+(:func:`cgen_tool.generation.selection.stand_in_tests`): the object dropped for 35 steps into
 the hand as one static body along each of the six directions of the hold test. That costs
 about 0.6 s a grasp, where the full test (1 s per direction, a body per part) costs about 5 s:
 2.6 h instead of 15 h for the 23k training grasps on 2 cores; its mean ranks candidates for
