@@ -39,13 +39,18 @@ class FakeDrop:
     a hand at (0, y, z) moves the object y cm along ±y, none along ±x and ±z, so its score
     (:func:`selection.hull_hold_cm`) is 2 y / 6 + DOWN_WEIGHT y below the 2 cm cap."""
 
+    made = 0   # decompositions so far
+
     def __init__(self, vertices, faces):
-        pass
+        FakeDrop.made += 1
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
         pass
 
     def displacement(self, hand_vertices, hand_faces, steps, gravity):
@@ -130,8 +135,10 @@ def test_candidates_are_ranked_by_the_hold_tests_stand_in_over_six_directions(mo
 
 
 def test_a_pool_grows_by_rounds_and_measures_each_candidate_once(monkeypatch, hands):
-    """Rounds add candidates; the stand-in runs on each once; the choice is over all of them."""
+    """Rounds add candidates; the stand-in runs on each once; the choice is over all of them;
+    the object is decomposed once for all of it."""
     monkeypatch.setattr(selection.physics, "DropTest", FakeDrop)
+    monkeypatch.setattr(FakeDrop, "made", 0)
     tested, real = [], selection.stand_in_tests
 
     def counted(obj, grasps, *args, **kwargs):
@@ -139,14 +146,17 @@ def test_a_pool_grows_by_rounds_and_measures_each_candidate_once(monkeypatch, ha
         return real(obj, grasps, *args, **kwargs)
 
     monkeypatch.setattr(selection, "stand_in_tests", counted)
-    pool = selection.CandidatePool(box(), hands.get, processes=1)
-    first = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.03, 0.005)]      # falls (3 cm), holds
-    pool.add(first)
-    assert pool.holding_down() == 1
-    later = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.001, 0.025)]     # holds best, falls
-    pool.add(later)
-    assert pool.holding_down() == 2 and tested == [2, 2]
-    assert pool.keep(2, spread_weight=0.0) == [first[1], later[0]] and tested == [2, 2]
+    with selection.ObjectDropTest(box()) as drop:
+        pool = selection.CandidatePool(box(), hands.get, drop, processes=1)
+        first = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.03, 0.005)]      # falls (3 cm), holds
+        pool.add(first)
+        assert FakeDrop.made == 0                                                   # not until measured
+        assert pool.holding_down() == 1
+        later = [hand_centred_at(hands, [0.0, y, 0.5]) for y in (0.001, 0.025)]     # holds best, falls
+        pool.add(later)
+        assert pool.holding_down() == 2 and tested == [2, 2]
+        assert pool.keep(2, spread_weight=0.0) == [first[1], later[0]] and tested == [2, 2]
+    assert FakeDrop.made == 1
 
 
 def flexed(grasp: Grasp, degrees: float) -> Grasp:

@@ -33,7 +33,7 @@ from cgen_tool.hand.model import HandModel, hands_by_side
 from cgen_tool.objects.sdf import ObjectSDF
 from cgen_tool.core.paths import model_dir
 from cgen_tool.generation.region import MIN_REGION_POINTS, Region, region_in_scene
-from cgen_tool.generation.selection import CandidatePool, holds_region, rescore, score_holds, spread_choice
+from cgen_tool.generation.selection import CandidatePool, ObjectDropTest, holds_region, rescore, score_holds, spread_choice
 from cgen_tool.measure.metrics import M_TO_CM
 from cgen_tool.contact.solver import ContactSolver, SolverPreset, load_solver_preset
 
@@ -196,37 +196,38 @@ def generate_one_hand(obj: ObjectMesh, model: ContactGenCVAE, solver: ContactSol
     solver_preset = load_solver_preset(request.preset)
     if request.object_depth_m is not None:
         solver_preset = dataclasses.replace(solver_preset, object_depth_m=request.object_depth_m)
-    pools = {side: CandidatePool(obj, hand_for) for side in sorted(set(sides))}
-    # One round when every candidate is kept; otherwise rounds of fresh samples until every side
-    # has as many candidates holding along down (and the region) as it keeps, at most ROUNDS.
-    rounds = 1 if n == request.samples else ROUNDS
-    for attempt in range(rounds):
-        seed = request.seed + attempt
-        on_step("sampling contact maps")
-        if region is None:
-            maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, seed, request.lock)
-        else:
-            maps = maps_in_region(model, obj, local, normals, points, region, n, request, seed)
+    with ObjectDropTest(obj) as drop:   # one decomposition for every round and side
+        pools = {side: CandidatePool(obj, hand_for, drop) for side in sorted(set(sides))}
+        # One round when every candidate is kept; otherwise rounds of fresh samples until every side
+        # has as many candidates holding along down (and the region) as it keeps, at most ROUNDS.
+        rounds = 1 if n == request.samples else ROUNDS
+        for attempt in range(rounds):
+            seed = request.seed + attempt
+            on_step("sampling contact maps")
+            if region is None:
+                maps = sample_maps(model, local.astype(np.float32), normals.astype(np.float32), n, seed, request.lock)
+            else:
+                maps = maps_in_region(model, obj, local, normals, points, region, n, request, seed)
+            for side, pool in pools.items():
+                chosen = [m for m, s in zip(maps, sides) if s == side]
+                on_step(f"solving {len(chosen)} {side} hands")
+                fresh = solve_split(solver, chosen, side, solver_preset, seed, object_sdf)
+                for g in fresh:  # back to the object's own frame
+                    g.trans = g.trans + centre
+                    g.maps.points = g.maps.points + centre
+                if region is not None:
+                    fresh = [g for g in fresh if holds_region(obj, g, hand_for(side), region)]
+                pool.add(fresh)
+            if attempt + 1 == rounds or all(pool.holding_down() >= wanted.count(side) for side, pool in pools.items()):
+                break
+        kept: dict[str, Iterator[Grasp]] = {}
         for side, pool in pools.items():
-            chosen = [m for m, s in zip(maps, sides) if s == side]
-            on_step(f"solving {len(chosen)} {side} hands")
-            fresh = solve_split(solver, chosen, side, solver_preset, seed, object_sdf)
-            for g in fresh:  # back to the object's own frame
-                g.trans = g.trans + centre
-                g.maps.points = g.maps.points + centre
-            if region is not None:
-                fresh = [g for g in fresh if holds_region(obj, g, hand_for(side), region)]
-            pool.add(fresh)
-        if attempt + 1 == rounds or all(pool.holding_down() >= wanted.count(side) for side, pool in pools.items()):
-            break
-    kept: dict[str, Iterator[Grasp]] = {}
-    for side, pool in pools.items():
-        if not pool.grasps and region is not None:
-            raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
-                            f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
-                            f"raise --candidates")
-        on_step(f"choosing the {side} grasps that hold best")
-        kept[side] = iter(pool.keep(wanted.count(side)))
+            if not pool.grasps and region is not None:
+                raise CgenError(f"{obj.source or obj.name}: no {side} hand found that holds the object by the region "
+                                f"({region.describe()}) with the thumb and two fingers; enlarge the region or "
+                                f"raise --candidates")
+            on_step(f"choosing the {side} grasps that hold best")
+            kept[side] = iter(pool.keep(wanted.count(side)))
     in_order = (next(kept[side], None) for side in wanted)   # 'either': right and left alternate again
     return [g for g in in_order if g is not None]
 

@@ -238,16 +238,42 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
     return np.array(chosen)
 
 
+class ObjectDropTest:
+    """One object's :class:`~cgen_tool.measure.physics.DropTest`, decomposed when first asked
+    for and then shared by every measure of every round and side: V-HACD takes 4.3 s of CPU on
+    pybullet's mug, in the main process, and each measure decomposed again. Closed with the
+    context (a decomposition never asked for costs nothing)."""
+
+    def __init__(self, obj: ObjectMesh):
+        self.obj = obj
+        self._test: physics.DropTest | None = None
+
+    def __call__(self) -> physics.DropTest:
+        if self._test is None:
+            self._test = physics.DropTest(self.obj.vertices, self.obj.faces)
+        return self._test
+
+    def __enter__(self) -> "ObjectDropTest":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._test is not None:
+            self._test.close()
+            self._test = None
+
+
 @dataclass
 class CandidatePool:
     """The solved candidates of one side for one object, and what the selection measured of
     each: its contact terms (:func:`contact_scores`) and the hold test's stand-in
     (:func:`stand_in_tests`), measured once, when first asked for. Candidates come in rounds
     (``generate`` solves more while too few hold along down: :meth:`holding_down`), and
-    :meth:`keep` chooses among all of them."""
+    :meth:`keep` chooses among all of them. ``drop`` is the object's drop test, which the pools
+    of one object share; its context closes it."""
 
     obj: ObjectMesh
     hand_for: Callable[[str], HandModel]
+    drop: ObjectDropTest
     processes: int | None = None
     grasps: list[Grasp] = field(default_factory=list)
     posed: list[HandPose] = field(default_factory=list)
@@ -262,7 +288,8 @@ class CandidatePool:
         new = slice(len(self.tests), len(self.grasps))
         if self.grasps[new]:
             contact_scores(self.obj, self.grasps[new], self.posed[new], self.hand_for, self.processes)
-            self.tests += stand_in_tests(self.obj, self.grasps[new], self.posed[new], self.hand_for, self.processes)
+            self.tests += stand_in_tests(self.obj, self.grasps[new], self.posed[new], self.hand_for, self.processes,
+                                         self.drop())
         return self.tests
 
     def holding_down(self) -> int:
@@ -280,7 +307,7 @@ class CandidatePool:
         scores = weighed_hold(self.grasps, [hull_hold_cm(t) for t in self.measured()])
         chosen = np.sort(spread_choice(scores, pose_features(self.grasps, self.posed), keep, spread_weight))
         kept = [self.grasps[i] for i in chosen]
-        drop_scores(self.obj, kept, [self.posed[i] for i in chosen], self.hand_for, self.processes)
+        drop_scores(self.obj, kept, [self.posed[i] for i in chosen], self.hand_for, self.processes, self.drop())
         return kept
 
 
@@ -288,9 +315,10 @@ def keep_holding(obj: ObjectMesh, grasps: list[Grasp], keep: int, hand_for: Call
                  spread_weight: float = SPREAD_WEIGHT_PER_CM) -> list[Grasp]:
     """``keep`` grasps of ``grasps`` that hold ``obj`` well and differ from each other, in their
     original order: :meth:`CandidatePool.keep` of one round."""
-    pool = CandidatePool(obj, hand_for)
-    pool.add(grasps)
-    return pool.keep(keep, spread_weight)
+    with ObjectDropTest(obj) as drop:
+        pool = CandidatePool(obj, hand_for, drop)
+        pool.add(grasps)
+        return pool.keep(keep, spread_weight)
 
 
 def _pair_measures(drop: physics.DropTest,
