@@ -3,9 +3,9 @@
     python bench/generate.py [--samples 20] [--preset balanced] [--candidates 2] [--threads N] [--out DIR]
 
 Runs what ``cgen-tool generate mug.obj -n 20 --preset balanced`` runs, through the
-library: load (object file, shipped model, hand and solver), sample maps (surface
-points and CVAE), solve (contact solver, every candidate), select (the hold test's stand-in and
-the contact terms of each candidate, the -y drop of the kept ones,
+library: load (object file, shipped model, hand and solver), sample maps (surface points and
+CVAE), solve (contact solver, every candidate), select (the object's convex decomposition, the
+hold test's stand-in and the contact terms of each candidate, the -y drop of the kept ones,
 :mod:`cgen_tool.generation.selection`; a second round of candidates, where one is needed, adds to
 the solve and select), write (USD stage, meshes,
 parameters, previews). The object is the bundled mug the demo generates on, written once as an
@@ -117,11 +117,14 @@ def pipeline(asset: Path, out_dir: Path, samples: int, preset: str, candidates: 
     generation.solve_split = timed(counted_solve, "solve")
     for name, measure in measures.items():
         setattr(selection, name, timed(measure, "select"))
+    decompose = selection.physics.DropTest   # the object's convex decomposition, made once for the selection
+    selection.physics.DropTest = timed(decompose, "select")
     request = GenerateRequest(samples=samples, side="right", seed=0, preset=preset, candidates=candidates)
     try:
         grasps = generate(loaded.mesh, request)
     finally:
         generation.solve_split = solve_split
+        selection.physics.DropTest = decompose
         for name, measure in measures.items():
             setattr(selection, name, measure)
     # The rest of the call, every round's: surface points, the object's SDF, the CVAE's maps.

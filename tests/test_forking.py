@@ -19,3 +19,22 @@ def test_workers_share_the_inherited_value_and_die_on_sigterm_under_the_cli_hand
         assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL           # the parent cancels instead
         results = forked_map(_dispositions, [1, 2, 3, 4], 10, processes=2)
     assert results == [(11, True, True), (12, True, True), (13, True, True), (14, True, True)]
+
+
+def _threads(shared: int, item: int) -> tuple[int, int]:
+    import torch
+
+    return shared + item, torch.get_num_threads()
+
+
+def test_jobs_run_here_on_one_torch_thread_and_the_threads_come_back():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert forked_map(_threads, [1, 2], 10, processes=1) == [(11, 1), (12, 1)]   # here, one after another
+        assert forked_map(_threads, [1, 2], 10, processes=2) == [(11, 1), (12, 1)]   # in workers
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -9,9 +9,10 @@ pickling it, and each runs one torch thread.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
 import torch
@@ -43,15 +44,30 @@ def default_processes() -> int:
     return torch.get_num_threads()
 
 
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread inside the context, as in a worker, and as many as before after it.
+    A second thread on these small tensors spins more than it computes: 3 contact maps solved
+    in 7.3 s of CPU on one thread, 29.1 s on two (15.2 s and 36.7 s of wall time, 2 cores
+    shared with other jobs)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def forked_map(function: Callable[[Any, Item], Result], items: Sequence[Item], shared: Any,
                processes: int | None = None) -> list[Result]:
     """``[function(shared, item) for item in items]``, in order, over up to ``processes``
     forked workers (default :func:`default_processes`). ``function`` is pickled by name, so it
     must be a module-level function; ``shared`` is inherited, never pickled. With fewer than
     two workers or items, or inside a daemonic process (a pool's worker may not fork), the
-    jobs run here, one after another."""
+    jobs run here, one after another, on one torch thread (:func:`one_torch_thread`)."""
     processes = default_processes() if processes is None else processes
     if processes < 2 or len(items) < 2 or multiprocessing.current_process().daemon:
-        return [function(shared, item) for item in items]
+        with one_torch_thread():
+            return [function(shared, item) for item in items]
     with multiprocessing.get_context("fork").Pool(min(processes, len(items)), _start, (shared,)) as pool:
         return pool.map(_call, [(function, item) for item in items], chunksize=1)
