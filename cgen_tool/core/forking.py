@@ -47,9 +47,9 @@ def default_processes() -> int:
 @contextlib.contextmanager
 def one_torch_thread() -> Iterator[None]:
     """Torch on one thread inside the context, as in a worker, and as many as before after it.
-    A second thread on these small tensors spins more than it computes: 3 contact maps solved
-    in 7.3 s of CPU on one thread, 29.1 s on two (15.2 s and 36.7 s of wall time, 2 cores
-    shared with other jobs)."""
+    A second thread on these small tensors spins more than it computes: 3 contact maps of the
+    mug solved in 8.0-12.4 s on one thread, 10.3-12.4 s on two, which used 20-25 s of CPU (2
+    idle cores); with two other jobs on the cores, 15.2 s against 36.7 s."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -240,9 +240,9 @@ def spread_choice(scores: np.ndarray, features: np.ndarray, keep: int, weight: f
 
 class ObjectDropTest:
     """One object's :class:`~cgen_tool.measure.physics.DropTest`, decomposed when first asked
-    for and then shared by every measure of every round and side: V-HACD takes 4.3 s of CPU on
-    pybullet's mug, in the main process, and each measure decomposed again. Closed with the
-    context (a decomposition never asked for costs nothing)."""
+    for and then shared by every measure of every round and side: V-HACD takes about 3 s on
+    pybullet's mug (2.8-3.4 s in three runs), in the main process, and each measure decomposed
+    again. Closed with the context (a decomposition never asked for costs nothing)."""
 
     def __init__(self, obj: ObjectMesh):
         self.obj = obj
