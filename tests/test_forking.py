@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import signal
 
+import torch
+
 from cgen_tool.core.cancel import CancelToken, cancel_on_signals
 from cgen_tool.core.forking import forked_map
 
@@ -22,14 +24,10 @@ def test_workers_share_the_inherited_value_and_die_on_sigterm_under_the_cli_hand
 
 
 def _threads(shared: int, item: int) -> tuple[int, int]:
-    import torch
-
     return shared + item, torch.get_num_threads()
 
 
 def test_jobs_run_here_on_one_torch_thread_and_the_threads_come_back():
-    import torch
-
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
