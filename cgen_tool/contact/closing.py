@@ -59,19 +59,25 @@ class FingerCloser:
         self.allowed = torch.as_tensor(parts_that_may_overlap())[labels[self.watched]]    # [W, 16]
         self.cutoff = pair_cutoffs(~self.allowed, dtype=self.hand.dtype)
         finger_of = torch.where(labels > 0, (labels - 1) // 3, torch.full_like(labels, -1))
-        self.members = [finger_of == f for f in range(5)]
+        # The sweep skins the finger vertices alone (the palm's never move or stop a finger),
+        # and the watched ones among them; a skinned vertex does not depend on the others.
+        self.fingers = torch.nonzero(labels > 0)[:, 0]
+        self.watched_in_fingers = torch.searchsorted(self.fingers, self.watched.contiguous())
+        self.members = [finger_of[self.fingers] == f for f in range(5)]
         self.watched_members = [finger_of[self.watched] == f for f in range(5)]
         self.rest_wrist = self.hand.rest(self.shape)[1][0, 0]
 
-    def local(self, angles: torch.Tensor) -> HandPose:
-        """Hands posed by finger angles ``[B, 15, 3]`` only (the palm fixed in the canonical frame)."""
+    def local(self, angles: torch.Tensor, only: torch.Tensor | None = None) -> HandPose:
+        """Hands posed by finger angles ``[B, 15, 3]`` only (the palm fixed in the canonical frame);
+        with ``only`` (vertex indices), those vertices alone, as :meth:`HandModel.skin` takes it."""
         glob = torch.zeros(angles.shape[0], 3, dtype=self.hand.dtype)
-        return self.hand.skin(self.hand.pose_from_angles(glob, angles), self.shape)
+        return self.hand.skin(self.hand.pose_from_angles(glob, angles), self.shape, only=only)
 
     def self_depths(self, posed: HandPose) -> torch.Tensor:
-        """``[B, W]`` signed distance of each watched finger vertex to the nearest part it is not
-        attached to: exact where negative (inside it), a lower bound elsewhere."""
-        d = self.hand_sdf.part_distances(posed.vertices[:, self.watched], posed, cutoff=self.cutoff)
+        """``[B, W]`` signed distance of each watched finger vertex (of hands skinned at
+        :attr:`fingers` alone) to the nearest part it is not attached to: exact where negative
+        (inside it), a lower bound elsewhere."""
+        d = self.hand_sdf.part_distances(posed.vertices[:, self.watched_in_fingers], posed, cutoff=self.cutoff)
         return d.masked_fill(self.allowed, 1.0).amin(-1)
 
     def sweep(self, start: torch.Tensor, target: torch.Tensor, rows: torch.Tensor, rot: torch.Tensor,
@@ -87,8 +93,8 @@ class FingerCloser:
         blocked = torch.zeros(b, 5, dtype=torch.bool)
         best = torch.zeros(b, 5, dtype=start.dtype)
         for t in ts[1:]:
-            local = self.local(start + t * delta)
-            s = sdf(local.vertices @ rot.transpose(1, 2) + trans[:, None])          # [B, V]
+            local = self.local(start + t * delta, self.fingers)
+            s = sdf(local.vertices @ rot.transpose(1, 2) + trans[:, None])          # [B, F]
             inner = self.self_depths(local)                                        # [B, W]
             for f in range(5):
                 hit = (s[:, self.members[f]].amin(1) < 0.0) | (inner[:, self.watched_members[f]].amin(1)
